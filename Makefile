@@ -1,0 +1,34 @@
+# gatewayd — everything a fresh machine needs: `make demo` runs the main job, `make test` the tests.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN     = $(VENV)/bin
+STAMP   = $(VENV)/.installed
+SETUP  ?= arm7
+DURATION ?=
+
+.PHONY: install demo test bench check-units clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+# The embedded default: daemon + simulator over virtual CAN, publishing on tcp/127.0.0.1:7447.
+demo: $(STAMP)
+	$(BIN)/gatewayd demo $(SETUP) $(if $(DURATION),--duration $(DURATION))
+
+# Unit, fault, fuzz and HIL tests (HIL on udp_multicast always; on vcan0 when it exists).
+test: $(STAMP)
+	$(BIN)/python -m pytest -q -rs
+
+bench: $(STAMP)
+	$(BIN)/python bench/run_all.py
+
+check-units:
+	bash systemd/check-units.sh
+
+clean:
+	rm -rf $(VENV) *.egg-info .pytest_cache .hypothesis

@@ -1,0 +1,203 @@
+"""CAN transport: one python-can bus, its own receive loop, dispatch by arbitration id.
+
+The loop is ours (python-can's Notifier thread dies on the first unhandled error): it switches on
+the error — link down (ENETDOWN) marks the bus down and keeps the socket; a vanished adapter
+(ENODEV, or any other failure) closes the bus and recreates it with exponential backoff. Kernel
+filters are installed for exactly the ids that have handlers, so the hot path sees only our
+frames; on SocketCAN the receive buffer is enlarged for bursts.
+
+``udp_multicast`` buses are kept on the loopback interface (TTL 0, multicast interface
+127.0.0.1) unless ``loopback_only`` is false, so that a HIL pair on one host never sends CAN
+traffic onto the LAN.
+"""
+from __future__ import annotations
+
+import errno
+import logging
+import socket
+import threading
+import time
+from typing import Any, Callable
+
+import can
+
+log = logging.getLogger("gatewayd.can")
+
+Handler = Callable[[can.Message], None]
+
+
+def open_bus(interface: str, channel: Any, *, bitrate: int | None = None,
+             loopback_only: bool = True, receive_buffer: int | None = None,
+             options: dict[str, Any] | None = None) -> can.BusABC:
+    """Open a python-can bus by interface name and keyword configuration."""
+    kw = dict(options or {})
+    if bitrate is not None and interface not in ("udp_multicast", "virtual", "socketcan"):
+        kw.setdefault("bitrate", bitrate)
+    if interface == "udp_multicast":
+        kw.setdefault("fd", False)
+        if loopback_only:
+            kw["hop_limit"] = 0
+    bus = can.Bus(interface=interface, channel=channel, **kw)
+    if interface == "udp_multicast" and loopback_only:
+        _keep_multicast_on_loopback(bus)
+    if interface == "socketcan" and receive_buffer:
+        sock = getattr(bus, "socket", None)
+        if sock is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer)
+            except OSError as e:   # pragma: no cover - depends on rmem_max
+                log.warning("could not raise SO_RCVBUF: %s", e)
+    return bus
+
+
+def _keep_multicast_on_loopback(bus: can.BusABC) -> None:
+    """Send and receive the multicast group on 127.0.0.1 only (python-can joins on INADDR_ANY)."""
+    mc = getattr(bus, "_multicast", None)
+    sock = getattr(mc, "_socket", None)
+    if sock is None or getattr(mc, "ip_version", 4) != 4:
+        raise can.CanInitializationError(
+            "loopback_only needs an IPv4 multicast group for udp_multicast (e.g. 239.74.163.2)")
+    lo = socket.inet_aton("127.0.0.1")
+    group = socket.inet_aton(mc.group)
+    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, lo)
+    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+    try:
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP, group + socket.inet_aton("0.0.0.0"))
+    except OSError:
+        pass
+    sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, group + lo)
+
+
+class BusRunner:
+    """A named bus: handler table, receive thread, reconnects, counters."""
+
+    def __init__(self, name: str, opener: Callable[[], can.BusABC], *, own_loop: bool = True):
+        self.name = name
+        self._opener = opener
+        self.handlers: dict[int, Handler] = {}
+        self.bus: can.BusABC | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._own_loop = own_loop
+        self.state = "closed"          # closed | up | down | reconnecting
+        self.frames = 0
+        self.unhandled = 0
+        self.error_frames = 0
+        self.bus_errors = 0
+        self.reconnects = 0
+        self.last_error = ""
+        self.tap: Handler | None = None    # sees every received frame (recording)
+        self._send_lock = threading.Lock()
+
+    # BusPort -------------------------------------------------------------------------------
+    def register(self, arbitration_id: int, handler: Handler) -> None:
+        if arbitration_id in self.handlers:
+            raise ValueError(f"bus {self.name}: 0x{arbitration_id:03X} has two handlers")
+        self.handlers[arbitration_id] = handler
+
+    def send(self, msg: can.Message) -> None:
+        bus = self.bus
+        if bus is None:
+            raise can.CanOperationError(f"bus {self.name} is not open")
+        with self._send_lock:
+            bus.send(msg, timeout=0.01)
+
+    # lifecycle -----------------------------------------------------------------------------
+    def open(self) -> None:
+        self.bus = self._opener()
+        self._apply_filters()
+        self.state = "up"
+
+    def _apply_filters(self) -> None:
+        if self.bus is not None and self.handlers:
+            self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                                  for i in sorted(self.handlers)])
+
+    def start(self) -> None:
+        """Run the receive loop (which opens, and reopens, the bus as needed)."""
+        if self._own_loop:
+            self._thread = threading.Thread(target=self._loop, name=f"gatewayd-rx-{self.name}",
+                                            daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+        self._close()
+        self.state = "closed"
+
+    def _close(self) -> None:
+        bus, self.bus = self.bus, None
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except Exception as e:  # pragma: no cover
+                log.debug("shutdown of %s: %s", self.name, e)
+
+    def dispatch(self, msg: can.Message) -> None:
+        """Hand one frame to its handler (receive loop and log replay)."""
+        self.frames += 1
+        if self.tap is not None:
+            self.tap(msg)
+        if msg.is_error_frame:
+            self.error_frames += 1
+            return
+        h = self.handlers.get(msg.arbitration_id)
+        if h is None or msg.is_extended_id:
+            self.unhandled += 1
+            return
+        try:
+            h(msg)
+        except Exception:      # a handler bug must not kill the bus
+            self.bus_errors += 1
+            log.exception("handler for 0x%03X failed", msg.arbitration_id)
+
+    def _loop(self) -> None:
+        backoff = 0.05
+        while not self._stop.is_set():
+            bus = self.bus
+            if bus is None:
+                try:
+                    self.open()
+                    self.reconnects += 1
+                    log.warning("bus %s reopened", self.name)
+                    backoff = 0.05
+                except Exception as e:
+                    self.state = "reconnecting"
+                    self.last_error = str(e)
+                    self._stop.wait(backoff)
+                    backoff = min(backoff * 2, 2.0)
+                    continue
+                bus = self.bus
+            try:
+                msg = bus.recv(0.05)
+            except can.CanOperationError as e:
+                self.bus_errors += 1
+                self.last_error = str(e)
+                code = getattr(e, "error_code", None)
+                if code == errno.ENETDOWN:
+                    self.state = "down"      # socket stays bound; wait for link up
+                    self._stop.wait(0.05)
+                    continue
+                log.warning("bus %s failed (%s); recreating", self.name, e)
+                self._close()
+                self.state = "reconnecting"
+                continue
+            except Exception as e:   # adapter gone, decode error in the interface, …
+                self.bus_errors += 1
+                self.last_error = str(e)
+                log.warning("bus %s failed (%s); recreating", self.name, e)
+                self._close()
+                self.state = "reconnecting"
+                self._stop.wait(backoff)
+                continue
+            if msg is None:
+                continue
+            self.state = "up"
+            self.dispatch(msg)
+
+    def health(self) -> dict[str, Any]:
+        return {"state": self.state, "frames": self.frames, "unhandled": self.unhandled,
+                "error_frames": self.error_frames, "bus_errors": self.bus_errors,
+                "reconnects": self.reconnects, "last_error": self.last_error}

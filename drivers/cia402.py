@@ -1,0 +1,386 @@
+"""CiA 402 motor drives (Maxon EPOS4, Elmo, generic) over any python-can bus.
+
+Receive path: one handler per TPDO COB-ID stores the frame's ``unpack_from`` tuple and its receive
+timestamp in a raw register and marks the cycle input; heartbeat and EMCY frames update the
+node's supervision state. On each cycle :meth:`Cia402Driver.update` converts the whole set of raw
+registers to SI (gatewayd.units) in a few vectorised operations. Velocity comes from a mapped
+velocity object or, when the TPDO carries none (the 1 kHz bus budget usually leaves no room),
+from differentiating the position over SYNC periods.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Literal
+
+import can
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from gatewayd.units import drive_scales, rated_torque_from_object  # noqa: F401  (re-exported)
+from gatewayd.yamlconf import LocatedError
+
+from .base import Driver, DriverContext, SignalSpec
+from .cia402_frames import (
+    CURRENT_UNIT, EMCY_BASE, HB_OPERATIONAL, HB_STATE_NAMES, HEARTBEAT_BASE, VELOCITY_UNIT,
+    PdoLayout, compile_layout, error_register_names, lookup_object, statusword_state, tpdo_cob_id,
+)
+
+JOINT_FIELDS = ("q", "dq", "tau", "current")
+
+
+class TpdoParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    number: int = Field(ge=1, le=4, description="TPDO number 1..4")
+    objects: list[str] = Field(min_length=1, max_length=8,
+                               description="mapped objects, by name or 0xINDEX[:SUB]")
+    cob_id: int | None = Field(None, ge=1, le=0x7FF, description="default 0x180/0x280/… + node id")
+    transmission: int = Field(1, ge=0, le=255, description="1..240 every n-th SYNC, 254/255 event")
+    cycle: bool | None = Field(None, description="part of the cycle's inputs (default: synchronous)")
+
+    @property
+    def synchronous(self) -> bool:
+        return 1 <= self.transmission <= 240
+
+
+class NodeParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(description="joint name")
+    node_id: int = Field(ge=1, le=127)
+    profile: Literal["epos4", "elmo", "generic"] = "generic"
+    counts_per_turn: float = Field(gt=0, description="position increments per motor turn (quadrature)")
+    gear_ratio: float = Field(1.0, gt=0)
+    torque_constant: float = Field(gt=0, description="k_t, N·m/A at the motor")
+    rated_current_ma: float | None = Field(None, gt=0, description="0x6075, mA (Elmo per-thousand base)")
+    rated_torque: float | None = Field(None, gt=0, description="0x6076 as N·m at the motor")
+    velocity_unit: Literal["rpm", "milli_rpm", "counts_per_s"] | None = None
+    direction: Literal[1, -1] = 1
+    offset: float = Field(0.0, description="rad added to the joint angle")
+    tpdos: list[TpdoParams] | None = None
+
+    def effective_tpdos(self) -> list[TpdoParams]:
+        if self.tpdos is not None:
+            return self.tpdos
+        if self.profile == "epos4":   # EPOS4: i32 current leaves no room for the statusword
+            return [TpdoParams(number=1, objects=["position_actual", "current_actual"]),
+                    TpdoParams(number=2, objects=["statusword", "modes_display"], transmission=255)]
+        return [TpdoParams(number=1, objects=["position_actual", "current_actual", "statusword"])]
+
+    @model_validator(mode="after")
+    def _check(self) -> "NodeParams":
+        quantities = set()
+        for k, t in enumerate(self.effective_tpdos()):
+            objs = []
+            for j, name in enumerate(t.objects):
+                try:
+                    objs.append(lookup_object(self.profile, name))
+                except KeyError as e:
+                    raise LocatedError(("tpdos", k, "objects", j), str(e.args[0])) from None
+            try:
+                compile_layout(t.cob_id or tpdo_cob_id(t.number, self.node_id), objs)
+            except ValueError as e:
+                raise LocatedError(("tpdos", k, "objects"), str(e)) from None
+            quantities |= {o.quantity for o in objs}
+        if "position" not in quantities:
+            raise LocatedError(("tpdos",), "no TPDO maps the position (position_actual)")
+        if "current" in quantities and CURRENT_UNIT[self.profile] == "per_thousand" \
+                and not self.rated_current_ma:
+            raise LocatedError((), f"profile {self.profile} maps current per-thousand of the rated "
+                                   "current: set rated_current_ma (0x6075)")
+        if "torque" in quantities and not self.rated_torque:
+            raise LocatedError((), "torque_actual is per-thousand of the rated torque: set rated_torque")
+        return self
+
+
+class Cia402Params(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    bus: str = Field(description="name of a bus in `buses`")
+    max_age_ms: float = Field(5.0, gt=0, description="samples older than this are invalid")
+    heartbeat_timeout_ms: float | None = Field(350.0, gt=0, description="null: no heartbeat consumer")
+    nodes: list[NodeParams] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _unique(self) -> "Cia402Params":
+        seen_id: dict[int, int] = {}
+        seen_name: dict[str, int] = {}
+        seen_cob: dict[int, int] = {}
+        for i, n in enumerate(self.nodes):
+            if n.node_id in seen_id:
+                raise LocatedError(("nodes", i, "node_id"),
+                                   f"node id {n.node_id} already used by nodes[{seen_id[n.node_id]}]")
+            seen_id[n.node_id] = i
+            if n.name in seen_name:
+                raise LocatedError(("nodes", i, "name"), f"joint name {n.name!r} used twice")
+            seen_name[n.name] = i
+            for t in n.effective_tpdos():
+                cob = t.cob_id or tpdo_cob_id(t.number, n.node_id)
+                if cob in seen_cob:
+                    raise LocatedError(("nodes", i, "tpdos"), f"COB-ID 0x{cob:03X} used twice")
+                seen_cob[cob] = i
+        return self
+
+
+class _Node:
+    """Supervision state of one drive."""
+
+    __slots__ = ("name", "node_id", "hb_state", "hb_t", "statusword", "emcy_code", "emcy_register",
+                 "emcy_t", "emcy_count", "hb_lost", "_hb_was_ok")
+
+    def __init__(self, name: str, node_id: int):
+        self.name, self.node_id = name, node_id
+        self.hb_state: int | None = None
+        self.hb_t = -math.inf
+        self.statusword: int | None = None
+        self.emcy_code = 0
+        self.emcy_register = 0
+        self.emcy_t = -math.inf
+        self.emcy_count = 0
+        self.hb_lost = 0
+        self._hb_was_ok = False
+
+
+class Cia402Driver(Driver):
+    params_model = Cia402Params
+
+    def __init__(self, name: str, params: Cia402Params, ctx: DriverContext):
+        super().__init__(name, params, ctx)
+        p = params
+        self.nodes = [_Node(n.name, n.node_id) for n in p.nodes]
+        n = len(p.nodes)
+        self.max_age_s = p.max_age_ms * 1e-3
+        self.hb_timeout_s = None if p.heartbeat_timeout_ms is None else p.heartbeat_timeout_ms * 1e-3
+        # scale factors, one entry per joint (gatewayd.units is the one place of conversion)
+        sc = [drive_scales(counts_per_turn=nd.counts_per_turn, gear_ratio=nd.gear_ratio,
+                           velocity_unit=nd.velocity_unit or VELOCITY_UNIT[nd.profile],
+                           current_unit=CURRENT_UNIT[nd.profile], torque_constant=nd.torque_constant,
+                           rated_current_ma=nd.rated_current_ma, rated_torque_nm=nd.rated_torque,
+                           direction=nd.direction, offset_rad=nd.offset) for nd in p.nodes]
+        self.k_pos = np.array([s.position for s in sc])
+        self.k_vel = np.array([s.velocity for s in sc])
+        self.k_cur = np.array([s.current for s in sc])
+        self.k_tq = np.array([s.torque for s in sc])
+        self.k_i2t = np.array([s.current_to_torque for s in sc])
+        self.offset = np.array([s.offset for s in sc])
+        # raw registers per joint, filled from frame tuples at update time
+        self.pos_raw = np.zeros(n)
+        self.vel_raw = np.zeros(n)
+        self.cur_raw = np.zeros(n)
+        self.tq_raw = np.zeros(n)
+        self.has_vel = np.zeros(n, bool)
+        self.has_cur = np.zeros(n, bool)
+        self.has_tq = np.zeros(n, bool)
+        # PDO slots: one per configured TPDO
+        self.layouts: list[PdoLayout] = []
+        self.slot_node: list[int] = []
+        self.slot_cycle: list[bool] = []
+        self._slot_fields: list[list[tuple[int, np.ndarray | None, int]]] = []
+        for j, nd in enumerate(p.nodes):
+            for t in nd.effective_tpdos():
+                objs = [lookup_object(nd.profile, o) for o in t.objects]
+                lay = compile_layout(t.cob_id or tpdo_cob_id(t.number, nd.node_id), objs)
+                fields = []
+                for k, o in enumerate(objs):
+                    target = {"position": self.pos_raw, "velocity": self.vel_raw,
+                              "current": self.cur_raw, "torque": self.tq_raw}.get(o.quantity)
+                    fields.append((k, target if o.quantity != "statusword" else None, j))
+                    if o.quantity == "velocity":
+                        self.has_vel[j] = True
+                    elif o.quantity == "current":
+                        self.has_cur[j] = True
+                    elif o.quantity == "torque":
+                        self.has_tq[j] = True
+                self._slot_fields.append(fields)
+                self.layouts.append(lay)
+                self.slot_node.append(j)
+                self.slot_cycle.append(t.cycle if t.cycle is not None else t.synchronous)
+        self._sw_field = [next((k for k, o in enumerate(lay.objects) if o.quantity == "statusword"), -1)
+                          for lay in self.layouts]
+        ns = len(self.layouts)
+        self.raw: list[tuple | None] = [None] * ns
+        self.slot_t = np.full(ns, -np.inf)
+        self.slot_sync = np.zeros(ns, dtype=np.int64)
+        self.slot_frames = [0] * ns
+        self.malformed = 0
+        self.frames = 0
+        self.emcy_frames = 0
+        self.sync_count = 0
+        self.sync_period_s = ctx.cycle_period_s
+        # node → its slots (cycle slots determine the joint's freshness)
+        self._node_slots = [[s for s in range(ns) if self.slot_node[s] == j and self.slot_cycle[s]]
+                            or [s for s in range(ns) if self.slot_node[s] == j] for j in range(n)]
+        self._q_prev = np.zeros(n)
+        self._t_prev = np.full(n, -np.inf)
+        self._sync_prev = np.zeros(n, dtype=np.int64)
+        self._dq = np.zeros(n)
+        self._stamp = np.full(n, -np.inf)
+        self._ok = np.zeros(n, bool)
+
+    # -- set-up ----------------------------------------------------------------------------
+    def signals(self) -> list[SignalSpec]:
+        return [SignalSpec("joints", [n.name for n in self.params.nodes], JOINT_FIELDS, self.max_age_s)]
+
+    def cycle_inputs(self) -> list[str]:
+        return [f"{self.nodes[self.slot_node[s]].name}/0x{self.layouts[s].cob_id:03X}"
+                for s in range(len(self.layouts)) if self.slot_cycle[s]]
+
+    def filters(self) -> list[int]:
+        ids = [lay.cob_id for lay in self.layouts]
+        for nd in self.nodes:
+            ids += [HEARTBEAT_BASE + nd.node_id, EMCY_BASE + nd.node_id]
+        return ids
+
+    def bind(self, mark: Callable[[int, float], None], first_bit: int) -> None:
+        bus = self.ctx.bus(self.params.bus)
+        bit = first_bit
+        for s, lay in enumerate(self.layouts):
+            bus.register(lay.cob_id, self._tpdo_handler(s, bit if self.slot_cycle[s] else -1, mark))
+            if self.slot_cycle[s]:
+                bit += 1
+        for j, nd in enumerate(self.nodes):
+            bus.register(HEARTBEAT_BASE + nd.node_id, self._hb_handler(nd))
+            bus.register(EMCY_BASE + nd.node_id, self._emcy_handler(nd))
+
+    def on_sync(self, t: float, counter: int) -> None:
+        self.sync_count = counter
+
+    # -- receive path (hot) ----------------------------------------------------------------
+    def _tpdo_handler(self, slot: int, bit: int, mark: Callable[[int, float], None]):
+        unpack = self.layouts[slot].struct.unpack_from
+        size = self.layouts[slot].size
+        raw, slot_t, slot_sync, frames = self.raw, self.slot_t, self.slot_sync, self.slot_frames
+
+        def on_tpdo(msg: can.Message) -> None:
+            data = msg.data
+            if len(data) != size or msg.is_remote_frame:
+                self.malformed += 1
+                return
+            raw[slot] = unpack(data)
+            t = msg.timestamp
+            slot_t[slot] = t
+            slot_sync[slot] = self.sync_count
+            frames[slot] += 1
+            if bit >= 0:
+                mark(bit, t)
+        return on_tpdo
+
+    def _hb_handler(self, nd: _Node):
+        def on_hb(msg: can.Message) -> None:
+            if len(msg.data) != 1:
+                self.malformed += 1
+                return
+            nd.hb_state = msg.data[0] & 0x7F
+            nd.hb_t = msg.timestamp
+        return on_hb
+
+    def _emcy_handler(self, nd: _Node):
+        def on_emcy(msg: can.Message) -> None:
+            data = msg.data
+            if len(data) != 8:
+                self.malformed += 1
+                return
+            nd.emcy_code = data[0] | data[1] << 8
+            nd.emcy_register = data[2]
+            nd.emcy_t = msg.timestamp
+            if nd.emcy_code:
+                nd.emcy_count += 1
+            self.emcy_frames += 1
+        return on_emcy
+
+    # -- cycle -----------------------------------------------------------------------------
+    def update(self, blocks: list[Any], now: float) -> None:
+        (blk,) = blocks
+        raw, fields_of = self.raw, self._slot_fields
+        for s in range(len(raw)):
+            vals = raw[s]
+            if vals is None:
+                continue
+            for k, target, j in fields_of[s]:
+                if target is not None:
+                    target[j] = vals[k]
+            sw = self._sw_field[s]
+            if sw >= 0:
+                self.nodes[self.slot_node[s]].statusword = vals[sw]
+        stamp = self._stamp
+        for j, slots in enumerate(self._node_slots):
+            stamp[j] = min(self.slot_t[s] for s in slots)
+        q = blk.field("q")
+        np.multiply(self.pos_raw, self.k_pos, out=q)
+        q += self.offset
+        dq = blk.field("dq")
+        # velocity: mapped object, else position difference over SYNC periods (or frame times)
+        new = stamp > self._t_prev
+        if new.any():
+            pos_sync = np.array([self.slot_sync[slots[0]] for slots in self._node_slots])
+            dsync = pos_sync - self._sync_prev
+            dt = np.where(dsync > 0, dsync * self.sync_period_s, stamp - self._t_prev)
+            upd = new & np.isfinite(self._t_prev) & (dt > 0)
+            np.divide(q - self._q_prev, dt, out=self._dq, where=upd)
+            self._dq[new & ~np.isfinite(self._t_prev)] = 0.0
+            self._q_prev[new] = q[new]
+            self._t_prev[new] = stamp[new]
+            self._sync_prev[new] = pos_sync[new]
+        np.copyto(dq, np.where(self.has_vel, self.vel_raw * self.k_vel, self._dq))
+        cur = blk.field("current")
+        tau = blk.field("tau")
+        np.copyto(cur, np.where(self.has_cur, self.cur_raw * self.k_cur,
+                                self.tq_raw * self.k_tq / self.k_i2t))
+        np.copyto(tau, np.where(self.has_cur, cur * self.k_i2t, self.tq_raw * self.k_tq))
+        blk.stamp[:] = stamp
+        ok = self._ok
+        for j, nd in enumerate(self.nodes):
+            ok[j] = self._hb_ok(nd, now)
+        blk.ok[:] = ok
+
+    def _hb_ok(self, nd: _Node, now: float) -> bool:
+        if self.hb_timeout_s is None:
+            return True
+        alive = nd.hb_state == HB_OPERATIONAL and now - nd.hb_t <= self.hb_timeout_s
+        if nd._hb_was_ok and not alive:
+            nd.hb_lost += 1
+        nd._hb_was_ok = alive
+        return alive
+
+    def has_data(self) -> bool:
+        return all(any(self.raw[s] is not None for s in slots) for slots in self._node_slots)
+
+    def health(self, now: float) -> dict[str, Any]:
+        nodes = {}
+        worst = "ok"
+        for j, nd in enumerate(self.nodes):
+            age = now - float(self._stamp[j]) if np.isfinite(self._stamp[j]) else None
+            fresh = age is not None and age <= self.max_age_s
+            hb_ok = self._hb_ok(nd, now)
+            sw = nd.statusword
+            drive_state = statusword_state(sw) if sw is not None else None
+            problems = []
+            if not fresh:
+                problems.append("no data" if age is None else "stale")
+            if not hb_ok:
+                problems.append("heartbeat missing" if nd.hb_state is None or
+                                now - nd.hb_t > (self.hb_timeout_s or 0) else
+                                f"NMT {HB_STATE_NAMES.get(nd.hb_state, hex(nd.hb_state))}")
+            if drive_state in ("fault", "fault_reaction_active"):
+                problems.append("drive fault")
+            state = "error" if problems else "ok"
+            if state == "error":
+                worst = "error"
+            entry: dict[str, Any] = {
+                "node_id": nd.node_id, "state": state, "problems": problems,
+                "age_s": age, "nmt": HB_STATE_NAMES.get(nd.hb_state) if nd.hb_state is not None else None,
+                "heartbeat_age_s": now - nd.hb_t if math.isfinite(nd.hb_t) else None,
+                "statusword": sw, "drive_state": drive_state,
+                "frames": sum(self.slot_frames[s] for s in range(len(self.layouts)) if self.slot_node[s] == j),
+                "heartbeat_lost": nd.hb_lost,
+            }
+            if nd.emcy_count or nd.emcy_code:
+                entry["emcy"] = {"code": f"0x{nd.emcy_code:04X}", "register": nd.emcy_register,
+                                 "register_bits": error_register_names(nd.emcy_register),
+                                 "count": nd.emcy_count,
+                                 "age_s": now - nd.emcy_t if math.isfinite(nd.emcy_t) else None}
+            nodes[nd.name] = entry
+        return {"state": worst, "nodes": nodes,
+                "counters": {"frames": sum(self.slot_frames), "malformed": self.malformed,
+                             "emcy": self.emcy_frames,
+                             "heartbeat_lost": sum(nd.hb_lost for nd in self.nodes)}}
+
+    def frame_count(self) -> int:
+        return sum(self.slot_frames)

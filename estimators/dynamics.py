@@ -1,0 +1,386 @@
+"""Shared machinery of the generalized-momentum estimators (Kalman filter and momentum observers).
+
+``MomentumTerms`` computes, in preallocated arrays, everything the momentum formulation of
+the dynamics needs at one sample (Wahrburg et al., eqs. 1–5, with this project's convention):
+
+    M(q) q̈ + C q̇ + g + τ_fric = τ_joint + Jᵀ f        (f: wrench ON the robot, at the TCP,
+    p = M(q) q̇                                          base axes, LWA frame Jacobian)
+    ṗ = u + Jᵀ f,   u = τ_joint − τ̂_fric − g + Cᵀ q̇      (using Ṁ = C + Cᵀ)
+
+``MomentumParams`` holds the parameters every momentum estimator shares, and
+``MomentumEstimator`` the shared stepping logic: reading the ``joints`` inputs, the sample
+period t − t_prev (clamped to [0.2, 5] × the nominal period), validity and outage handling,
+and building the EstimatorOutput with its contact probability.
+
+Noise parameter units (shared by all momentum estimators). The per-joint variances are the
+variances of *samples* as identified at the sampling period T₀ = ``noise_sample_period_s``
+(default: the setup's nominal cycle period):
+
+* ``Q_qdot``: variance of the measured q̇, (rad/s)²;
+* ``Q_p_standstill`` / ``Q_p_moving``: variance of the friction-model error τ̃_fric − τ̂_fric,
+  (N·m)², switched per joint at |q̇_i| = β_i (eq. 16).
+
+Treated as white noise, their power spectral densities are T₀ times these (the continuous
+Q_c,p in (N·m)²·s, R_c = T₀·M Q_q̇ Mᵀ in (N·m·s)²·s), so that the discrete covariances of the
+paper's eq. (11) (T·Q_c,p and R_c/T) equal the identified sample variances at T = T₀.
+"""
+from __future__ import annotations
+
+import math
+from abc import abstractmethod
+from collections.abc import Mapping
+from typing import Any, ClassVar, Sequence
+
+import numpy as np
+import pinocchio as pin
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat
+from scipy.linalg.lapack import dposv as _dposv
+
+from .base import ON_ROBOT, ContactEstimate, Estimator, EstimatorOutput, GaussianWrench, SetupContext
+from .contact import ContactDetector, ContactParams
+from .friction import (FrictionModel, FrictionParams, NonNegPerJoint, PosPerJoint, per_joint,
+                       speed_dependent_variance)
+from .model import frame_id, load_model
+
+T_CLAMP = (0.2, 5.0)   # the sample period is clamped to this multiple of the nominal period
+
+
+def spd_solve(S: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """X = S⁻¹B for symmetric positive-definite S (Cholesky, LAPACK dposv).
+
+    A solve, never an inverse. dposv costs ≈ 3 µs for a 7×7 system against ≈ 11 µs for
+    ``np.linalg.solve`` (numpy's gufunc overhead); if S is not numerically positive definite
+    we fall back to ``np.linalg.solve`` (LU with pivoting).
+    """
+    _, X, info = _dposv(S, B)
+    if info != 0:
+        X = np.linalg.solve(S, B)
+    return X
+
+
+def per_ext(value: float | Sequence[float], n_ext: int, name: str) -> np.ndarray:
+    """A per-wrench-component parameter: scalar, n_ext values, or 6 values (first 3 for forces)."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(n_ext, float(arr))
+    elif arr.shape == (6,) and n_ext == 3:
+        arr = arr[:3].copy()
+    elif arr.shape != (n_ext,):
+        raise ValueError(f"{name}: expected one value or {n_ext} values, got {arr.size}")
+    arr.setflags(write=False)
+    return arr
+
+
+class MomentumTerms:
+    """M, p = M q̇, Cᵀq̇, g, J (LWA at the TCP frame), τ̂_fric and u for one sample.
+
+    The Model/Data split: ``model`` and the friction coefficients are immutable; ``data`` and
+    the arrays below are the workspace that ``compute`` overwrites. ``JT`` is Jᵀ restricted to
+    the n_ext estimated wrench components (a view of ``J``).
+
+    ``input_index`` maps input order to model order: model_vector = input_vector[input_index]
+    (None: the inputs are in the model's velocity order).
+    """
+
+    def __init__(
+        self,
+        model: pin.Model,
+        frame: str,
+        n_ext: int = 6,
+        friction: FrictionModel | None = None,
+        input_index: np.ndarray | None = None,
+    ):
+        if n_ext not in (3, 6):
+            raise ValueError("n_ext must be 6 (wrench) or 3 (point contact, force only)")
+        self.model = model
+        self.data = model.createData()
+        self.frame = frame
+        self.frame_id = frame_id(model, frame)
+        self.N = N = model.nv
+        self.n_ext = n_ext
+        self.friction = friction if friction is not None else FrictionModel.zero(N)
+        if self.friction.n != N:
+            raise ValueError(f"friction model has {self.friction.n} joints, robot model {N}")
+        if input_index is not None:
+            input_index = np.asarray(input_index, dtype=np.intp)
+            if sorted(input_index.tolist()) != list(range(N)):
+                raise ValueError("input_index must be a permutation of the joints")
+            if np.array_equal(input_index, np.arange(N)):
+                input_index = None
+        self.input_index = input_index
+        self._setup_configuration()
+        # workspace
+        self.q = np.zeros(N)
+        self.dq = np.zeros(N)
+        self.tau = np.zeros(N)
+        self.M = np.zeros((N, N))
+        self.p = np.zeros(N)
+        self.CTdq = np.zeros(N)
+        self.g = np.zeros(N)
+        self.J = np.zeros((6, N))
+        self.JT = self.J[:n_ext].T          # view: (N, n_ext)
+        self.tau_fric = np.zeros(N)
+        self.u = np.zeros(N)
+
+    # -- configuration vector: revolute (nq = 1) and unbounded revolute (cos, sin) joints --------
+    def _setup_configuration(self) -> None:
+        m = self.model
+        simple_q, simple_v, rub_q, rub_v = [], [], [], []
+        for j in list(m.joints)[1:]:
+            if j.nq == 1 and j.nv == 1:
+                simple_q.append(j.idx_q)
+                simple_v.append(j.idx_v)
+            elif j.nq == 2 and j.nv == 1:
+                rub_q.append(j.idx_q)
+                rub_v.append(j.idx_v)
+            else:
+                raise ValueError(f"joint type {j.shortname()} is not supported (revolute/prismatic only)")
+        self._identity_config = m.nq == m.nv and simple_q == simple_v
+        self._simple = (np.array(simple_q, dtype=np.intp), np.array(simple_v, dtype=np.intp))
+        self._rub = (np.array(rub_q, dtype=np.intp), np.array(rub_v, dtype=np.intp))
+        self.q_config = pin.neutral(m)
+
+    def configuration(self) -> np.ndarray:
+        """Pinocchio's configuration vector for the joint angles in ``self.q``."""
+        if self._identity_config:
+            return self.q
+        qc = self.q_config
+        sq, sv = self._simple
+        qc[sq] = self.q[sv]
+        rq, rv = self._rub
+        if rq.size:
+            angles = self.q[rv]
+            qc[rq] = np.cos(angles)
+            qc[rq + 1] = np.sin(angles)
+        return qc
+
+    def _load(self, dst: np.ndarray, src: Any, name: str) -> None:
+        if type(src) is not np.ndarray:
+            src = np.asarray(src, dtype=np.float64)
+        if src.shape != dst.shape:
+            raise ValueError(f"joints.{name}: expected {dst.shape[0]} values, got shape {src.shape}")
+        if self.input_index is None:
+            np.copyto(dst, src)
+        else:
+            np.take(src, self.input_index, out=dst)
+
+    def load_joints(self, joints: Any) -> None:
+        """Copy ``joints.q``, ``.dq``, ``.tau`` (attributes or mapping keys) into the workspace."""
+        if type(joints) is dict or isinstance(joints, Mapping):
+            q, dq, tau = joints["q"], joints["dq"], joints["tau"]
+        else:
+            q, dq, tau = joints.q, joints.dq, joints.tau
+        self._load(self.q, q, "q")
+        self._load(self.dq, dq, "dq")
+        self._load(self.tau, tau, "tau")
+
+    def compute(self) -> None:
+        """All terms at the loaded (q, q̇, τ_joint)."""
+        model, data = self.model, self.data
+        qc = self.configuration()
+        dq = self.dq
+        Mraw = pin.crba(model, data, qc)
+        np.add(Mraw, Mraw.T, out=self.M)                    # symmetrize
+        self.M *= 0.5
+        np.dot(self.M, dq, out=self.p)                      # p = M(q) q̇
+        C = pin.computeCoriolisMatrix(model, data, qc, dq)
+        np.dot(C.T, dq, out=self.CTdq)                      # Cᵀ q̇
+        np.copyto(self.g, pin.computeGeneralizedGravity(model, data, qc))
+        np.copyto(self.J, pin.computeFrameJacobian(model, data, qc, self.frame_id,
+                                                   pin.LOCAL_WORLD_ALIGNED))
+        self.friction(dq, out=self.tau_fric)                # (15)
+        u = self.u                                          # u = τ_joint − τ̂_fric − g + Cᵀq̇  (4), (5)
+        np.subtract(self.tau, self.tau_fric, out=u)
+        u -= self.g
+        u += self.CTdq
+
+
+def input_index_for(model: pin.Model, joint_names: Sequence[str]) -> np.ndarray | None:
+    """Permutation from the setup's joint order to the model's velocity order.
+
+    None when no names are given or none of them are model joints (inputs are then taken to be in
+    model order); an error when only some match.
+    """
+    if not joint_names:
+        return None
+    model_names = {}
+    for name, j in zip(list(model.names)[1:], list(model.joints)[1:]):
+        model_names[name] = j.idx_v
+    found = [n in model_names for n in joint_names]
+    if not any(found):
+        if len(joint_names) != model.nv:
+            raise ValueError(f"setup has {len(joint_names)} joints, the robot model {model.nv}")
+        return None
+    if not all(found) or len(joint_names) != model.nv:
+        missing = [n for n, f in zip(joint_names, found) if not f]
+        raise ValueError(f"setup joints {missing} are not in the robot model "
+                         f"(model joints: {list(model_names)})")
+    index = np.empty(model.nv, dtype=np.intp)
+    for i, n in enumerate(joint_names):
+        index[model_names[n]] = i
+    return None if np.array_equal(index, np.arange(model.nv)) else index
+
+
+class MomentumParams(BaseModel):
+    """Parameters shared by the momentum estimators (units in comments; see module docstring)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    urdf: str = "package:robots/arm7.urdf"     # path (relative to the config dir) or package:…
+    tcp_frame: str = "tcp"                      # frame whose origin the wrench acts at
+    point_contact: bool = False                 # True: n_ext = 3, forces only
+    friction: FrictionParams = Field(default_factory=FrictionParams)   # eq. (15)
+    Q_qdot: PosPerJoint = 1e-6                  # (rad/s)², variance of measured q̇ samples
+    Q_p_standstill: PosPerJoint = 0.25          # (N·m)², friction-model error variance, |q̇| < β
+    Q_p_moving: PosPerJoint = 0.01              # (N·m)², friction-model error variance, |q̇| ≥ β
+    beta: NonNegPerJoint = 0.02                 # rad/s, standstill/moving switch, eq. (16)
+    noise_sample_period_s: PositiveFloat | None = None   # s, T₀ of the variances; None: cycle period
+    reset_after_s: PositiveFloat = 0.5          # s, forget the state after this long invalid
+    contact: ContactParams = Field(default_factory=ContactParams)
+
+
+class MomentumEstimator(Estimator):
+    """Shared step logic of the momentum estimators; subclasses implement the filter itself.
+
+    Per valid step: load and compute the terms at sample k; on the first sample (or after a
+    reset) ``_initialise``; otherwise ``_advance(T)`` with T = t_k − t_{k−1} clamped to
+    [0.2, 5]·T_nom — the prediction uses the inputs of sample k−1 (zero-order hold, stored by
+    ``_store_previous``) and the correction the measurement of sample k. A gap longer than
+    5·T_nom (but shorter than ``reset_after_s``) re-anchors the momentum on the measurement
+    (``_reanchor``) instead of predicting across it, so an outage is not mistaken for a wrench.
+
+    Invalid steps output the held estimate with ``valid=False`` and leave the state untouched;
+    once inputs have been invalid for ``reset_after_s`` the state is reset.
+    """
+
+    inputs: ClassVar[tuple[str, ...]] = ("joints",)
+    params_model: ClassVar[type[Any] | None] = MomentumParams
+
+    def __init__(
+        self,
+        name: str,
+        model: pin.Model,
+        params: MomentumParams,
+        cycle_period_s: float = 1e-3,
+        input_index: np.ndarray | None = None,
+    ):
+        super().__init__(name)
+        self.params = params
+        N = model.nv
+        self.N = N
+        self.n_ext = n_ext = 3 if params.point_contact else 6
+        self.frame = params.tcp_frame
+        self.T_nom = float(cycle_period_s)
+        if not self.T_nom > 0.0:
+            raise ValueError("cycle_period_s must be > 0")
+        self.T_min, self.T_max = T_CLAMP[0] * self.T_nom, T_CLAMP[1] * self.T_nom
+        self.T0 = float(params.noise_sample_period_s or self.T_nom)
+        self.reset_after_s = float(params.reset_after_s)
+        friction = FrictionModel.from_params(params.friction, N)
+        self.terms = MomentumTerms(model, params.tcp_frame, n_ext, friction, input_index)
+        self.Q_qdot = per_joint(params.Q_qdot, N, "Q_qdot")
+        self.Q_p_standstill = per_joint(params.Q_p_standstill, N, "Q_p_standstill")
+        self.Q_p_moving = per_joint(params.Q_p_moving, N, "Q_p_moving")
+        self.beta = per_joint(params.beta, N, "beta")
+        self.detector = ContactDetector.from_params(params.contact)
+        # shared workspace
+        self.sigma2_p = np.zeros(N)            # (16) at the current sample
+        self._mask = np.zeros(N, dtype=bool)
+        self.u_prev = np.zeros(N)
+        self.JT_prev = np.zeros((N, n_ext))
+        self.sigma2_p_prev = np.zeros(N)
+        # counters and timing
+        self.initialised = False
+        self.t_prev: float | None = None
+        self._invalid_since: float | None = None
+        self.n_resets = 0
+        self.n_reanchors = 0
+        self.n_repeated = 0
+
+    @classmethod
+    def from_config(cls, name: str, params: Any, setup: SetupContext) -> "MomentumEstimator":
+        if isinstance(params, Mapping):
+            params = cls.params_model.model_validate(params)
+        model = load_model(params.urdf, setup.config_dir)
+        index = input_index_for(model, setup.joint_names)
+        return cls(name, model, params, cycle_period_s=setup.cycle_period_s, input_index=index)
+
+    # -- to implement ------------------------------------------------------------------------------
+    @abstractmethod
+    def _initialise(self) -> None:
+        """Start the filter from the terms of the current sample."""
+
+    @abstractmethod
+    def _advance(self, T: float) -> dict[str, Any]:
+        """Predict over T with the stored inputs of the previous sample, correct with this one."""
+
+    @abstractmethod
+    def _reanchor(self, T: float) -> None:
+        """Restart the momentum at the current measurement, keeping the wrench estimate."""
+
+    @abstractmethod
+    def _estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        """(f̂, its covariance), n_ext and n_ext×n_ext; views are fine (the output copies)."""
+
+    @abstractmethod
+    def _reset_state(self) -> None:
+        """Forget the filter state."""
+
+    # -- shared --------------------------------------------------------------------------------
+    def reset(self) -> None:
+        self._reset_state()
+        self.detector.reset()
+        self.initialised = False
+        self.t_prev = None
+
+    def _store_previous(self) -> None:
+        np.copyto(self.u_prev, self.terms.u)
+        np.copyto(self.JT_prev, self.terms.JT)
+        np.copyto(self.sigma2_p_prev, self.sigma2_p)
+
+    def step(self, t: float, inputs: Mapping[str, Any], valid: bool) -> EstimatorOutput:
+        if not valid:
+            if self._invalid_since is None:
+                self._invalid_since = t
+            if self.initialised and t - self._invalid_since >= self.reset_after_s:
+                self.reset()
+                self.n_resets += 1
+            return self._output(t, False, {})
+        self._invalid_since = None
+        terms = self.terms
+        terms.load_joints(inputs["joints"])
+        if self.initialised and t <= self.t_prev:        # repeated/out-of-order sample: no update
+            self.n_repeated += 1
+            return self._output(t, True, {"repeated": True})
+        terms.compute()
+        speed_dependent_variance(terms.dq, self.beta, self.Q_p_standstill, self.Q_p_moving,
+                                 out=self.sigma2_p, work=self._mask)                     # (16)
+        extra: dict[str, Any]
+        if self.initialised and t - self.t_prev >= self.reset_after_s:
+            self.reset()
+            self.n_resets += 1
+        if not self.initialised:
+            self._initialise()
+            self.initialised = True
+            extra = {"initialised": True}
+        else:
+            dt = t - self.t_prev
+            T = min(max(dt, self.T_min), self.T_max)
+            if dt > self.T_max:
+                self._reanchor(T)
+                self.n_reanchors += 1
+                extra = {"dt": T, "reanchored": True}
+            else:
+                extra = self._advance(T)
+        self.t_prev = t
+        self._store_previous()
+        return self._output(t, True, extra)
+
+    def _output(self, t: float, valid: bool, extra: dict[str, Any]) -> EstimatorOutput:
+        f, P_f = self._estimate()
+        force = f[:3].copy()
+        torque = f[3:6].copy() if self.n_ext == 6 else None
+        cov = P_f.copy()
+        wrench = GaussianWrench(t, self.frame, ON_ROBOT, force, torque, cov, valid)
+        contact: ContactEstimate = self.detector.update(force, cov[:3, :3], valid)
+        return EstimatorOutput(wrench, contact, extra)

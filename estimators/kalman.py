@@ -1,0 +1,476 @@
+"""Motor-current Kalman wrench estimator (Wahrburg et al.) and momentum-observer baselines.
+
+Model (eqs. 5–9), with the wrench f ON the robot at the TCP in base axes (s = +1 in the notes;
+the paper's A_c has −Jᵀ, i.e. the wrench the robot applies):
+
+    ẋ = A_c x + B_c u + w,   x = [p; f],   A_c = [[0, Jᵀ], [0, 0]],   B_c = [[I], [0]]     (7)
+    w ~ N(0, blkdiag(Q_c,p, Q_c,f))                                                      (8)
+    y = p_meas = M(q) q̇ = C_c x + v,   C_c = [I, 0],   v ~ N(0, R_c)                     (9)
+
+A_c is nilpotent (A_c² = 0), so with J held over a step of length T the discretization (11) has
+the closed form
+
+    A_k = [[I, T·Jᵀ], [0, I]],   B_k = [[T·I], [0]]
+    Q_k = [[T·Q_c,p + (T³/3)·Jᵀ Q_c,f J,  (T²/2)·Jᵀ Q_c,f],
+           [(T²/2)·Q_c,f J,               T·Q_c,f      ]]
+    R_k = R_c / T,   R_c = T₀·M Q_q̇ Mᵀ                                               (11b), (13)
+
+(``discretize_closed_form``); ``discretize_expm`` is the paper's matrix-exponential / Van Loan
+route (11a, 11c–e), kept for tests and benchmarks only. Q_c,p is diagonal with the speed-
+dependent friction-error variances of eq. (16); Q_c,f is the tuning knob (eq. 6). For the
+noise units (sample variances at T₀) see ``dynamics``.
+
+Each step predicts with the previous sample's u and J (zero-order hold) and corrects with the
+current p_meas; the output is f̂ = [0, I] x̂ (12) with the f-block of P as its covariance.
+
+Baselines with the same interface: ``MomentumObserverEstimator`` (``gmo``: De Luca's
+generalized momentum observer, f̂ = (Jᵀ)⁺ r) and ``WeightedMomentumObserverEstimator``
+(``gmo_weighted``: the weighted pseudo-inverse of eq. 17).
+
+Run ``python -m gatewayd.estimators.kalman`` for a micro-benchmark.
+"""
+from __future__ import annotations
+
+from typing import Annotated, Any, ClassVar, Union
+
+import numpy as np
+import pinocchio as pin
+import scipy.linalg
+from pydantic import Field, PositiveFloat
+
+from .dynamics import MomentumEstimator, MomentumParams, per_ext, spd_solve
+from .friction import NonNegPerJoint, PosPerJoint, per_joint
+
+PosPerExt = Union[PositiveFloat, Annotated[list[PositiveFloat], Field(min_length=3, max_length=6)]]
+
+
+# ------------------------------------------------------------------------------------------------
+# Discretization (11)
+# ------------------------------------------------------------------------------------------------
+def continuous_model(JT: np.ndarray, Qc_p: np.ndarray, Qc_f: np.ndarray, s: float = 1.0):
+    """(A_c, B_c, Q_c) of eqs. (7)–(8) for Jᵀ (N×n); Q's as diagonals (1-D) or matrices."""
+    N, n = JT.shape
+    D = N + n
+    A_c = np.zeros((D, D))
+    A_c[:N, N:] = s * JT                                                                   # (7)
+    B_c = np.zeros((D, N))
+    B_c[:N, :] = np.eye(N)
+    Q_c = np.zeros((D, D))                                                                 # (8)
+    Q_c[:N, :N] = np.diag(Qc_p) if np.ndim(Qc_p) == 1 else Qc_p
+    Q_c[N:, N:] = np.diag(Qc_f) if np.ndim(Qc_f) == 1 else Qc_f
+    return A_c, B_c, Q_c
+
+
+def discretize_expm(A_c: np.ndarray, B_c: np.ndarray, Q_c: np.ndarray, T: float):
+    """(A_k, B_k, Q_k) by matrix exponentials, eqs. (11a), (11c)–(11e). Tests/benchmarks only."""
+    D, m = B_c.shape
+    F = np.zeros((D + m, D + m))
+    F[:D, :D] = A_c
+    F[:D, D:] = B_c
+    E = scipy.linalg.expm(F * T)                                                          # (11a)
+    A_k, B_k = E[:D, :D], E[:D, D:]
+    H = np.zeros((2 * D, 2 * D))                                                          # (11c)
+    H[:D, :D] = A_c
+    H[:D, D:] = Q_c
+    H[D:, D:] = -A_c.T
+    EH = scipy.linalg.expm(H * T)                                                         # (11d)
+    M11, M12 = EH[:D, :D], EH[:D, D:]
+    Q_k = M12 @ M11.T                                                                     # (11e)
+    return A_k, B_k, Q_k
+
+
+class ClosedFormDiscretization:
+    """A_k and Q_k of eq. (11) in closed form, written into preallocated arrays.
+
+    For diagonal Q_c,p (N,) and Q_c,f (n,). ``A`` keeps its identity blocks; only the s·T·Jᵀ
+    block is rewritten. The off-diagonal entries of the Q_f block stay zero.
+    """
+
+    def __init__(self, N: int, n: int):
+        D = N + n
+        self.A = np.eye(D)
+        self.Q = np.zeros((D, D))
+        self._A_pf = self.A[:N, N:]
+        self._Q_pp, self._Q_pf, self._Q_fp = self.Q[:N, :N], self.Q[:N, N:], self.Q[N:, :N]
+        diag = self.Q.reshape(-1)[:: D + 1]          # a view of the diagonal
+        self._Qdiag_pp, self._Qdiag_ff = diag[:N], diag[N:]
+        self._JtQf = np.zeros((N, n))
+        self._JQJ = np.zeros((N, N))
+        self._tN = np.zeros(N)
+
+    def __call__(self, JT: np.ndarray, Qc_p: np.ndarray, Qc_f: np.ndarray, T: float,
+                 s: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        np.multiply(JT, s * T, out=self._A_pf)           # A_k = [[I, s·T·Jᵀ], [0, I]]
+        JtQf = self._JtQf
+        np.multiply(JT, Qc_f, out=JtQf)                  # Jᵀ Q_c,f
+        np.dot(JtQf, JT.T, out=self._JQJ)                # Jᵀ Q_c,f J
+        np.multiply(self._JQJ, T * T * T / 3.0, out=self._Q_pp)
+        np.multiply(Qc_p, T, out=self._tN)
+        self._Qdiag_pp += self._tN                       # Q_pp = T·Q_c,p + (T³/3)·Jᵀ Q_c,f J
+        np.multiply(JtQf, s * T * T / 2.0, out=self._Q_pf)   # Q_pf = s·(T²/2)·Jᵀ Q_c,f
+        np.copyto(self._Q_fp, self._Q_pf.T)
+        np.multiply(Qc_f, T, out=self._Qdiag_ff)        # Q_ff = T·Q_c,f
+        return self.A, self.Q
+
+
+def discretize_closed_form(JT: np.ndarray, Qc_p: np.ndarray, Qc_f: np.ndarray, T: float,
+                           s: float = 1.0):
+    """(A_k, B_k, Q_k) of eq. (11) in closed form (A_c² = 0). Q's as diagonals or matrices."""
+    N, n = JT.shape
+    D = N + n
+    A = np.eye(D)
+    Q = np.zeros((D, D))
+    if np.ndim(Qc_p) == 1 and np.ndim(Qc_f) == 1:
+        disc = ClosedFormDiscretization(N, n)
+        A, Q = disc(JT, np.asarray(Qc_p, float), np.asarray(Qc_f, float), T, s)
+    else:
+        Qp = np.diag(Qc_p) if np.ndim(Qc_p) == 1 else np.asarray(Qc_p, float)
+        Qf = np.diag(Qc_f) if np.ndim(Qc_f) == 1 else np.asarray(Qc_f, float)
+        A[:N, N:] = s * T * JT
+        Q[:N, :N] = T * Qp + (T ** 3 / 3.0) * JT @ Qf @ JT.T
+        Q[:N, N:] = s * (T ** 2 / 2.0) * JT @ Qf
+        Q[N:, :N] = Q[:N, N:].T
+        Q[N:, N:] = T * Qf
+    B = np.zeros((D, N))
+    B[:N, :] = T * np.eye(N)
+    return A, B, Q
+
+
+# ------------------------------------------------------------------------------------------------
+# Kalman filter
+# ------------------------------------------------------------------------------------------------
+class KalmanParams(MomentumParams):
+    """Params of ``KalmanWrenchEstimator`` (shared fields: see ``dynamics.MomentumParams``)."""
+
+    # Q_c,f (6): PSD of the wrench random walk, N²/s for forces, (N·m)²/s for torques; the one
+    # tuning knob (larger: faster, noisier). Scalar, n_ext values, or 6 (first 3 used if point contact).
+    Q_f: PosPerExt = [100.0, 100.0, 100.0, 1.0, 1.0, 1.0]
+    # initial covariance of f: N², (N·m)²
+    P0_f: PosPerExt = [100.0, 100.0, 100.0, 4.0, 4.0, 4.0]
+
+
+class KalmanWrenchEstimator(MomentumEstimator):
+    """Kalman filter on x = [p; f] (Wahrburg et al.); entry-point name ``kalman``."""
+
+    params_model: ClassVar[type[Any] | None] = KalmanParams
+
+    def __init__(self, name: str, model: pin.Model, params: KalmanParams,
+                 cycle_period_s: float = 1e-3, input_index: np.ndarray | None = None):
+        super().__init__(name, model, params, cycle_period_s, input_index)
+        N, n = self.N, self.n_ext
+        D = N + n
+        self.D = D
+        self.Qc_f = per_ext(params.Q_f, n, "Q_f")
+        self.P0_f = per_ext(params.P0_f, n, "P0_f")
+        # workspace
+        self.x = np.zeros(D)                  # x̂ = [p̂; f̂]
+        self.P = np.zeros((D, D))
+        self.discretize = ClosedFormDiscretization(N, n)   # holds A_k, Q_k
+        self.R = np.zeros((N, N))             # R_k
+        self.S = np.zeros((N, N))             # innovation covariance
+        self.rhs = np.zeros((N, D + 1))       # [C P⁻ | ν]
+        self.nu = self.rhs[:, D]              # innovation ν (view)
+        self.qc_p = np.zeros(N)               # diagonal of Q_c,p
+        self._t1 = np.zeros((D, D))
+        self._t2 = np.zeros((D, D))
+        self._MQ = np.zeros((N, N))
+        self._dx = np.zeros(D)
+        self._dp = np.zeros(N)
+        self.nis = float("nan")               # νᵀ S⁻¹ ν of the last update
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        N = self.N
+        self.x[:] = 0.0
+        self.P[:] = 0.0
+        self.P[N:, N:] = np.diag(self.P0_f)
+        self.nis = float("nan")
+
+    def _measurement_cov(self, T: float, out: np.ndarray) -> np.ndarray:
+        """R_k = R_c/T with R_c = T₀·M Q_q̇ Mᵀ (13), (11b)."""
+        M = self.terms.M
+        np.multiply(M, self.Q_qdot, out=self._MQ)         # M Q_q̇ (Q_q̇ diagonal)
+        np.dot(self._MQ, M, out=out)                      # M Q_q̇ Mᵀ (M symmetric)
+        out *= self.T0 / T
+        return out
+
+    def _initialise(self) -> None:
+        N = self.N
+        self._reset_state()
+        self.x[:N] = self.terms.p                          # p̂ from the measurement, f̂ = 0
+        self.P[:N, :N] = self._measurement_cov(self.T0, self.R)
+
+    def _reanchor(self, T: float) -> None:
+        N = self.N
+        self.x[:N] = self.terms.p
+        self.P[:N, :] = 0.0
+        self.P[N:, :N] = 0.0
+        self.P[:N, :N] = self._measurement_cov(self.T0, self.R)
+        self.P[N:, N:].flat[:: self.n_ext + 1] += T * self.Qc_f
+
+    def _advance(self, T: float) -> dict[str, Any]:
+        N, D = self.N, self.D
+        x, P = self.x, self.P
+        p_hat, f_hat = x[:N], x[N:]
+        terms = self.terms
+
+        # -- predict over [t_{k-1}, t_k] with u, J, Q_c,p of sample k−1 (zero-order hold) ------------
+        np.multiply(self.sigma2_p_prev, self.T0, out=self.qc_p)     # Q_c,p = T₀·diag(σ_i²)  (16)
+        A, Q = self.discretize(self.JT_prev, self.qc_p, self.Qc_f, T)   # A_k, Q_k closed form (11)
+        dp = self._dp
+        np.dot(self.JT_prev, f_hat, out=dp)                         # x⁻ = A_k x + B_k u    (10a)
+        dp += self.u_prev
+        dp *= T
+        p_hat += dp                                                 # p̂ += T·(u + Jᵀ f̂); f̂ unchanged
+        np.dot(A, P, out=self._t1)
+        np.dot(self._t1, A.T, out=self._t2)
+        np.add(self._t2, Q, out=P)                                  # P⁻ = A_k P Aᵀ_k + Q_k
+
+        # -- correct with y = p_meas = M(q_k) q̇_k -----------------------------------------------------
+        R = self._measurement_cov(T, self.R)                        # R_k = R_c/T   (11b), (13)
+        np.add(P[:N, :N], R, out=self.S)                            # S = C P⁻ Cᵀ + R_k
+        rhs = self.rhs
+        nu = self.nu                                                # a view: rhs[:, D]
+        np.subtract(terms.p, p_hat, out=nu)                         # ν = y − C x⁻
+        rhs[:, :D] = P[:N, :]                                       # C P⁻
+        sol = spd_solve(self.S, rhs)                                # [S⁻¹ C P⁻ | S⁻¹ ν] = [Kᵀ | S⁻¹ν]
+        Kt = sol[:, :D]
+        np.dot(Kt.T, nu, out=self._dx)
+        x += self._dx                                               # x̂ = x⁻ + K ν
+        np.dot(Kt.T, rhs[:, :D], out=self._t1)
+        P -= self._t1                                               # P = P⁻ − K C P⁻
+        np.add(P, P.T, out=self._t1)
+        np.multiply(self._t1, 0.5, out=P)                           # symmetrize
+        self.nis = float(nu @ sol[:, D])                            # νᵀ S⁻¹ ν ~ χ²_N
+        return {"dt": T, "nis": self.nis}
+
+    def _estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        N = self.N
+        return self.x[N:], self.P[N:, N:]                           # (12)
+
+
+# ------------------------------------------------------------------------------------------------
+# Generalized momentum observer baselines
+# ------------------------------------------------------------------------------------------------
+class MomentumObserverParams(MomentumParams):
+    """Params of the momentum-observer baselines (shared fields: ``dynamics.MomentumParams``)."""
+
+    K_O: PosPerJoint = 50.0                       # 1/s, observer gain per joint (bandwidth)
+    # (N·m)², per joint: residual error variance; None derives it from Q_p / Q_qdot (see class doc)
+    residual_var: NonNegPerJoint | None = None
+    rcond: PositiveFloat = 1e-6                   # pseudo-inverse cut-off (relative singular value)
+
+
+def weighted_pinv_T(JT: np.ndarray, w: np.ndarray | None = None, rcond: float = 1e-6) -> np.ndarray:
+    """Π with Π Jᵀ = I minimising the w-weighted residual: (J W Jᵀ)⁻¹ J W, W = diag(w) (17).
+
+    w = None gives the Moore–Penrose inverse (Jᵀ)⁺ = (J Jᵀ)⁻¹ J. Solved through Cholesky of
+    J W Jᵀ; when that is singular or worse conditioned than rcond⁻² it falls back to
+    ``np.linalg.pinv`` of W^½ Jᵀ (truncated SVD).
+    """
+    JW = JT.T if w is None else (JT * w[:, None]).T            # J W  (n×N)
+    G = JW @ JT                                                 # J W Jᵀ
+    c, X, info = scipy.linalg.lapack.dposv(G, JW)
+    if info == 0:
+        d = np.abs(np.diag(c))
+        if d.min() > rcond * d.max():                          # cond(G) ≈ (max/min)²
+            return X
+    if w is None:
+        return np.linalg.pinv(JT, rcond=rcond)
+    sw = np.sqrt(w)
+    return np.linalg.pinv(JT * sw[:, None], rcond=rcond) * sw[None, :]
+
+
+class MomentumObserverEstimator(MomentumEstimator):
+    """De Luca's generalized momentum observer with f̂ = (Jᵀ)⁺ r; entry-point name ``gmo``.
+
+    Residual (discrete, zero-order hold like the Kalman prediction):
+
+        p̂_k = p̂_{k−1} + T·(u_{k−1} + r_{k−1}),   r_k = K_O (p_k − p̂_k)
+        (r = K_O (p − ∫(u + r) dt − p₀), so ṙ = K_O (Jᵀf − r): r is Jᵀf low-passed at K_O)
+
+    Covariance. With white friction error w (per-sample variance σ_i², eq. 16) and momentum
+    measurement noise v (covariance M Q_q̇ Mᵀ), the residual error e = r − Jᵀf obeys
+    e_k = a e_{k−1} + b w_{k−1} + K (v_k − v_{k−1}), a = 1 − K_O T₀, b = K_O T₀, whose stationary
+    covariance is, element-wise (∘) with F_ij = b_i b_j / (1 − a_i a_j),
+
+        Σ_r = diag(σ²) ∘ F + (K M Q_q̇ Mᵀ K) ∘ (1 + F).
+
+    ``residual_var`` replaces it by diag(residual_var). The wrench covariance is Π Σ_r Πᵀ for
+    the pseudo-inverse Π in use, so P_C follows from it exactly as for the Kalman filter.
+    """
+
+    params_model: ClassVar[type[Any] | None] = MomentumObserverParams
+    weighted: ClassVar[bool] = False
+
+    def __init__(self, name: str, model: pin.Model, params: MomentumObserverParams,
+                 cycle_period_s: float = 1e-3, input_index: np.ndarray | None = None):
+        super().__init__(name, model, params, cycle_period_s, input_index)
+        N, n = self.N, self.n_ext
+        self.K_O = per_joint(params.K_O, N, "K_O")
+        self.rcond = float(params.rcond)
+        b = self.K_O * self.T0
+        if np.any(b >= 1.0):
+            raise ValueError(f"K_O·T must be < 1 for the discrete observer (K_O ≤ {1 / self.T0:g} 1/s)")
+        a = 1.0 - b
+        F = np.outer(b, b) / (1.0 - np.outer(a, a))
+        self._F_diag = np.diag(F).copy()                        # for diag(σ²) ∘ F
+        self._KKF = np.outer(self.K_O, self.K_O) * (1.0 + F)    # K_i K_j (1 + F_ij)
+        self._residual_var = (None if params.residual_var is None
+                              else np.diag(per_joint(params.residual_var, N, "residual_var")))
+        # workspace
+        self.p_hat = np.zeros(N)
+        self.r = np.zeros(N)                     # residual ≈ τ_ext = Jᵀ f
+        self.f = np.zeros(n)
+        self.P_f = np.zeros((n, n))
+        self.Sigma_r = np.zeros((N, N))
+        self._MQ = np.zeros((N, N))
+        self._dp = np.zeros(N)
+        self._w = np.zeros(N)
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        self.p_hat[:] = 0.0
+        self.r[:] = 0.0
+        self.f[:] = 0.0
+        self.P_f[:] = np.eye(self.n_ext) * 1e6   # no estimate yet
+
+    def _initialise(self) -> None:
+        np.copyto(self.p_hat, self.terms.p)      # p₀
+        self.r[:] = 0.0
+        self._wrench()
+
+    def _reanchor(self, T: float) -> None:
+        np.multiply(self.r, 1.0 / self.K_O, out=self._dp)
+        np.subtract(self.terms.p, self._dp, out=self.p_hat)   # keep r = K_O (p − p̂)
+        self._wrench()
+
+    def _advance(self, T: float) -> dict[str, Any]:
+        dp = self._dp
+        np.add(self.u_prev, self.r, out=dp)
+        dp *= T
+        self.p_hat += dp                          # ∫(u + r) dt
+        np.subtract(self.terms.p, self.p_hat, out=self.r)
+        self.r *= self.K_O                        # r = K_O (p − ∫(u + r) dt − p₀)
+        self._wrench()
+        return {"dt": T}
+
+    def _residual_cov(self) -> np.ndarray:
+        if self._residual_var is not None:
+            return self._residual_var
+        M = self.terms.M
+        np.multiply(M, self.Q_qdot, out=self._MQ)
+        np.dot(self._MQ, M, out=self.Sigma_r)     # M Q_q̇ Mᵀ
+        self.Sigma_r *= self._KKF                 # (K M Q_q̇ Mᵀ K) ∘ (1 + F)
+        self.Sigma_r.flat[:: self.N + 1] += self.sigma2_p * self._F_diag
+        return self.Sigma_r
+
+    def _wrench(self) -> None:
+        JT = self.terms.JT
+        if self.weighted:
+            np.divide(1.0, self.sigma2_p, out=self._w)           # W = Q_c,p⁻¹ (16)
+            Pi = weighted_pinv_T(JT, self._w, self.rcond)         # (J W Jᵀ)⁻¹ J W   (17)
+        else:
+            Pi = weighted_pinv_T(JT, None, self.rcond)            # (Jᵀ)⁺
+        np.dot(Pi, self.r, out=self.f)                            # f̂ = Π r
+        np.dot(Pi @ self._residual_cov(), Pi.T, out=self.P_f)     # Π Σ_r Πᵀ
+
+    def _estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.f, self.P_f
+
+
+class WeightedMomentumObserverEstimator(MomentumObserverEstimator):
+    """Momentum observer with the weighted pseudo-inverse of eq. (17), W = Q_c,p⁻¹ from eq. (16);
+    entry-point name ``gmo_weighted``."""
+
+    weighted: ClassVar[bool] = True
+
+
+ESTIMATORS = {
+    "kalman": KalmanWrenchEstimator,
+    "gmo": MomentumObserverEstimator,
+    "gmo_weighted": WeightedMomentumObserverEstimator,
+}
+
+
+# ------------------------------------------------------------------------------------------------
+# Micro-benchmark
+# ------------------------------------------------------------------------------------------------
+def _benchmark(n_steps: int = 20000) -> None:  # pragma: no cover - manual tool
+    import time
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from .model import build_serial_arm, load_model
+
+    urdf = Path(__file__).resolve().parent.parent / "config" / "robots" / "arm7.urdf"
+    model, label = None, "programmatic 7-DOF arm"
+    if urdf.is_file():
+        try:
+            model, label = load_model(str(urdf)), str(urdf)
+        except Exception:
+            model = None
+    if model is None:
+        model = build_serial_arm(7)
+    frame = "tcp" if model.existFrame("tcp") else model.frames[-1].name
+    N = model.nv
+    rng = np.random.default_rng(0)
+    T = 1e-3
+    t_grid = np.arange(n_steps) * T
+    qs = 0.4 * np.sin(2 * np.pi * 0.3 * t_grid[:, None] + np.arange(N)) + 0.3
+    dqs = np.gradient(qs, T, axis=0)
+    taus = rng.normal(0.0, 1.0, (n_steps, N))
+    friction = {"c_C": 0.5, "c_S": 0.2, "v_S": 0.05, "c_V": 0.3}
+    print(f"model: {label}, N = {N}, frame {frame!r}")
+
+    def run(est):
+        j = SimpleNamespace(q=qs[0], dq=dqs[0], tau=taus[0])
+        inputs = {"joints": j}
+        for k in range(200):
+            j.q, j.dq, j.tau = qs[k], dqs[k], taus[k]
+            est.step(t_grid[k], inputs, True)
+        times = np.empty(n_steps - 200)
+        clock = time.perf_counter
+        for k in range(200, n_steps):
+            j.q, j.dq, j.tau = qs[k], dqs[k], taus[k]
+            t0 = clock()
+            est.step(t_grid[k], inputs, True)
+            times[k - 200] = clock() - t0
+        return times * 1e6
+
+    for cls, kw in ((KalmanWrenchEstimator, {}), (MomentumObserverEstimator, {}),
+                    (WeightedMomentumObserverEstimator, {})):
+        params = cls.params_model(tcp_frame=frame, friction=friction, **kw)
+        us = run(cls("bench", model, params, T))
+        print(f"{cls.__name__:36s} step: median {np.median(us):6.1f} µs, "
+              f"mean {us.mean():6.1f} µs, p99 {np.percentile(us, 99):6.1f} µs")
+    params = KalmanParams(tcp_frame=frame, point_contact=True, friction=friction)
+    us = run(KalmanWrenchEstimator("bench", model, params, T))
+    print(f"{'KalmanWrenchEstimator (n_ext = 3)':36s} step: median {np.median(us):6.1f} µs")
+
+    # discretization: closed form (in place, as in the filter) vs expm + Van Loan
+    disc = ClosedFormDiscretization(N, 6)
+    JT = rng.normal(size=(N, 6))
+    qcp = rng.uniform(1e-4, 1e-2, N)
+    qcf = np.array([100.0, 100, 100, 1, 1, 1])
+    A_c, B_c, Q_c = continuous_model(JT, qcp, qcf)
+    reps = 2000
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        disc(JT, qcp, qcf, T)
+    t_closed = (time.perf_counter() - t0) / reps
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        A_c[:N, N:] = JT
+        Q_c[:N, :N].flat[:: N + 1] = qcp
+        discretize_expm(A_c, B_c, Q_c, T)
+    t_expm = (time.perf_counter() - t0) / reps
+    A1, B1, Q1 = discretize_closed_form(JT, qcp, qcf, T)
+    A2, B2, Q2 = discretize_expm(A_c, B_c, Q_c, T)
+    err = max(np.abs(A1 - A2).max(), np.abs(B1 - B2).max(), np.abs(Q1 - Q2).max() / np.abs(Q2).max())
+    print(f"discretization: closed form {t_closed * 1e6:6.1f} µs, expm/Van Loan {t_expm * 1e6:6.1f} µs, "
+          f"ratio {t_expm / t_closed:5.1f}x, max difference {err:.1e}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    _benchmark()

@@ -1,0 +1,256 @@
+"""The ``gatewayd`` command line (SPEC §3)."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from importlib.resources import files
+from pathlib import Path
+
+from . import __version__
+
+SETUPS = ("arm7", "soft_arm", "fbg_tendon")
+
+
+def setup_path(name: str) -> Path:
+    """The shipped reference config of a setup (package data)."""
+    return Path(str(files("gatewayd.setups") / f"{name}.yaml"))
+
+
+def _zenoh_opts() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_argument_group("Zenoh")
+    g.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="Zenoh listen endpoint (repeatable); overrides the config")
+    g.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh connect endpoint (repeatable); overrides the config")
+    p.add_argument("--bus", action="append", metavar="NAME=IFACE[:CHANNEL]",
+                   help="override a configured bus, e.g. can0=socketcan:vcan0 or "
+                        "can0=udp_multicast:239.74.163.2")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    z = _zenoh_opts()
+    ap = argparse.ArgumentParser(prog="gatewayd", parents=[z],
+                                 description="Hardware gateway daemon for force-sensitive robots")
+    ap.add_argument("--version", action="version", version=f"gatewayd {__version__}")
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("run", parents=[z], help="run the daemon (what the systemd unit runs)")
+    p.add_argument("-c", "--config", required=True)
+    p.add_argument("--record", metavar="LOG", help="record every received CAN frame (.log/.asc/.blf)")
+
+    p = sub.add_parser("check-config", parents=[z], help="validate config files and exit (0 ok, 2 invalid)")
+    p.add_argument("configs", nargs="+", metavar="CONFIG")
+
+    p = sub.add_parser("demo", parents=[z], help="daemon + simulator in one process over virtual buses")
+    p.add_argument("setup", nargs="?", default="arm7", choices=SETUPS)
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("-c", "--config", help="use this config instead of the shipped one")
+
+    p = sub.add_parser("sim", parents=[z], help="only the hardware emulators of CONFIG, on its transports")
+    p.add_argument("-c", "--config", required=True)
+    p.add_argument("--duration", type=float, default=None, metavar="S")
+
+    p = sub.add_parser("echo", parents=[z], help="subscribe and print decoded samples")
+    p.add_argument("keyexpr")
+    p.add_argument("-n", "--count", type=int, default=None, help="stop after N samples")
+    p.add_argument("--duration", type=float, default=None, metavar="S")
+
+    p = sub.add_parser("replay", parents=[z], help="feed a CAN log (candump/.asc/.blf) through the drivers")
+    p.add_argument("log")
+    p.add_argument("-c", "--config", required=True)
+    p.add_argument("--realtime", action="store_true", help="keep the log's timing (default: as fast as possible)")
+    p.add_argument("--out", metavar="FILE.jsonl", help="write every published sample, decoded, as JSON lines")
+    p.add_argument("--no-zenoh", action="store_true", help="do not open a Zenoh session")
+    return ap
+
+
+def _logging(verbose: int) -> None:
+    level = logging.WARNING - 10 * verbose
+    logging.basicConfig(level=max(level, logging.DEBUG), stream=sys.stderr,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    _logging(args.verbose + (1 if args.cmd in ("run",) else 0))
+    return {"run": cmd_run, "check-config": cmd_check, "demo": cmd_demo, "sim": cmd_sim,
+            "echo": cmd_echo, "replay": cmd_replay}[args.cmd](args)
+
+
+def cmd_run(args) -> int:
+    from .daemon import Daemon
+    return Daemon(args.config, listen=args.listen, connect=args.connect, record=args.record,
+                  bus_overrides=args.bus).run()
+
+
+def cmd_check(args) -> int:
+    from .settings import load_settings
+    from .yamlconf import ConfigError
+    bad = False
+    for path in args.configs:
+        try:
+            s = load_settings(path)
+        except ConfigError as e:
+            print(str(e))
+            bad = True
+            continue
+        n_est = len(s.estimators)
+        print(f"{path}: ok ({s.robot}: {len(s.sources)} source(s), {n_est} estimator(s), "
+              f"{s.cycle.rate_hz:g} Hz)")
+    return 2 if bad else 0
+
+
+def _load_or_exit(path: str, bus_overrides: list[str] | None = None):
+    from .settings import apply_bus_overrides, load_settings
+    from .yamlconf import ConfigError
+    try:
+        return apply_bus_overrides(load_settings(path), bus_overrides)
+    except ConfigError as e:
+        print(str(e))
+        raise SystemExit(2)
+
+
+class _StopOn:
+    """Stop on SIGINT/SIGTERM or after ``duration`` seconds."""
+
+    def __init__(self, duration: float | None):
+        self.event = threading.Event()
+        self.deadline = None if duration is None else time.monotonic() + duration
+        signal.signal(signal.SIGINT, lambda *_: self.event.set())
+        signal.signal(signal.SIGTERM, lambda *_: self.event.set())
+
+    def wait(self, timeout: float) -> bool:
+        if self.deadline is not None:
+            timeout = min(timeout, max(0.0, self.deadline - time.monotonic()))
+        stopped = self.event.wait(timeout)
+        return stopped or (self.deadline is not None and time.monotonic() >= self.deadline)
+
+
+def _truth_publisher(session, settings):
+    """Publishes the simulator's ground truth under ``<prefix>/sim/truth/...``."""
+    from .simtruth import TruthPublisher
+    return TruthPublisher(session, settings)
+
+
+def cmd_sim(args) -> int:
+    import zenoh
+
+    from .runtime import default_bus_factory
+    from .sim import Simulator
+    from .zenohio import build_config, close_session
+    s = _load_or_exit(args.config, args.bus)
+    session = zenoh.open(build_config(s.zenoh, listen=args.listen, connect=args.connect,
+                                      config_dir=s.config_dir, role="sim"))
+    truth = _truth_publisher(session, s)
+    sim = Simulator(s, default_bus_factory, on_step=truth.on_step)
+    stop = _StopOn(args.duration)
+    sim.start()
+    print(f"gatewayd sim: emulating {s.robot} ({', '.join(src.name for src in s.sources)}) "
+          f"at {s.cycle.rate_hz:g} Hz", flush=True)
+    while not stop.wait(0.2):
+        pass
+    sim.stop()
+    truth.close()
+    close_session(session)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    import zenoh
+
+    from .daemon import status_line
+    from .runtime import Runtime
+    from .sim import Simulator
+    from .zenohio import build_config, close_session
+    s = _load_or_exit(args.config or str(setup_path(args.setup)))
+    if s.sim is None:
+        print(f"{s.path}: no `sim` section: the demo needs a simulator")
+        return 2
+    channel = f"gatewayd-demo-{os.getpid()}"
+
+    def virtual(name, cfg):
+        import can
+        return can.Bus(interface="virtual", channel=f"{channel}-{name}")
+
+    session = zenoh.open(build_config(s.zenoh, listen=args.listen, connect=args.connect,
+                                      config_dir=s.config_dir))
+    rt = Runtime(s, session=session, bus_factory=virtual)
+    truth = _truth_publisher(session, s)
+    sim = Simulator(s, virtual, on_step=truth.on_step)
+    stop = _StopOn(args.duration)
+    rt.start()
+    sim.start()
+    endpoints = args.listen or s.zenoh.listen
+    print(f"gatewayd demo {s.robot}: publishing on {s.prefix}/** at {', '.join(endpoints)}; "
+          f"try: gatewayd echo '{s.prefix}/joints'  (Ctrl-C to stop)", flush=True)
+    tty = sys.stdout.isatty()
+    while not stop.wait(0.5 if tty else 1.0):
+        line = status_line(rt.health())
+        if tty:
+            print("\r\x1b[2K" + line[:os.get_terminal_size().columns - 1], end="", flush=True)
+        else:
+            print(line, flush=True)
+    if tty:
+        print()
+    sim.stop()
+    rt.stop()
+    truth.close()
+    close_session(session)
+    print(status_line(rt.health()), flush=True)
+    return 0
+
+
+def cmd_echo(args) -> int:
+    import zenoh
+
+    from . import codec
+    from .settings import ZenohSettings
+    from .zenohio import build_config, close_session
+    session = zenoh.open(build_config(ZenohSettings(), listen=None, connect=args.connect or
+                                      (args.listen or ["tcp/127.0.0.1:7447"]), role="client"))
+    sub = session.declare_subscriber(args.keyexpr, zenoh.handlers.FifoChannel(4096))
+    stop = _StopOn(args.duration)
+    n = 0
+    out = sys.stdout
+    try:
+        while args.count is None or n < args.count:
+            sample = sub.try_recv()
+            if sample is None:
+                if stop.wait(0.002):
+                    break
+                continue
+            key = str(sample.key_expr)
+            try:
+                body = codec.decode(sample.encoding, sample.payload.to_bytes())
+            except codec.DecodeError as e:
+                body = {"error": str(e), "encoding": str(sample.encoding)}
+            out.write(codec.encode_json({"key": key, **(body if isinstance(body, dict) else {"value": body})})
+                      .decode() + "\n")
+            out.flush()
+            n += 1
+    except BrokenPipeError:
+        pass
+    finally:
+        sub.undeclare()
+        close_session(session)
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from .replay import replay
+    s = _load_or_exit(args.config, args.bus)
+    return replay(s, args.log, realtime=args.realtime, out=args.out, zenoh_enabled=not args.no_zenoh,
+                  listen=args.listen, connect=args.connect)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""When a cycle runs.
+
+A cycle opens at a SYNC (or, on buses without SYNC, at the first cycle input after the previous
+cycle) and fires as soon as every cycle input (e.g. each drive's type-1 TPDO) has arrived, in the
+thread that delivered the last one — the lowest-latency path. If inputs are missing at the
+configured deadline after the cycle opened, it fires anyway (the missing inputs show up as stale
+and the cycle is counted as missed). When no cycle opens at all (the bus went quiet), idle cycles
+fire at ``idle_rate_hz`` so that consumers see invalid samples instead of silence.
+
+The trigger is clock-agnostic: live operation calls :meth:`poll` from a timer thread with wall
+time, replay calls it with log time.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable
+
+
+class CycleTrigger:
+    def __init__(self, n_inputs: int, run: Callable[[float, bool], None], *, period_s: float,
+                 deadline_s: float, idle_rate_hz: float):
+        if n_inputs > 63:
+            raise ValueError("at most 63 cycle inputs")
+        self.full = (1 << n_inputs) - 1
+        self.mask = 0
+        self._run = run                     # run(t_newest_input, complete)
+        self.period_s = period_s
+        self.deadline_s = deadline_s
+        self.idle_period_s = 1.0 / idle_rate_hz
+        self._lock = threading.Lock()
+        self.opened_at: float | None = None  # time the open cycle started (SYNC or first input)
+        self.last_input_t = float("-inf")
+        self.last_fire_t = float("-inf")     # clock time of the last fire
+        self.sync_count = 0
+        self.cycles = 0
+        self.missed = 0
+        self.idle = 0
+        self.late_syncs = 0                  # SYNC arrived while the previous cycle was incomplete
+
+    # -- called from receive threads -------------------------------------------------------
+    def sync(self, t: float) -> None:
+        self.sync_count += 1
+        if self.mask and self.mask != self.full and self.opened_at is not None:
+            # previous cycle incomplete when the next SYNC came: fire it as missed
+            self.late_syncs += 1
+            self._fire(self.last_input_t, False, t)
+        self.opened_at = t
+
+    def mark(self, bit: int, t: float) -> None:
+        if self.mask == 0 and self.opened_at is None:
+            self.opened_at = t
+        self.mask |= 1 << bit
+        if t > self.last_input_t:
+            self.last_input_t = t
+        if self.mask == self.full:
+            self._fire(t, True, t)
+
+    # -- called from a timer (live) or the log feeder (replay) -----------------------------
+    def poll(self, now: float) -> None:
+        opened = self.opened_at
+        if opened is not None and now - opened >= self.deadline_s:
+            if self.mask:
+                self._fire(self.last_input_t, False, now)
+            elif now - opened >= self.idle_period_s:
+                # a SYNC with no inputs at all for a whole idle period
+                self._fire(self.last_input_t, False, now, idle=True)
+        elif opened is None and now - self.last_fire_t >= self.idle_period_s:
+            self._fire(self.last_input_t, False, now, idle=True)
+
+    def next_deadline(self, now: float) -> float:
+        """Clock time at which :meth:`poll` next has something to do."""
+        opened = self.opened_at
+        if opened is not None:
+            return opened + (self.deadline_s if self.mask else self.idle_period_s)
+        return self.last_fire_t + self.idle_period_s
+
+    def _fire(self, t_input: float, complete: bool, now: float, idle: bool = False) -> None:
+        with self._lock:
+            if complete and self.mask != self.full:
+                return                      # someone else fired this cycle already
+            self.mask = 0
+            self.opened_at = None
+            self.last_fire_t = now
+            self.cycles += 1
+            if idle:
+                self.idle += 1
+            elif not complete:
+                self.missed += 1
+            self._run(t_input, complete)
+
+
+class TimerThread:
+    """Polls a trigger at its deadlines with wall time; ticks a heartbeat every loop."""
+
+    def __init__(self, trigger: CycleTrigger, clock: Callable[[], float], tick: Callable[[], None]):
+        self.trigger = trigger
+        self.clock = clock
+        self.tick = tick
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="gatewayd-cycle", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+
+    def _loop(self) -> None:
+        trig = self.trigger
+        while not self._stop.is_set():
+            now = self.clock()
+            trig.poll(now)
+            self.tick()
+            wait = trig.next_deadline(self.clock()) - self.clock()
+            # never sleep longer than 50 ms so that the heartbeat keeps ticking
+            time.sleep(min(max(wait, 2e-4), 0.05))

@@ -1,0 +1,199 @@
+"""``gatewayd run``: the daemon process — signals, reload, systemd notification, recording."""
+from __future__ import annotations
+
+import gc
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+from typing import Any
+
+import can
+
+from .notify import Notifier, Watchdog, watchdog_interval
+from .runtime import Runtime
+from .settings import Settings, apply_bus_overrides, load_settings
+from .yamlconf import ConfigError
+
+log = logging.getLogger("gatewayd")
+
+
+class Recorder:
+    """Writes every received CAN frame to a log file (candump .log, .asc, .blf: python-can)."""
+
+    def __init__(self, path: str):
+        self._writer = can.Logger(path)
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._t = threading.Thread(target=self._loop, name="gatewayd-record", daemon=True)
+        self._t.start()
+
+    def __call__(self, msg: can.Message) -> None:
+        self._q.put(msg)
+
+    def _loop(self) -> None:
+        while True:
+            msg = self._q.get()
+            if msg is None:
+                break
+            self._writer.on_message_received(msg)
+
+    def close(self) -> None:
+        self._q.put(None)
+        self._t.join(timeout=2.0)
+        self._writer.stop()
+
+
+def status_line(h: dict[str, Any]) -> str:
+    parts = [h["state"]]
+    for name, s in h["sources"].items():
+        parts.append(f"{name} {s['state']} {s.get('rate_hz', 0):.0f} Hz")
+    c = h["cycle"]
+    parts.append(f"cycle {c['rate_hz']:.0f} Hz missed {c['missed']}")
+    for name, e in h["estimators"].items():
+        if e.get("force_norm") is not None:
+            parts.append(f"{name} |F| {e['force_norm']:.1f} N P_C {e['p_contact']:.2f}")
+    return ", ".join(parts)
+
+
+class Daemon:
+    def __init__(self, path: str, *, listen: list[str] | None, connect: list[str] | None,
+                 record: str | None = None, bus_overrides: list[str] | None = None):
+        self.path = path
+        self.bus_overrides = bus_overrides
+        self.listen, self.connect = listen, connect
+        self.record = record
+        self.wd_interval = watchdog_interval()       # read before the variables are unset
+        self.notifier = Notifier.from_env(unset=True)
+        self._stop = threading.Event()
+        self._reload = threading.Event()
+        self.session = None
+        self.runtime: Runtime | None = None
+        self.recorder: Recorder | None = None
+
+    def _load(self) -> Settings:
+        return apply_bus_overrides(load_settings(self.path), self.bus_overrides)
+
+    # -- session ---------------------------------------------------------------------------
+    def _open_session(self, s: Settings):
+        import zenoh
+        from .zenohio import build_config
+        return zenoh.open(build_config(s.zenoh, listen=self.listen, connect=self.connect,
+                                       config_dir=s.config_dir))
+
+    def _make_runtime(self, s: Settings, session) -> Runtime:
+        rt = Runtime(s, session=session)
+        rt.on_ready = self._on_ready
+        rt.on_health = lambda h: self.notifier.status(status_line(h))
+        if self.recorder is not None:
+            for b in rt.buses.values():
+                b.tap = self.recorder
+        return rt
+
+    def _on_ready(self) -> None:
+        log.info("every source delivered data: ready")
+        self.notifier.ready(status="ready")
+
+    # -- main --------------------------------------------------------------------------------
+    def run(self) -> int:
+        try:
+            settings = self._load()
+        except ConfigError as e:
+            print(str(e), flush=True)
+            return 2
+        _apply_runtime_settings(settings)
+        if self.record:
+            self.recorder = Recorder(self.record)
+        self.session = self._open_session(settings)
+        try:
+            self.runtime = self._make_runtime(settings, self.session)
+        except Exception as e:
+            log.error("%s: cannot start: %s", self.path, e)
+            return 1
+        self.runtime.start()
+        if settings.runtime.gc_freeze:
+            gc.collect()
+            gc.freeze()
+        wd = None
+        interval = self.wd_interval
+        if interval and self.notifier.enabled:
+            wd = Watchdog(self.notifier, interval, self._alive)
+            wd.start()
+        signal.signal(signal.SIGTERM, lambda *_: self._stop.set())
+        signal.signal(signal.SIGINT, lambda *_: self._stop.set())
+        signal.signal(signal.SIGHUP, lambda *_: self._reload.set())
+        log.info("gatewayd running %s (prefix %s)", self.path, settings.prefix)
+        while not self._stop.wait(0.1):
+            if self._reload.is_set():
+                self._reload.clear()
+                self._do_reload()
+        self.notifier.stopping()
+        t0 = time.monotonic()
+        if wd is not None:
+            wd.stop(timeout=0.5)
+        self.runtime.stop()
+        if self.recorder is not None:
+            self.recorder.close()
+        from .zenohio import close_session
+        close_session(self.session, timeout_s=max(0.2, 1.5 - (time.monotonic() - t0)))
+        log.info("stopped in %.2f s", time.monotonic() - t0)
+        return 0
+
+    def _alive(self) -> bool:
+        rt = self.runtime
+        return rt is not None and rt.heartbeat.alive(max(1.0, 4 * rt.trigger.idle_period_s))
+
+    def _do_reload(self) -> None:
+        """Apply a new config atomically: build it fully, then swap; a bad config changes nothing."""
+        self.notifier.reloading()
+        try:
+            new = self._load()
+        except ConfigError as e:
+            log.error("reload refused, keeping the running config:\n%s", e)
+            self.notifier.send(READY=1, STATUS="reload refused: bad config (see journal)")
+            return
+        old = self.runtime
+        assert old is not None
+        session = self.session
+        new_session = new.zenoh != old.settings.zenoh
+        try:
+            if new_session:
+                session = self._open_session(new)
+            rt = self._make_runtime(new, session)
+        except Exception as e:
+            log.error("reload refused, keeping the running config: %s", e)
+            self.notifier.send(READY=1, STATUS=f"reload refused: {e}")
+            return
+        old.stop()
+        if new_session:
+            from .zenohio import close_session
+            close_session(self.session)
+            self.session = session
+        _apply_runtime_settings(new)
+        rt.start()
+        self.runtime = rt
+        log.info("reloaded %s", self.path)
+        self.notifier.send(READY=1, STATUS="reloaded")
+
+
+def _apply_runtime_settings(s: Settings) -> None:
+    r = s.runtime
+    if r.cpu_affinity:
+        try:
+            os.sched_setaffinity(0, r.cpu_affinity)
+        except OSError as e:
+            log.warning("cpu_affinity: %s", e)
+    if r.realtime_priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(r.realtime_priority))
+        except OSError as e:
+            log.warning("realtime_priority: %s (needs LimitRTPRIO= in the unit)", e)
+    if r.lock_memory:
+        try:
+            import ctypes
+            libc = ctypes.CDLL("libc.so.6", use_errno=True)
+            if libc.mlockall(3) != 0:   # MCL_CURRENT | MCL_FUTURE
+                log.warning("mlockall failed: errno %d (needs LimitMEMLOCK=)", ctypes.get_errno())
+        except OSError as e:
+            log.warning("lock_memory: %s", e)

@@ -1,0 +1,93 @@
+"""``gatewayd replay``: a CAN log through the configured drivers, in log time.
+
+Frames come from python-can's ``LogReader`` (candump .log, .asc, .blf, .csv, …), as fast as
+possible or paced by ``MessageSync``. The runtime runs without threads; its clock is the log's
+timestamp, so cycle deadlines, validity and health ages are those of the recording.
+Frames are routed to a bus by the log's channel name (bus name or configured channel); with one
+bus configured, every frame goes to it.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from typing import Any
+
+import can
+
+from . import codec
+from .runtime import Runtime
+
+
+class _LogClock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def replay(settings: Any, path: str, *, realtime: bool = False, out: str | None = None,
+           zenoh_enabled: bool = True, listen=None, connect=None) -> int:
+    session = None
+    if zenoh_enabled:
+        import zenoh
+
+        from .zenohio import build_config
+        session = zenoh.open(build_config(settings.zenoh, listen=listen, connect=connect,
+                                          config_dir=settings.config_dir))
+    fh = open(out, "w") if out else None
+
+    def sink(key: str, encoding: str, payload: bytes) -> None:
+        if fh is not None:
+            fh.write(json.dumps({"key": key, **codec.decode(encoding, payload)}, allow_nan=False,
+                                default=str) + "\n")
+
+    clock = _LogClock()
+    rt = Runtime(settings, session=session, clock=clock, live=False, sink=sink if fh else None)
+    rt.start()
+    by_channel: dict[str, str] = {}
+    for name, cfg in settings.buses.items():
+        by_channel[name] = name
+        if cfg.channel is not None:
+            by_channel[str(cfg.channel)] = name
+    only = next(iter(rt.buses.values())) if len(rt.buses) == 1 else None
+    unmapped = 0
+    records = 0
+    health_period = 1.0 / settings.publish.health_rate_hz
+    next_health = None
+    try:
+        reader = can.LogReader(path)
+        source = can.MessageSync(reader) if realtime else reader
+        for msg in source:
+            records += 1
+            t = msg.timestamp
+            clock.now = t
+            rt.trigger.poll(t)
+            bus = only if only is not None else rt.buses.get(by_channel.get(str(msg.channel), ""))
+            if bus is None:
+                unmapped += 1
+                continue
+            bus.dispatch(msg)
+            if next_health is None:
+                next_health = t + health_period
+            elif t >= next_health:
+                next_health += health_period
+                h = rt.health(t)
+                rt._emit("health", seq_payload=lambda seq: codec.encode_json({**h, "seq": seq}))
+        clock.now += settings.cycle.deadline_s
+        rt.trigger.poll(clock.now)           # flush the last incomplete cycle
+    except (ValueError, OSError, can.CanError) as e:
+        print(f"{path}: cannot read log: {e}", file=sys.stderr)
+        return 1
+    finally:
+        h = rt.health(clock.now)
+        rt.stop()
+        if fh is not None:
+            fh.close()
+        if session is not None:
+            from .zenohio import close_session
+            close_session(session)
+    counters = {n: src["counters"] for n, src in h["sources"].items()}
+    print(json.dumps({"records": records, "unmapped": unmapped, "cycles": h["cycle"]["cycles"],
+                      "missed": h["cycle"]["missed"], "sources": counters}), flush=True)
+    return 0

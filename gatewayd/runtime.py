@@ -1,0 +1,361 @@
+"""The data path of one configuration: buses → drivers → state → cycle → estimators → Zenoh.
+
+:class:`Runtime` is built from validated settings without touching any device (so a reload can
+build the new one before stopping the old), then :meth:`Runtime.start` opens the buses and runs
+the receive, cycle-deadline and health threads. Cycles run in the thread that delivered the last
+cycle input; the deadline thread fires late and idle cycles. The same runtime runs under the
+daemon (``gatewayd run``), the demo, and log replay (``live=False``: no threads, log time).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from typing import Any, Callable
+
+import can
+import numpy as np
+
+from . import __version__, codec, plugins
+from .cycle import CycleTrigger, TimerThread
+from .drivers.base import DriverContext
+from .drivers.canbus import BusRunner, open_bus
+from .drivers.cia402_frames import SYNC_ID
+from .estimators.base import SetupContext
+from .notify import LoopHeartbeat
+from .settings import BusConfig, Settings
+from .state import StateStore
+
+log = logging.getLogger("gatewayd.runtime")
+
+BusFactory = Callable[[str, BusConfig], can.BusABC]
+
+
+def default_bus_factory(name: str, cfg: BusConfig) -> can.BusABC:
+    return open_bus(cfg.interface, cfg.channel, bitrate=cfg.bitrate, loopback_only=cfg.loopback_only,
+                    receive_buffer=cfg.receive_buffer, options=cfg.options)
+
+
+class GroupView(dict):
+    """A signal group's field arrays, by key or attribute (``v["q"]`` or ``v.q``)."""
+
+    def __getattr__(self, k: str) -> Any:
+        try:
+            return self[k]
+        except KeyError:
+            raise AttributeError(k) from None
+
+
+class _Rate:
+    """Rate of a monotonically increasing counter between health reports."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.t = math.nan
+        self.hz = 0.0
+
+    def update(self, n: int, now: float) -> float:
+        if math.isfinite(self.t) and now > self.t:
+            self.hz = (n - self.n) / (now - self.t)
+        self.n, self.t = n, now
+        return self.hz
+
+
+class Runtime:
+    def __init__(self, settings: Settings, *, session: Any = None, clock: Callable[[], float] = time.time,
+                 live: bool = True, bus_factory: BusFactory = default_bus_factory,
+                 sink: Callable[[str, str, bytes], None] | None = None):
+        self.settings = s = settings
+        self.clock = clock
+        self.live = live
+        self.session = session
+        self.sink = sink                     # optional extra consumer of (key, encoding, payload)
+        self.heartbeat = LoopHeartbeat()
+        self.state = StateStore()
+        self.started_at = clock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.on_ready: Callable[[], None] | None = None
+        self.on_health: Callable[[dict], None] | None = None
+        self.ready = False
+        # buses ---------------------------------------------------------------------------
+        self.buses: dict[str, BusRunner] = {
+            name: BusRunner(name, (lambda n=name, c=cfg: bus_factory(n, c)), own_loop=live)
+            for name, cfg in s.buses.items()}
+        ctx = DriverContext(bus=self.buses.__getitem__, cycle_period_s=s.cycle.period_s,
+                            clock=clock, config_dir=s.config_dir)
+        # drivers and their state blocks ------------------------------------------------
+        self.drivers = []
+        self.blocks: list[list[Any]] = []
+        for src in s.sources:
+            cls = plugins.driver(src.driver)
+            drv = cls(src.name, src.params, ctx)
+            self.drivers.append(drv)
+            self.blocks.append([self.state.block(sp.group, sp.fields, sp.names, sp.max_age_s)
+                                for sp in drv.signals()])
+        self.state.freeze()
+        # cycle ---------------------------------------------------------------------------
+        inputs = [(d, d.cycle_inputs()) for d in self.drivers]
+        n_inputs = sum(len(i) for _, i in inputs)
+        self.trigger = CycleTrigger(max(n_inputs, 1) if n_inputs else 1, self._run_cycle,
+                                    period_s=s.cycle.period_s, deadline_s=s.cycle.deadline_s,
+                                    idle_rate_hz=s.cycle.idle_rate_hz)
+        bit = 0
+        for d, names in inputs:
+            d.bind(self.trigger.mark, bit)
+            bit += len(names)
+        self.cycle_input_names = [n for _, names in inputs for n in names]
+        sync_bus = s.cycle.sync_bus or next((getattr(src.params, "bus", None) for src in s.sources
+                                             if getattr(src.params, "bus", None)), None)
+        if sync_bus in self.buses:
+            self.buses[sync_bus].register(SYNC_ID, self._on_sync)
+        # estimators ----------------------------------------------------------------------
+        joints = self.state.groups.get("joints")
+        setup = SetupContext(robot=s.robot, config_dir=s.config_dir,
+                             joint_names=tuple(joints.names) if joints else (),
+                             cycle_period_s=s.cycle.period_s)
+        self.estimators = [plugins.estimator(e.type).from_config(e.name, e.params, setup)
+                           for e in s.estimators]
+        self.est_stats = {e.name: {"steps": 0, "invalid": 0, "errors": 0, "step_us": 0.0,
+                                   "p_contact": None, "contact": False, "force_norm": None}
+                          for e in self.estimators}
+        # publishing ----------------------------------------------------------------------
+        self.prefix = s.prefix
+        self.codecs: dict[str, Any] = {}
+        self.encodings: dict[str, str] = {}
+        for gname, g in self.state.groups.items():
+            if gname == "joints":
+                self._add_stream("joints", codec.JointsCodec(len(g), g.names))
+        for e in self.estimators:
+            frame = getattr(e, "frame", "tcp")
+            conv = getattr(e, "convention", "on_robot")
+            self._add_stream(f"wrench/{e.name}", codec.WrenchCodec(e.name, frame, conv), "wrench")
+            self._add_stream(f"contact/{e.name}", codec.ContactCodec(e.name), "contact")
+        self.encodings["health"] = codec.JSON_ENCODING
+        self.seq: dict[str, int] = {k: 0 for k in self.encodings}
+        self._weights = [1 << i for i in range(64)]
+        self._src_rates = [_Rate() for _ in self.drivers]
+        self._cycle_rate = _Rate()
+        self.streams = None
+        self.meta_server = None
+        self.token = None
+        self.cycle_errors = 0
+        self.last_cycle_t = -math.inf
+
+    def _add_stream(self, name: str, c: Any, kind: str | None = None) -> None:
+        enc = self.settings.encoding_of(kind or name)
+        self.codecs[name] = (c.binary if enc == "binary" else c.json)
+        self.encodings[name] = c.encoding if enc == "binary" else codec.JSON_ENCODING
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        from .zenohio import MetaServer, Streams
+        if self.session is not None:
+            self.streams = Streams(self.session, self.prefix, express=self.settings.publish.express)
+            for name, enc in self.encodings.items():
+                self.streams.declare(name, enc, realtime=name != "health")
+            self.meta_server = MetaServer(self.session, f"{self.prefix}/meta",
+                                          lambda: codec.encode_json(self.meta()))
+            self.token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
+        if self.live:
+            for b in self.buses.values():
+                try:
+                    b.open()
+                except Exception as e:   # the receive loop keeps retrying with backoff
+                    b.state = "reconnecting"
+                    b.last_error = str(e)
+                    log.error("bus %s: %s", b.name, e)
+        for d in self.drivers:
+            d.start()
+        if self.live:
+            for b in self.buses.values():
+                b.start()
+            self.timer = TimerThread(self.trigger, self.clock, self.heartbeat.tick)
+            self.timer.start()
+            t = threading.Thread(target=self._health_loop, name="gatewayd-health", daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self.live and hasattr(self, "timer"):
+            self.timer.stop()
+        for d in self.drivers:
+            try:
+                d.stop()
+            except Exception as e:
+                log.warning("driver %s stop: %s", d.name, e)
+        for b in self.buses.values():
+            b.stop()
+        for t in self._threads:
+            t.join(timeout=1.0)
+        if self.meta_server is not None:
+            self.meta_server.close()
+        if self.token is not None:
+            try:
+                self.token.undeclare()
+            except Exception:
+                pass
+        if self.streams is not None:
+            self.streams.close()
+
+    # -- receive-side hooks --------------------------------------------------------------------
+    def _on_sync(self, msg: can.Message) -> None:
+        t = msg.timestamp
+        self.trigger.sync(t)
+        n = self.trigger.sync_count
+        for d in self.drivers:
+            d.on_sync(t, n)
+
+    # -- the cycle ------------------------------------------------------------------------------
+    def _run_cycle(self, t_input: float, complete: bool) -> None:
+        now = self.clock()
+        try:
+            for d, blocks in zip(self.drivers, self.blocks):
+                d.update(blocks, now)
+            self._publish_cycle(now)
+        except Exception:
+            self.cycle_errors += 1
+            log.exception("cycle failed")
+        self.last_cycle_t = now
+        self.heartbeat.tick()
+
+    def _publish_cycle(self, now: float) -> None:
+        joints = self.state.groups.get("joints")
+        if joints is None:
+            return
+        fresh = joints.fresh(now)
+        valid = bool(fresh.all())
+        t = joints.newest()
+        if not math.isfinite(t):
+            t = now                    # never measured: the sample is invalid and says so
+        v = joints.values
+        mask = 0
+        w = self._weights
+        for i in np.flatnonzero(fresh):
+            mask |= w[i]
+        self._emit("joints", seq_payload=lambda seq: self.codecs["joints"](
+            seq=seq, t=t, q=v["q"], dq=v["dq"], tau=v["tau"], current=v["current"],
+            valid=valid, valid_mask=mask))
+        if not self.estimators:
+            return
+        inputs = {"joints": GroupView(v)}
+        for e in self.estimators:
+            st = self.est_stats[e.name]
+            t0 = time.perf_counter()
+            try:
+                out = e.step(t, inputs, valid)
+            except Exception:
+                st["errors"] += 1
+                log.exception("estimator %s failed", e.name)
+                continue
+            st["step_us"] = 0.98 * st["step_us"] + 0.02 * (time.perf_counter() - t0) * 1e6
+            st["steps"] += 1
+            w_, c_ = out.wrench, out.contact
+            ok = bool(w_.valid and valid)
+            if not ok:
+                st["invalid"] += 1
+            st["p_contact"], st["contact"] = float(c_.p_contact), bool(c_.contact)
+            st["force_norm"] = float(np.linalg.norm(w_.force))
+            self._emit(f"wrench/{e.name}", seq_payload=lambda seq: self.codecs[f"wrench/{e.name}"](
+                seq=seq, t=w_.t, force=w_.force, torque=w_.torque, cov=w_.cov,
+                p_contact=c_.p_contact, contact=c_.contact, valid=ok))
+            self._emit(f"contact/{e.name}", seq_payload=lambda seq: self.codecs[f"contact/{e.name}"](
+                seq=seq, t=w_.t, p_contact=c_.p_contact, contact=c_.contact, threshold=c_.threshold,
+                direction=c_.direction, valid=ok and c_.valid))
+
+    def _emit(self, name: str, *, seq_payload: Callable[[int], bytes]) -> None:
+        seq = self.seq[name]
+        self.seq[name] = seq + 1
+        payload = seq_payload(seq)
+        if self.streams is not None:
+            self.streams.put(name, payload)
+        if self.sink is not None:
+            self.sink(f"{self.prefix}/{name}", self.encodings[name], payload)
+
+    # -- health -------------------------------------------------------------------------------
+    def health(self, now: float | None = None) -> dict[str, Any]:
+        now = self.clock() if now is None else now
+        sources = {}
+        worst = "ok"
+        for i, d in enumerate(self.drivers):
+            h = d.health(now)
+            bus_name = getattr(d.params, "bus", None)
+            bus = self.buses.get(bus_name) if bus_name else None
+            counters = dict(h.get("counters", {}))
+            counters["missed_cycles"] = self.trigger.missed
+            state = h.get("state", "ok")
+            entry: dict[str, Any] = {"state": state}
+            if bus is not None:
+                bh = bus.health()
+                counters["reconnects"] = bh["reconnects"]
+                counters["bus_errors"] = bh["bus_errors"] + bh["error_frames"]
+                entry["bus"] = {"name": bus.name, "state": bh["state"], "last_error": bh["last_error"]}
+                if self.live and bh["state"] != "up":
+                    entry["state"] = state = "error"
+            n_frames = counters.get("frames", 0)
+            n_in = max(1, sum(1 for _ in d.cycle_inputs()))
+            entry["rate_hz"] = round(self._src_rates[i].update(n_frames, now) / n_in, 2)
+            ages = [b.stamp for b in self.blocks[i]]
+            age = max((float(np.max(now - a)) for a in ages if len(a)), default=math.inf)
+            entry["age_s"] = age if math.isfinite(age) else None
+            entry["counters"] = counters
+            entry.update({k: v for k, v in h.items() if k not in ("state", "counters")})
+            sources[d.name] = entry
+            worst = _worse(worst, state)
+        ests = {}
+        for e in self.estimators:
+            st = self.est_stats[e.name]
+            est_state = "ok" if st["steps"] and not st["errors"] else ("error" if st["errors"] else "degraded")
+            ests[e.name] = {"state": est_state, **st}
+            worst = _worse(worst, est_state)
+        return {"t": now, "state": worst, "uptime_s": now - self.started_at,
+                "cycle": {"rate_hz": round(self._cycle_rate.update(self.trigger.cycles, now), 2),
+                          "cycles": self.trigger.cycles, "missed": self.trigger.missed,
+                          "idle": self.trigger.idle, "errors": self.cycle_errors},
+                "sources": sources, "estimators": ests}
+
+    def _health_loop(self) -> None:
+        period = 1.0 / self.settings.publish.health_rate_hz
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            next_t += period
+            try:
+                h = self.health()
+                self._emit("health", seq_payload=lambda seq: codec.encode_json({**h, "seq": seq}))
+                if not self.ready and all(d.has_data() for d in self.drivers):
+                    self.ready = True
+                    if self.on_ready:
+                        self.on_ready()
+                if self.on_health:
+                    self.on_health(h)
+            except Exception:
+                log.exception("health report failed")
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def meta(self) -> dict[str, Any]:
+        s = self.settings
+        groups = {g.name: {"names": g.names, "fields": list(g.fields)} for g in self.state.groups.values()}
+        return {
+            "version": __version__, "robot": s.robot, "prefix": self.prefix,
+            "description": s.description,
+            "cycle": {"rate_hz": s.cycle.rate_hz, "deadline_ms": s.cycle.deadline_s * 1e3,
+                      "inputs": self.cycle_input_names},
+            "sources": [{"name": src.name, "driver": src.driver, "bus": getattr(src.params, "bus", None)}
+                        for src in s.sources],
+            "estimators": [{"name": e.name, "type": st.type, "frame": getattr(e, "frame", "tcp"),
+                            "convention": getattr(e, "convention", "on_robot")}
+                           for e, st in zip(self.estimators, s.estimators)],
+            "signals": groups,
+            "streams": {f"{self.prefix}/{k}": v for k, v in self.encodings.items()},
+            "units": {"q": "rad", "dq": "rad/s", "tau": "N·m (joint)", "current": "A (motor)",
+                      "force": "N", "torque": "N·m", "p": "Pa", "peaks": "nm", "t": "s since epoch"},
+        }
+
+
+_ORDER = {"ok": 0, "degraded": 1, "error": 2}
+
+
+def _worse(a: str, b: str) -> str:
+    return a if _ORDER.get(a, 2) >= _ORDER.get(b, 2) else b

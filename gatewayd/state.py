@@ -1,0 +1,99 @@
+"""The state store: the latest value of every signal, with the source time it was measured at.
+
+Signals are grouped (``joints``, ``pressures``, …). A group holds one preallocated float64 array
+per field (e.g. ``q``, ``dq``, ``tau``, ``current`` for joints), one source timestamp per signal,
+and each signal's max age. Drivers write into :class:`Block` views of a group; the cycle reads
+whole groups. Validity (SPEC §5) is computed here and nowhere else: a signal is fresh if its
+source time is younger than its max age at the time of the cycle.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Block:
+    """A contiguous slice of a group that one driver fills."""
+
+    group: "SignalGroup"
+    start: int
+    stop: int
+
+    def field(self, name: str) -> np.ndarray:
+        return self.group.values[name][self.start:self.stop]
+
+    @property
+    def stamp(self) -> np.ndarray:
+        return self.group.stamp[self.start:self.stop]
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Driver-side health per signal (e.g. heartbeat alive); ANDed into validity."""
+        return self.group.ok[self.start:self.stop]
+
+
+class SignalGroup:
+    def __init__(self, name: str, fields: tuple[str, ...]):
+        self.name = name
+        self.fields = fields
+        self.names: list[str] = []
+        self._max_age: list[float] = []
+        self.values: dict[str, np.ndarray] = {}
+        self.stamp = np.empty(0)
+        self.ok = np.empty(0, dtype=bool)
+        self.max_age = np.empty(0)
+        self.seq = 0
+        self._fresh = np.empty(0, dtype=bool)
+        self._age = np.empty(0)
+
+    def add(self, names: list[str], max_age_s: float) -> tuple[int, int]:
+        start = len(self.names)
+        self.names.extend(names)
+        self._max_age.extend([max_age_s] * len(names))
+        return start, len(self.names)
+
+    def freeze(self) -> None:
+        n = len(self.names)
+        self.values = {f: np.full(n, np.nan) for f in self.fields}
+        self.stamp = np.full(n, -np.inf)        # never measured
+        self.ok = np.ones(n, dtype=bool)
+        self.max_age = np.asarray(self._max_age, dtype=float)
+        self._fresh = np.zeros(n, dtype=bool)
+        self._age = np.zeros(n)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def age(self, now: float) -> np.ndarray:
+        np.subtract(now, self.stamp, out=self._age)
+        return self._age
+
+    def fresh(self, now: float) -> np.ndarray:
+        """Per-signal validity at ``now``: measured, younger than max age, and driver-ok."""
+        np.less_equal(self.age(now), self.max_age, out=self._fresh)
+        np.logical_and(self._fresh, self.ok, out=self._fresh)
+        return self._fresh
+
+    def newest(self) -> float:
+        """Source time of the newest input of the group (the time a sample carries)."""
+        return float(self.stamp.max()) if len(self.stamp) else float("nan")
+
+
+class StateStore:
+    def __init__(self) -> None:
+        self.groups: dict[str, SignalGroup] = {}
+
+    def block(self, group: str, fields: tuple[str, ...], names: list[str], max_age_s: float) -> Block:
+        g = self.groups.get(group)
+        if g is None:
+            g = self.groups[group] = SignalGroup(group, fields)
+        elif g.fields != fields:
+            raise ValueError(f"group {group!r} has fields {g.fields}, a driver asked for {fields}")
+        start, stop = g.add(names, max_age_s)
+        return Block(g, start, stop)
+
+    def freeze(self) -> None:
+        for g in self.groups.values():
+            g.freeze()

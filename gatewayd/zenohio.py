@@ -1,0 +1,145 @@
+"""Zenoh session set-up and publishing (eclipse-zenoh 1.x).
+
+Defaults (SPEC §4): peer mode, listen on tcp/127.0.0.1:7447, multicast scouting off. A Zenoh
+JSON5 file named in the config is the base (TLS, user/password, access control); the config's
+keys and the command line's ``--listen/--connect`` override it. Sessions are opened after any
+fork and closed with undeclared subscribers; nothing here calls Zenoh from a Zenoh callback.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+from pathlib import Path
+from typing import Any, Callable
+
+import zenoh
+
+from .settings import ZenohSettings
+
+log = logging.getLogger("gatewayd.zenoh")
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def build_config(zs: ZenohSettings | None = None, *, listen: list[str] | None = None,
+                 connect: list[str] | None = None, config_dir: str = ".",
+                 role: str = "daemon") -> zenoh.Config:
+    """A zenoh.Config for ``role``: ``daemon`` listens; ``client`` tools (echo, sim) connect.
+
+    Tools connect to the daemon's listen endpoints and, for ``sim``, listen on an ephemeral
+    loopback port so that gossip lets subscribers reach the simulator's own publications.
+    """
+    zs = zs or ZenohSettings()
+    if zs.config_file:
+        path = Path(os.path.expandvars(zs.config_file))
+        if not path.is_absolute():
+            path = Path(config_dir) / path
+        cfg = zenoh.Config.from_file(str(path))
+    else:
+        cfg = zenoh.Config()
+    mode = zs.mode if role == "daemon" else ("client" if zs.mode == "client" else "peer")
+    cfg.insert_json5("mode", json.dumps(mode))
+    if role == "daemon":
+        lst = listen if listen is not None else zs.listen
+        con = connect if connect is not None else zs.connect
+    else:
+        con = connect if connect is not None else (listen or zs.listen) + zs.connect
+        lst = ["tcp/127.0.0.1:0"] if role == "sim" and mode == "peer" else []
+    cfg.insert_json5("listen/endpoints", json.dumps(lst))
+    cfg.insert_json5("connect/endpoints", json.dumps(con))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(zs.multicast_scouting)))
+    if role != "daemon":
+        # tools start before or after the daemon: keep retrying the connection
+        cfg.insert_json5("connect/timeout_ms", "-1" if mode == "peer" else "0")
+    return cfg
+
+
+class Streams:
+    """Declared publishers of one robot prefix; ``put(name, payload)`` on ``<prefix>/<name>``."""
+
+    def __init__(self, session: zenoh.Session, prefix: str, *, express: bool = True):
+        self.session = session
+        self.prefix = prefix
+        self.express = express
+        self._pubs: dict[str, Any] = {}
+        self.errors = 0
+        self.puts = 0
+
+    def declare(self, name: str, encoding: str, *, realtime: bool = True) -> None:
+        self._pubs[name] = self.session.declare_publisher(
+            f"{self.prefix}/{name}", encoding=zenoh.Encoding(encoding),
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME if realtime else zenoh.Priority.DATA,
+            express=self.express if realtime else False)
+
+    def put(self, name: str, payload: bytes, attachment: bytes | None = None) -> None:
+        try:
+            if attachment is None:
+                self._pubs[name].put(payload)
+            else:
+                self._pubs[name].put(payload, attachment=attachment)
+            self.puts += 1
+        except Exception as e:   # a Zenoh hiccup must not stop the cycle
+            self.errors += 1
+            log.debug("put %s failed: %s", name, e)
+
+    def raw_publisher(self, key: str, encoding: str):
+        return self.session.declare_publisher(key, encoding=zenoh.Encoding(encoding),
+                                              congestion_control=zenoh.CongestionControl.DROP,
+                                              express=self.express)
+
+    def close(self) -> None:
+        for p in self._pubs.values():
+            try:
+                p.undeclare()
+            except Exception:
+                pass
+        self._pubs.clear()
+
+
+class MetaServer:
+    """Serves ``<prefix>/meta`` from a normal thread (never inside a Zenoh callback)."""
+
+    def __init__(self, session: zenoh.Session, key: str, payload: Callable[[], bytes]):
+        self._q = session.declare_queryable(key)
+        self._key = key
+        self._payload = payload
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="gatewayd-meta", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                query = self._q.try_recv() if hasattr(self._q, "try_recv") else None
+            except Exception:
+                query = None
+            if query is None:
+                self._stop.wait(0.02)
+                continue
+            try:
+                query.reply(self._key, self._payload(), encoding=zenoh.Encoding("application/json"))
+            except Exception as e:
+                log.warning("meta reply failed: %s", e)
+            finally:
+                try:
+                    query.drop()
+                except Exception:
+                    pass
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        try:
+            self._q.undeclare()
+        except Exception:
+            pass
+
+
+def close_session(session: zenoh.Session, timeout_s: float = 1.0) -> None:
+    """Close with a bound on the time it may take (close can hang in rare cases)."""
+    t = threading.Thread(target=session.close, daemon=True)
+    t.start()
+    t.join(timeout_s)
