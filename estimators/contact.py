@@ -126,11 +126,11 @@ class ContactParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    threshold: float = Field(DEFAULT_THRESHOLD, gt=0.5, lt=1.0)   # enter contact at P_C ≥ this
-    release: float | None = Field(None, gt=0.0, lt=1.0)           # leave at P_C < this; default min(0.95, threshold)
-    min_force: float = Field(0.0, ge=0.0)                         # N; also require μ_C ≥ this to enter
-    release_force: float | None = Field(None, ge=0.0)             # N; leave at μ_C < this; default min_force
-    direction: list[float] | None = None                          # known contact direction (base axes) → P_C,ctrl
+    threshold: float = Field(DEFAULT_THRESHOLD, gt=0.5, lt=1.0)  # enter contact at P_C ≥ this
+    release: float | None = Field(None, gt=0.0, lt=1.0)   # leave at P_C < this; None: min(0.95, threshold)
+    min_force: float = Field(0.0, ge=0.0)                 # N; entering also needs μ_C ≥ this
+    release_force: float | None = Field(None, ge=0.0)     # N; leave at μ_C < this; None: min_force
+    direction: list[float] | None = None                  # known direction (base axes) → P_C,ctrl (16–18)
 
     @field_validator("direction")
     @classmethod

@@ -26,7 +26,6 @@ paper's eq. (11) (T·Q_c,p and R_c/T) equal the identified sample variances at T
 """
 from __future__ import annotations
 
-import math
 from abc import abstractmethod
 from collections.abc import Mapping
 from typing import Any, ClassVar, Sequence

@@ -396,7 +396,13 @@ ESTIMATORS = {
 # ------------------------------------------------------------------------------------------------
 # Micro-benchmark
 # ------------------------------------------------------------------------------------------------
-def _benchmark(n_steps: int = 20000) -> None:  # pragma: no cover - manual tool
+def _benchmark(n_steps: int = 20000, batch: int = 500) -> None:  # pragma: no cover - manual tool
+    """Step times per estimator and closed-form vs expm discretization, in one run.
+
+    Times are per-step means over batches of ``batch`` steps; the median and the best batch
+    are printed (the best batch is the figure least disturbed by other load on the machine).
+    The two discretizations alternate batch by batch so that their ratio sees the same load.
+    """
     import time
     from pathlib import Path
     from types import SimpleNamespace
@@ -404,7 +410,7 @@ def _benchmark(n_steps: int = 20000) -> None:  # pragma: no cover - manual tool
     from .model import build_serial_arm, load_model
 
     urdf = Path(__file__).resolve().parent.parent / "config" / "robots" / "arm7.urdf"
-    model, label = None, "programmatic 7-DOF arm"
+    model, label = None, "programmatic 7-DOF arm (model.build_serial_arm)"
     if urdf.is_file():
         try:
             model, label = load_model(str(urdf)), str(urdf)
@@ -421,55 +427,57 @@ def _benchmark(n_steps: int = 20000) -> None:  # pragma: no cover - manual tool
     dqs = np.gradient(qs, T, axis=0)
     taus = rng.normal(0.0, 1.0, (n_steps, N))
     friction = {"c_C": 0.5, "c_S": 0.2, "v_S": 0.05, "c_V": 0.3}
+    clock = time.perf_counter
     print(f"model: {label}, N = {N}, frame {frame!r}")
 
-    def run(est):
+    def run(est) -> np.ndarray:
         j = SimpleNamespace(q=qs[0], dq=dqs[0], tau=taus[0])
         inputs = {"joints": j}
-        for k in range(200):
-            j.q, j.dq, j.tau = qs[k], dqs[k], taus[k]
-            est.step(t_grid[k], inputs, True)
-        times = np.empty(n_steps - 200)
-        clock = time.perf_counter
-        for k in range(200, n_steps):
-            j.q, j.dq, j.tau = qs[k], dqs[k], taus[k]
+        step = est.step
+        means = []
+        for b0 in range(0, n_steps - batch + 1, batch):
             t0 = clock()
-            est.step(t_grid[k], inputs, True)
-            times[k - 200] = clock() - t0
-        return times * 1e6
+            for k in range(b0, b0 + batch):
+                j.q, j.dq, j.tau = qs[k], dqs[k], taus[k]
+                step(t_grid[k], inputs, True)
+            means.append((clock() - t0) / batch)
+        return np.array(means[1:]) * 1e6          # first batch: warm-up
 
-    for cls, kw in ((KalmanWrenchEstimator, {}), (MomentumObserverEstimator, {}),
-                    (WeightedMomentumObserverEstimator, {})):
+    cases = [("KalmanWrenchEstimator", KalmanWrenchEstimator, {}),
+             ("KalmanWrenchEstimator (n_ext = 3)", KalmanWrenchEstimator, {"point_contact": True}),
+             ("MomentumObserverEstimator (gmo)", MomentumObserverEstimator, {}),
+             ("WeightedMomentumObserverEstimator", WeightedMomentumObserverEstimator, {})]
+    for name, cls, kw in cases:
         params = cls.params_model(tcp_frame=frame, friction=friction, **kw)
         us = run(cls("bench", model, params, T))
-        print(f"{cls.__name__:36s} step: median {np.median(us):6.1f} µs, "
-              f"mean {us.mean():6.1f} µs, p99 {np.percentile(us, 99):6.1f} µs")
-    params = KalmanParams(tcp_frame=frame, point_contact=True, friction=friction)
-    us = run(KalmanWrenchEstimator("bench", model, params, T))
-    print(f"{'KalmanWrenchEstimator (n_ext = 3)':36s} step: median {np.median(us):6.1f} µs")
+        print(f"{name:36s} step: median {np.median(us):6.1f} µs, best {us.min():6.1f} µs")
 
-    # discretization: closed form (in place, as in the filter) vs expm + Van Loan
+    # discretization: closed form (in place, as in the filter) vs expm + Van Loan (11a, 11c–e)
     disc = ClosedFormDiscretization(N, 6)
     JT = rng.normal(size=(N, 6))
     qcp = rng.uniform(1e-4, 1e-2, N)
     qcf = np.array([100.0, 100, 100, 1, 1, 1])
     A_c, B_c, Q_c = continuous_model(JT, qcp, qcf)
-    reps = 2000
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        disc(JT, qcp, qcf, T)
-    t_closed = (time.perf_counter() - t0) / reps
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        A_c[:N, N:] = JT
-        Q_c[:N, :N].flat[:: N + 1] = qcp
-        discretize_expm(A_c, B_c, Q_c, T)
-    t_expm = (time.perf_counter() - t0) / reps
+    closed, van_loan = [], []
+    for _ in range(20):
+        t0 = clock()
+        for _ in range(200):
+            disc(JT, qcp, qcf, T)
+        closed.append((clock() - t0) / 200)
+        t0 = clock()
+        for _ in range(20):
+            A_c[:N, N:] = JT
+            Q_c[:N, :N].flat[:: N + 1] = qcp
+            discretize_expm(A_c, B_c, Q_c, T)
+        van_loan.append((clock() - t0) / 20)
+    c, v = np.array(closed) * 1e6, np.array(van_loan) * 1e6
     A1, B1, Q1 = discretize_closed_form(JT, qcp, qcf, T)
     A2, B2, Q2 = discretize_expm(A_c, B_c, Q_c, T)
     err = max(np.abs(A1 - A2).max(), np.abs(B1 - B2).max(), np.abs(Q1 - Q2).max() / np.abs(Q2).max())
-    print(f"discretization: closed form {t_closed * 1e6:6.1f} µs, expm/Van Loan {t_expm * 1e6:6.1f} µs, "
-          f"ratio {t_expm / t_closed:5.1f}x, max difference {err:.1e}")
+    print(f"discretization: closed form median {np.median(c):5.1f} µs (best {c.min():5.1f}), "
+          f"expm/Van Loan median {np.median(v):5.1f} µs (best {v.min():5.1f}); "
+          f"ratio of medians {np.median(v) / np.median(c):4.1f}x, of bests {v.min() / c.min():4.1f}x; "
+          f"max difference {err:.1e}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,171 @@
+"""Shared fixtures: free ports, private multicast groups, derived configs, processes, Zenoh."""
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "config"
+SHARED = ROOT.parent / "shared"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def vcan_available(name: str = "vcan0") -> bool:
+    return Path(f"/sys/class/net/{name}").exists()
+
+
+@pytest.fixture
+def zport() -> int:
+    return free_port()
+
+
+@pytest.fixture
+def mcast() -> tuple[str, int]:
+    """A private multicast group and UDP port, so parallel runs never hear each other."""
+    return f"239.74.{random.randint(1, 254)}.{random.randint(1, 254)}", random.randint(20000, 60000)
+
+
+def derived_config(tmp_path: Path, base: str = "arm7.yaml", *, bus: dict | None = None,
+                   zenoh_port: int | None = None, patch=None, name: str = "cfg.yaml") -> Path:
+    """A copy of a shipped config with the bus and the Zenoh endpoint replaced."""
+    data = yaml.safe_load((CONFIG / base).read_text())
+    if bus is not None:
+        for b in data["buses"].values():
+            b.clear()
+            b.update(bus)
+    if zenoh_port is not None:
+        data["zenoh"]["listen"] = [f"tcp/127.0.0.1:{zenoh_port}"]
+    if patch is not None:
+        patch(data)
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def udp_bus(mcast: tuple[str, int]) -> dict:
+    group, port = mcast
+    return {"interface": "udp_multicast", "channel": group, "options": {"port": port}}
+
+
+class Proc:
+    """A gatewayd subprocess with captured output, stopped with SIGTERM."""
+
+    def __init__(self, *args: str, env: dict | None = None):
+        self.args = args
+        self.p = subprocess.Popen([sys.executable, "-m", "gatewayd.cli", *args], cwd=ROOT,
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                  env={**os.environ, **(env or {})})
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self) -> None:
+        for line in self.p.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    @property
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+    def stop(self, timeout: float = 5.0) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGTERM)
+            try:
+                self.p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait()
+        self._t.join(1.0)
+        return self.p.returncode
+
+
+@pytest.fixture
+def procs():
+    started: list[Proc] = []
+
+    def start(*args: str, env: dict | None = None) -> Proc:
+        p = Proc(*args, env=env)
+        started.append(p)
+        return p
+    yield start
+    for p in started:
+        p.stop()
+
+
+class Collector:
+    """A Zenoh subscriber in the test process; callbacks only append (never call Zenoh)."""
+
+    def __init__(self, port: int, keyexpr: str):
+        import zenoh
+        from gatewayd.settings import ZenohSettings
+        from gatewayd.zenohio import build_config
+        self.session = zenoh.open(build_config(ZenohSettings(), connect=[f"tcp/127.0.0.1:{port}"],
+                                               role="client"))
+        self.samples: list[tuple[float, str, dict]] = []
+        self._lock = threading.Lock()
+        self.sub = self.session.declare_subscriber(keyexpr, self._on)
+
+    def _on(self, sample) -> None:
+        from gatewayd import codec
+        rx = time.time()
+        body = codec.decode(sample.encoding, sample.payload.to_bytes())
+        with self._lock:
+            self.samples.append((rx, str(sample.key_expr), body))
+
+    def of(self, key_suffix: str, since: float = 0.0) -> list[dict]:
+        with self._lock:
+            return [b for rx, k, b in self.samples if k.endswith(key_suffix) and rx >= since]
+
+    def wait_for(self, pred, timeout: float, what: str = "condition"):
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            r = pred()
+            if r:
+                return r
+            time.sleep(0.05)
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+    def query(self, key: str, timeout: float = 5.0) -> dict:
+        from gatewayd import codec
+        for _ in range(int(timeout / 0.5)):
+            for reply in self.session.get(key, timeout=0.5):
+                if reply.ok is not None:
+                    return codec.decode(reply.ok.encoding, reply.ok.payload.to_bytes())
+        raise AssertionError(f"no reply from {key}")
+
+    def close(self) -> None:
+        from gatewayd.zenohio import close_session
+        try:
+            self.sub.undeclare()
+        except Exception:
+            pass
+        close_session(self.session)
+
+
+@pytest.fixture
+def collector():
+    made: list[Collector] = []
+
+    def make(port: int, keyexpr: str) -> Collector:
+        c = Collector(port, keyexpr)
+        made.append(c)
+        return c
+    yield make
+    for c in made:
+        c.close()

@@ -1,0 +1,129 @@
+"""`gatewayd check-config`: every problem as FILE:LINE: message, exit status 2."""
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from conftest import CONFIG, ROOT
+
+SHIPPED = sorted(CONFIG.glob("*.yaml"))
+
+
+def check(*paths):
+    r = subprocess.run([sys.executable, "-m", "gatewayd.cli", "check-config", *map(str, paths)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    return r.returncode, r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
+def test_shipped_configs_are_valid(path):
+    rc, out = check(path)
+    assert rc == 0, out
+    assert "ok" in out
+
+
+GOOD_HEAD = """\
+robot: r1
+buses:
+  can0: {interface: virtual, channel: x}
+sources:
+  - name: drives
+    driver: cia402
+    bus: can0
+    nodes:
+"""
+
+
+def write(tmp_path, body, name="bad.yaml"):
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(body))
+    return p
+
+
+def problems(out):
+    return [l for l in out.splitlines() if re.match(r"^.+:\d+: .+", l)]
+
+
+def test_every_problem_reported_with_its_line(tmp_path):
+    p = write(tmp_path, GOOD_HEAD + """\
+      - {name: j1, node_id: 1, profile: epos4, counts_per_turn: 4096, torque_constant: 0.07}
+      - {name: j2, node_id: 1, profile: epos4, counts_per_turn: 4096, torque_constant: 0.07}
+      - {name: j3, node_id: 300, profile: epos4, counts_per_turn: 4096, torque_constant: 0.07}
+      - {name: j4, node_id: 4, profile: elmo, counts_per_turn: 4096, torque_constant: 0.07}
+cycle:
+  rate_hz: 1000
+  bogus: 1
+""")
+    rc, out = check(p)
+    assert rc == 2
+    lines = problems(out)
+    assert any(l.startswith(f"{p}:15: ") and "unknown key 'bogus'" in l for l in lines), out
+    assert any(l.startswith(f"{p}:11: ") and "less than or equal to 127" in l for l in lines), out
+    assert any(l.startswith(f"{p}:12: ") and "rated_current_ma" in l for l in lines), out
+    assert len(lines) >= 3
+
+
+def test_duplicate_node_id_and_missing_bus(tmp_path):
+    p = write(tmp_path, GOOD_HEAD.replace("bus: can0", "bus: can1") + """\
+      - {name: j1, node_id: 1, profile: epos4, counts_per_turn: 4096, torque_constant: 0.07}
+      - {name: j2, node_id: 1, profile: epos4, counts_per_turn: 4096, torque_constant: 0.07}
+    """)
+    rc, out = check(p)
+    assert rc == 2
+    assert f"{p}:10: sources[0].nodes[1].node_id: node id 1 already used by nodes[0]" in out, out
+    p2 = write(tmp_path, GOOD_HEAD.replace("bus: can0", "bus: can1") + """\
+      - {name: j1, node_id: 1, profile: epos4, counts_per_turn: 4096, torque_constant: 0.07}
+    """, "nobus.yaml")
+    rc, out = check(p2)
+    assert rc == 2 and f"{p2}:7: sources[0].bus: no bus named 'can1'" in out, out
+
+
+def test_duplicate_yaml_keys_refused(tmp_path):
+    p = write(tmp_path, """\
+    robot: r1
+    robot: r2
+    sources: []
+    """)
+    rc, out = check(p)
+    assert rc == 2
+    assert f"{p}:2: duplicate key 'robot' (first defined at line 1)" in out, out
+
+
+def test_unknown_driver_and_oversized_pdo(tmp_path):
+    p = write(tmp_path, GOOD_HEAD + """\
+      - name: j1
+        node_id: 1
+        profile: epos4
+        counts_per_turn: 4096
+        torque_constant: 0.07
+        tpdos:
+          - {number: 1, objects: [position_actual, current_actual, statusword]}
+      - {name: j2, node_id: 2, profile: epos4, counts_per_turn: 4096, torque_constant: 0.07, tpdos: [{number: 1, objects: [nonsense]}]}
+  - name: other
+    driver: warpdrive
+    """)
+    rc, out = check(p)
+    assert rc == 2
+    assert re.search(rf"{re.escape(str(p))}:15: .*10 bytes; a classic CAN frame holds 8", out), out
+    assert re.search(rf"{re.escape(str(p))}:16: .*unknown object 'nonsense'", out), out
+    assert re.search(rf"{re.escape(str(p))}:18: unknown driver 'warpdrive'", out), out
+
+
+def test_missing_file_and_yaml_syntax(tmp_path):
+    rc, out = check(tmp_path / "nope.yaml")
+    assert rc == 2 and ":1: file not found" in out
+    p = write(tmp_path, "robot: [unclosed\n")
+    rc, out = check(p)
+    assert rc == 2 and re.search(rf"{re.escape(str(p))}:\d+: invalid YAML", out), out
+
+
+def test_run_refuses_bad_config_with_exit_2(tmp_path):
+    p = write(tmp_path, "robot: r1\nsources: []\nfoo: 1\n")
+    r = subprocess.run([sys.executable, "-m", "gatewayd.cli", "run", "-c", str(p)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert f"{p}:3: unknown key 'foo'" in r.stdout

@@ -1,0 +1,65 @@
+"""The cycle trigger: complete cycles, deadlines, idle cycles, late SYNC — in explicit time."""
+from __future__ import annotations
+
+from gatewayd.cycle import CycleTrigger
+
+
+def make(n=3):
+    fired = []
+    trig = CycleTrigger(n, lambda t, complete: fired.append((t, complete)), period_s=1e-3,
+                        deadline_s=0.9e-3, idle_rate_hz=10)
+    return trig, fired
+
+
+def test_fires_once_when_all_inputs_arrived():
+    trig, fired = make()
+    trig.sync(0.0)
+    trig.mark(0, 0.0001)
+    trig.mark(2, 0.0002)
+    assert fired == []
+    trig.mark(1, 0.0003)
+    assert fired == [(0.0003, True)]
+    trig.poll(0.0009)            # nothing left to fire
+    assert len(fired) == 1 and trig.missed == 0
+
+
+def test_deadline_fires_incomplete_cycle_as_missed():
+    trig, fired = make()
+    trig.sync(0.0)
+    trig.mark(0, 0.0001)
+    trig.poll(0.0005)
+    assert fired == []
+    trig.poll(0.00091)
+    assert fired == [(0.0001, False)] and trig.missed == 1
+
+
+def test_next_sync_fires_incomplete_cycle():
+    trig, fired = make()
+    trig.sync(0.0)
+    trig.mark(0, 0.0001)
+    trig.sync(0.0010)
+    assert fired == [(0.0001, False)] and trig.late_syncs == 1
+
+
+def test_idle_cycles_when_silent():
+    trig, fired = make()
+    for k in range(1, 101):
+        trig.poll(0.05 + k * 0.01)       # the timer polls often; idle cycles come at 10 Hz
+    assert 9 <= trig.idle <= 11 and all(not c for _, c in fired)
+    trig.idle = 10
+    # a SYNC that brings no inputs at all also ends in an idle cycle after the idle period
+    trig.sync(2.0)
+    trig.poll(2.05)
+    assert trig.idle == 10
+    trig.poll(2.11)
+    assert trig.idle == 11
+
+
+def test_without_sync_first_input_opens_the_cycle():
+    trig, fired = make(2)
+    trig.mark(1, 5.0)
+    trig.mark(0, 5.0002)
+    assert fired == [(5.0002, True)]
+    trig.mark(0, 5.001)
+    trig.poll(5.001 + 0.00091)
+    assert fired[-1] == (5.001, False)
