@@ -1,0 +1,61 @@
+"""`gatewayd replay`: a recorded candump log through the configured drivers, against golden values.
+
+tests/data/arm7_short.log was recorded from the arm7 emulator (tests/data/make_arm7_log.py); the
+golden file holds what the emulated drives were told to report in each cycle, before encoder and
+current quantization. Four malformed frames in the log must be counted and skipped.
+"""
+from __future__ import annotations
+
+import bisect
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+
+from conftest import CONFIG, ROOT
+
+DATA = ROOT / "tests" / "data"
+
+
+def test_replay_matches_golden_joint_values(tmp_path):
+    out = tmp_path / "out.jsonl"
+    r = subprocess.run([sys.executable, "-m", "gatewayd.cli", "replay", str(DATA / "arm7_short.log"),
+                        "-c", str(CONFIG / "arm7.yaml"), "--no-zenoh", "--out", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["sources"]["drives"]["malformed"] == 4   # 2 short TPDOs, 2 long heartbeats
+    assert summary["unmapped"] == 0
+    golden = json.loads((DATA / "arm7_short.golden.json").read_text())
+    samples = [json.loads(l) for l in out.read_text().splitlines()]
+    joints = [s for s in samples if s["key"] == "gatewayd/arm7/joints"]
+    health = [s for s in samples if s["key"] == "gatewayd/arm7/health"]
+    assert abs(len(joints) - len(golden)) <= 3
+    assert health, "health is emitted in log time during replay"
+
+    from gatewayd.settings import load_settings
+    nodes = load_settings(CONFIG / "arm7.yaml").sources[0].params.nodes
+    dpos = np.array([2 * math.pi / (n.counts_per_turn * n.gear_ratio) for n in nodes])
+    dtau = np.array([(1e-3 if n.profile == "epos4" else n.rated_current_ma * 1e-6)
+                     * n.gear_ratio * n.torque_constant for n in nodes])
+    t_gold = [g["t"] for g in golden]
+    valid = [j for j in joints if j["valid"]]
+    assert len(valid) > 0.95 * len(joints)
+    for j in valid:
+        g = golden[bisect.bisect_right(t_gold, j["t"]) - 1]
+        assert np.all(np.abs(np.array(j["q"]) - g["q"]) <= dpos * 0.5 + 1e-12), (j, g)
+        assert np.all(np.abs(np.array(j["tau"]) - g["tau"]) <= dtau * 0.5 + 1e-9), (j, g)
+    # time of a sample = receive time of its newest frame, in log time
+    assert valid[0]["t"] > golden[0]["t"]
+
+
+def test_replay_of_garbage_log_fails_cleanly(tmp_path):
+    bad = tmp_path / "bad.log"
+    bad.write_text("(1.0) can0 181#0102\nthis is not a candump line\n(2.0) can0 181#zz\n")
+    r = subprocess.run([sys.executable, "-m", "gatewayd.cli", "replay", str(bad), "-c",
+                        str(CONFIG / "arm7.yaml"), "--no-zenoh"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode in (0, 1)
+    assert "Traceback" not in r.stderr, r.stderr
