@@ -87,6 +87,7 @@ class BusRunner:
         self.reconnects = 0
         self.last_error = ""
         self.tap: Handler | None = None    # sees every received frame (recording)
+        self.on_open: list[Callable[[can.BusABC], None]] = []   # e.g. (re)arm a periodic SYNC
         self._send_lock = threading.Lock()
 
     # BusPort -------------------------------------------------------------------------------
@@ -107,6 +108,11 @@ class BusRunner:
         self.bus = self._opener()
         self._apply_filters()
         self.state = "up"
+        for hook in self.on_open:
+            try:
+                hook(self.bus)
+            except Exception as e:
+                log.error("bus %s: start-up hook failed: %s", self.name, e)
 
     def _apply_filters(self) -> None:
         if self.bus is not None and self.handlers:

@@ -227,6 +227,7 @@ class MomentumParams(BaseModel):
 
     urdf: str = "package:robots/arm7.urdf"     # path (relative to the config dir) or package:…
     tcp_frame: str = "tcp"                      # frame whose origin the wrench acts at
+    armature: NonNegPerJoint | None = None      # kg·m², reflected rotor inertia per joint (added to M)
     point_contact: bool = False                 # True: n_ext = 3, forces only
     friction: FrictionParams = Field(default_factory=FrictionParams)   # eq. (15)
     Q_qdot: PosPerJoint = 1e-6                  # (rad/s)², variance of measured q̇ samples
@@ -301,6 +302,8 @@ class MomentumEstimator(Estimator):
         if isinstance(params, Mapping):
             params = cls.params_model.model_validate(params)
         model = load_model(params.urdf, setup.config_dir)
+        if params.armature is not None:
+            model.armature = per_joint(params.armature, model.nv, "armature")
         index = input_index_for(model, setup.joint_names)
         return cls(name, model, params, cycle_period_s=setup.cycle_period_s, input_index=index)
 

@@ -70,6 +70,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true", help="keep the log's timing (default: as fast as possible)")
     p.add_argument("--out", metavar="FILE.jsonl", help="write every published sample, decoded, as JSON lines")
     p.add_argument("--no-zenoh", action="store_true", help="do not open a Zenoh session")
+
+    p = sub.add_parser("calibrate", parents=[z],
+                       help="identify a momentum estimator's noise model from a free-motion CAN log")
+    p.add_argument("log", help="CAN log of free motion (e.g. from `gatewayd run --record`)")
+    p.add_argument("-c", "--config", required=True)
+    p.add_argument("--estimator", help="name of the estimator to calibrate (default: the first)")
+    p.add_argument("--refit-friction", action="store_true", help="also refit the eq. 15 friction model")
+    p.add_argument("-o", "--out", help="write the config fragment here (default: stdout)")
     return ap
 
 
@@ -83,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _logging(args.verbose + (1 if args.cmd in ("run",) else 0))
     return {"run": cmd_run, "check-config": cmd_check, "demo": cmd_demo, "sim": cmd_sim,
-            "echo": cmd_echo, "replay": cmd_replay}[args.cmd](args)
+            "echo": cmd_echo, "replay": cmd_replay, "calibrate": cmd_calibrate}[args.cmd](args)
 
 
 def cmd_run(args) -> int:
@@ -189,7 +197,7 @@ def cmd_demo(args) -> int:
     stop = _StopOn(args.duration)
     rt.start()
     sim.start()
-    endpoints = args.listen or s.zenoh.listen
+    endpoints = args.listen or s.zenoh.listen or ["tcp/127.0.0.1:7447"]
     print(f"gatewayd demo {s.robot}: publishing on {s.prefix}/** at {', '.join(endpoints)}; "
           f"try: gatewayd echo '{s.prefix}/joints'  (Ctrl-C to stop)", flush=True)
     tty = sys.stdout.isatty()
@@ -250,6 +258,12 @@ def cmd_replay(args) -> int:
     s = _load_or_exit(args.config, args.bus)
     return replay(s, args.log, realtime=args.realtime, out=args.out, zenoh_enabled=not args.no_zenoh,
                   listen=args.listen, connect=args.connect)
+
+
+def cmd_calibrate(args) -> int:
+    from .calibrate import cmd_calibrate as run
+    s = _load_or_exit(args.config, args.bus)
+    return run(s, args.log, args.estimator, args.out, refit=args.refit_friction)
 
 
 if __name__ == "__main__":

@@ -39,11 +39,32 @@ def replay(settings: Any, path: str, *, realtime: bool = False, out: str | None 
 
     def sink(key: str, encoding: str, payload: bytes) -> None:
         if fh is not None:
-            fh.write(json.dumps({"key": key, **codec.decode(encoding, payload)}, allow_nan=False,
-                                default=str) + "\n")
+            fh.write(codec.encode_json({"key": key, **codec.decode(encoding, payload)}).decode() + "\n")
 
     clock = _LogClock()
     rt = Runtime(settings, session=session, clock=clock, live=False, sink=sink if fh else None)
+    try:
+        stats = feed_log(rt, clock, path, realtime=realtime)
+    except (ValueError, OSError, can.CanError) as e:
+        print(f"{path}: cannot read log: {e}", file=sys.stderr)
+        return 1
+    finally:
+        rt.stop()
+        if fh is not None:
+            fh.close()
+        if session is not None:
+            from .zenohio import close_session
+            close_session(session)
+    h = stats.pop("health")
+    counters = {n: src["counters"] for n, src in h["sources"].items()}
+    print(json.dumps({**stats, "cycles": h["cycle"]["cycles"], "missed": h["cycle"]["missed"],
+                      "sources": counters}), flush=True)
+    return 0
+
+
+def feed_log(rt: Runtime, clock: _LogClock, path: str, *, realtime: bool = False) -> dict[str, Any]:
+    """Dispatch every record of a CAN log to the runtime's buses, in log time."""
+    settings = rt.settings
     rt.start()
     by_channel: dict[str, str] = {}
     for name, cfg in settings.buses.items():
@@ -51,43 +72,27 @@ def replay(settings: Any, path: str, *, realtime: bool = False, out: str | None 
         if cfg.channel is not None:
             by_channel[str(cfg.channel)] = name
     only = next(iter(rt.buses.values())) if len(rt.buses) == 1 else None
-    unmapped = 0
-    records = 0
+    unmapped = records = 0
     health_period = 1.0 / settings.publish.health_rate_hz
     next_health = None
-    try:
-        reader = can.LogReader(path)
-        source = can.MessageSync(reader) if realtime else reader
-        for msg in source:
-            records += 1
-            t = msg.timestamp
-            clock.now = t
-            rt.trigger.poll(t)
-            bus = only if only is not None else rt.buses.get(by_channel.get(str(msg.channel), ""))
-            if bus is None:
-                unmapped += 1
-                continue
-            bus.dispatch(msg)
-            if next_health is None:
-                next_health = t + health_period
-            elif t >= next_health:
-                next_health += health_period
-                h = rt.health(t)
-                rt._emit("health", seq_payload=lambda seq: codec.encode_json({**h, "seq": seq}))
-        clock.now += settings.cycle.deadline_s
-        rt.trigger.poll(clock.now)           # flush the last incomplete cycle
-    except (ValueError, OSError, can.CanError) as e:
-        print(f"{path}: cannot read log: {e}", file=sys.stderr)
-        return 1
-    finally:
-        h = rt.health(clock.now)
-        rt.stop()
-        if fh is not None:
-            fh.close()
-        if session is not None:
-            from .zenohio import close_session
-            close_session(session)
-    counters = {n: src["counters"] for n, src in h["sources"].items()}
-    print(json.dumps({"records": records, "unmapped": unmapped, "cycles": h["cycle"]["cycles"],
-                      "missed": h["cycle"]["missed"], "sources": counters}), flush=True)
-    return 0
+    reader = can.LogReader(path)
+    source = can.MessageSync(reader) if realtime else reader
+    for msg in source:
+        records += 1
+        t = msg.timestamp
+        clock.now = t
+        rt.trigger.poll(t)
+        bus = only if only is not None else rt.buses.get(by_channel.get(str(msg.channel), ""))
+        if bus is None:
+            unmapped += 1
+            continue
+        bus.dispatch(msg)
+        if next_health is None:
+            next_health = t + health_period
+        elif t >= next_health:
+            next_health += health_period
+            h = rt.health(t)
+            rt._emit("health", seq_payload=lambda seq: codec.encode_json({**h, "seq": seq}))
+    clock.now += settings.cycle.deadline_s
+    rt.trigger.poll(clock.now)           # flush the last incomplete cycle
+    return {"records": records, "unmapped": unmapped, "health": rt.health(clock.now)}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from typing import Any, Callable
@@ -80,9 +81,15 @@ class Runtime:
         self.on_health: Callable[[dict], None] | None = None
         self.ready = False
         # buses ---------------------------------------------------------------------------
-        self.buses: dict[str, BusRunner] = {
-            name: BusRunner(name, (lambda n=name, c=cfg: bus_factory(n, c)), own_loop=live)
-            for name, cfg in s.buses.items()}
+        sync_bus = s.cycle.sync_bus or next((getattr(src.params, "bus", None) for src in s.sources
+                                             if getattr(src.params, "bus", None)), None)
+        self.buses: dict[str, BusRunner] = {}
+        for name, cfg in s.buses.items():
+            if name == sync_bus and s.cycle.sync_producer and cfg.interface in ("socketcan", "virtual"):
+                # hear our own SYNC (with its kernel timestamp) like any other node's
+                cfg = cfg.model_copy(update={"options": {**cfg.options, "receive_own_messages": True}})
+            self.buses[name] = BusRunner(name, (lambda n=name, c=cfg: bus_factory(n, c)), own_loop=live)
+        self._sync_task = None
         ctx = DriverContext(bus=self.buses.__getitem__, cycle_period_s=s.cycle.period_s,
                             clock=clock, config_dir=s.config_dir)
         # drivers and their state blocks ------------------------------------------------
@@ -106,10 +113,10 @@ class Runtime:
             d.bind(self.trigger.mark, bit)
             bit += len(names)
         self.cycle_input_names = [n for _, names in inputs for n in names]
-        sync_bus = s.cycle.sync_bus or next((getattr(src.params, "bus", None) for src in s.sources
-                                             if getattr(src.params, "bus", None)), None)
         if sync_bus in self.buses:
             self.buses[sync_bus].register(SYNC_ID, self._on_sync)
+            if s.cycle.sync_producer and live:
+                self.buses[sync_bus].on_open.append(self._start_sync)
         # estimators ----------------------------------------------------------------------
         joints = self.state.groups.get("joints")
         setup = SetupContext(robot=s.robot, config_dir=s.config_dir,
@@ -137,6 +144,10 @@ class Runtime:
         self._weights = [1 << i for i in range(64)]
         self._src_rates = [_Rate() for _ in self.drivers]
         self._cycle_rate = _Rate()
+        self.ros2 = s.publish.ros2
+        self._ros2_pubs: dict[str, Any] = {}
+        self._ros2_seq = 0
+        self._gid = os.urandom(16)           # this publisher's GID in the rmw_zenoh attachment
         self.streams = None
         self.meta_server = None
         self.token = None
@@ -158,6 +169,10 @@ class Runtime:
             self.meta_server = MetaServer(self.session, f"{self.prefix}/meta",
                                           lambda: codec.encode_json(self.meta()))
             self.token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
+            if self.ros2.enabled:
+                for e in self.estimators:
+                    self._ros2_pubs[e.name] = self.streams.raw_publisher(
+                        self.ros2_key(e.name), "application/cdr")
         if self.live:
             for b in self.buses.values():
                 try:
@@ -177,8 +192,23 @@ class Runtime:
             t.start()
             self._threads.append(t)
 
+    def _start_sync(self, bus: can.BusABC) -> None:
+        """SYNC producer: python-can periodic send (the kernel's BCM on SocketCAN)."""
+        if self._sync_task is not None:
+            try:
+                self._sync_task.stop()
+            except Exception:
+                pass
+        msg = can.Message(arbitration_id=SYNC_ID, data=b"", is_extended_id=False)
+        self._sync_task = bus.send_periodic(msg, self.settings.cycle.period_s)
+
     def stop(self) -> None:
         self._stop.set()
+        if self._sync_task is not None:
+            try:
+                self._sync_task.stop()
+            except Exception:
+                pass
         if self.live and hasattr(self, "timer"):
             self.timer.stop()
         for d in self.drivers:
@@ -195,6 +225,11 @@ class Runtime:
         if self.token is not None:
             try:
                 self.token.undeclare()
+            except Exception:
+                pass
+        for p in self._ros2_pubs.values():
+            try:
+                p.undeclare()
             except Exception:
                 pass
         if self.streams is not None:
@@ -261,9 +296,29 @@ class Runtime:
             self._emit(f"wrench/{e.name}", seq_payload=lambda seq: self.codecs[f"wrench/{e.name}"](
                 seq=seq, t=w_.t, force=w_.force, torque=w_.torque, cov=w_.cov,
                 p_contact=c_.p_contact, contact=c_.contact, valid=ok))
+            if self._ros2_pubs:
+                self._mirror_ros2(e.name, w_)
             self._emit(f"contact/{e.name}", seq_payload=lambda seq: self.codecs[f"contact/{e.name}"](
                 seq=seq, t=w_.t, p_contact=c_.p_contact, contact=c_.contact, threshold=c_.threshold,
                 direction=c_.direction, valid=ok and c_.valid))
+
+    def ros2_key(self, estimator: str) -> str:
+        """rmw_zenoh key of an estimator's WrenchStamped mirror (docs/topics.md)."""
+        r = self.ros2
+        topic = f"{r.topic_prefix or self.settings.robot}/wrench/{estimator}"
+        return codec.rmw_zenoh_key(r.domain_id, topic, codec.TYPE_HASH_NOT_SUPPORTED if r.humble
+                                   else codec.WRENCH_STAMPED_TYPE_HASH)
+
+    def _mirror_ros2(self, name: str, w: Any) -> None:
+        """The wrench as geometry_msgs/msg/WrenchStamped CDR, with the rmw_zenoh attachment."""
+        if not w.valid:
+            return                       # ROS 2 messages carry no validity: send only valid ones
+        self._ros2_seq += 1
+        try:
+            self._ros2_pubs[name].put(codec.wrench_stamped_cdr(w.t, w.frame, w.force, w.torque),
+                                      attachment=codec.rmw_zenoh_attachment(self._ros2_seq, w.t, self._gid))
+        except Exception as e:
+            log.debug("ros2 mirror: %s", e)
 
     def _emit(self, name: str, *, seq_payload: Callable[[int], bytes]) -> None:
         seq = self.seq[name]

@@ -35,8 +35,9 @@ class BusConfig(_Strict):
 
 class ZenohSettings(_Strict):
     mode: Literal["peer", "client", "router"] = "peer"
-    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    connect: list[str] = Field(default_factory=list)
+    listen: list[str] | None = Field(None, description="default tcp/127.0.0.1:7447, or the "
+                                                       "config_file's endpoints")
+    connect: list[str] | None = Field(None, description="default none, or the config_file's")
     multicast_scouting: bool = False
     config_file: str | None = Field(None, description="Zenoh JSON5 file (TLS, auth, access control); "
                                                       "the keys above override it")

@@ -41,11 +41,17 @@ def build_config(zs: ZenohSettings | None = None, *, listen: list[str] | None = 
         cfg = zenoh.Config()
     mode = zs.mode if role == "daemon" else ("client" if zs.mode == "client" else "peer")
     cfg.insert_json5("mode", json.dumps(mode))
+    # the daemon's endpoints: command line, then config keys, then the JSON5 file, then defaults
+    daemon_listen = listen if listen is not None else zs.listen
+    if daemon_listen is None:
+        daemon_listen = _endpoints(cfg, "listen") if zs.config_file else [DEFAULT_ENDPOINT]
     if role == "daemon":
-        lst = listen if listen is not None else zs.listen
+        lst = daemon_listen
         con = connect if connect is not None else zs.connect
+        if con is None:
+            con = _endpoints(cfg, "connect") if zs.config_file else []
     else:
-        con = connect if connect is not None else (listen or zs.listen) + zs.connect
+        con = connect if connect is not None else list(daemon_listen) + list(zs.connect or [])
         lst = ["tcp/127.0.0.1:0"] if role == "sim" and mode == "peer" else []
     cfg.insert_json5("listen/endpoints", json.dumps(lst))
     cfg.insert_json5("connect/endpoints", json.dumps(con))
@@ -54,6 +60,16 @@ def build_config(zs: ZenohSettings | None = None, *, listen: list[str] | None = 
         # tools start before or after the daemon: keep retrying the connection
         cfg.insert_json5("connect/timeout_ms", "-1" if mode == "peer" else "0")
     return cfg
+
+
+def _endpoints(cfg: zenoh.Config, which: str) -> list[str]:
+    try:
+        v = json.loads(cfg.get_json(f"{which}/endpoints"))
+    except Exception:
+        return []
+    if isinstance(v, dict):          # per-mode form {"peer": [...], "router": [...]}
+        v = v.get("peer") or next(iter(v.values()), [])
+    return list(v or [])
 
 
 class Streams:

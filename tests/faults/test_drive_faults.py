@@ -66,8 +66,9 @@ def _node(h, name):
 def test_heartbeat_loss_is_reported_and_invalidates(rig):
     rig.emu.heartbeat_enabled = False
     t0 = time.time()
-    h = rig.wait(lambda h: _node(h, "joint1")["state"] == "error", 2 * 0.35 + 0.5, "heartbeat error")
-    assert "heartbeat missing" in _node(h, "joint1")["problems"]
+    h = rig.wait(lambda h: "heartbeat missing" in _node(h, "joint1")["problems"], 2 * 0.35 + 0.5,
+                 "heartbeat error")
+    assert _node(h, "joint1")["state"] == "error"
     assert time.time() - t0 < 2.0
     n = len(rig.samples)
     time.sleep(0.1)
@@ -126,3 +127,28 @@ def test_adapter_gone_is_recreated(rig):
     runner.bus.shutdown()          # like an unplugged USB adapter: the bus object is dead
     h = rig.wait(lambda h: h["sources"]["drives"]["counters"]["reconnects"] >= 1, 3, "reconnect")
     rig.wait(lambda h: h["state"] == "ok", 3, "data after reconnect")
+
+
+def test_daemon_as_sync_producer_with_following_drives():
+    """cycle.sync_producer: gatewayd sends SYNC (python-can periodic send); drives follow it."""
+    s = load_settings(CONFIG / "arm7.yaml")
+    s.cycle.sync_producer = True
+    s.sim.sync = "follow"
+    channel = f"syncprod-{time.time_ns()}"
+    virtual = lambda name, cfg: can.Bus(interface="virtual", channel=channel, **cfg.options)  # noqa: E731
+    rt = Runtime(s, session=None, bus_factory=virtual)
+    sim = Simulator(s, lambda n, c: can.Bus(interface="virtual", channel=channel))
+    sim.start()
+    rt.start()
+    try:
+        deadline = time.time() + 10
+        while time.time() < deadline and rt.health()["state"] != "ok":
+            time.sleep(0.05)
+        h = rt.health()
+        assert h["state"] == "ok", h["sources"]["drives"]
+        time.sleep(0.5)
+        assert rt.trigger.sync_count > 200          # our own SYNCs open the cycles
+        assert sim.emulators[0].cycles > 200        # the emulated drives answered them
+    finally:
+        sim.stop()
+        rt.stop()

@@ -1,0 +1,78 @@
+"""``gatewayd calibrate``: identify an estimator's noise model from recorded free-motion data.
+
+The log (e.g. from ``gatewayd run --record free.log`` while the robot moves freely, without
+contact) is replayed through the configured drivers exactly as the daemon would decode it; the
+valid joint samples go to :func:`gatewayd.estimators.calibration.calibrate` (Wahrburg eqs. 13,
+14, 16): Q_q̇, the friction-model error variances at standstill and moving, and β per joint.
+The result is written as a config fragment (the estimator's entry with updated params).
+"""
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import numpy as np
+import yaml
+
+from .estimators.calibration import calibrate
+from .estimators.model import load_model
+from .replay import _LogClock, feed_log
+from .runtime import Runtime
+
+
+def record_joints(settings: Any, path: str) -> dict[str, np.ndarray]:
+    """(t, q, dq, tau) of every valid cycle of a CAN log, through the configured drivers."""
+    clock = _LogClock()
+    rows: list[tuple] = []
+    rt_box: list[Runtime] = []
+
+    def sink(key: str, encoding: str, payload: bytes) -> None:
+        if not key.endswith("/joints"):
+            return
+        g = rt_box[0].state.groups["joints"]
+        if g.fresh(clock.now).all():
+            v = g.values
+            rows.append((g.newest(), v["q"].copy(), v["dq"].copy(), v["tau"].copy()))
+
+    quiet = settings.model_copy(update={"estimators": []})
+    rt = Runtime(quiet, session=None, clock=clock, live=False, sink=sink)
+    rt_box.append(rt)
+    try:
+        feed_log(rt, clock, path)
+    finally:
+        rt.stop()
+    if not rows:
+        raise ValueError(f"{path}: no valid joint samples")
+    t = np.array([r[0] for r in rows])
+    return {"t": t, "q": np.array([r[1] for r in rows]), "dq": np.array([r[2] for r in rows]),
+            "tau": np.array([r[3] for r in rows]), "names": list(rt.state.groups["joints"].names)}
+
+
+def cmd_calibrate(settings: Any, log_path: str, estimator: str | None, out: str | None,
+                  refit: bool = False) -> int:
+    cands = [e for e in settings.estimators if estimator in (None, e.name)]
+    cands = [e for e in cands if hasattr(e.params, "friction")]
+    if not cands:
+        print(f"{settings.path}: no momentum estimator {estimator or ''} to calibrate", file=sys.stderr)
+        return 2
+    est = cands[0]
+    data = record_joints(settings, log_path)
+    model = load_model(est.params.urdf, settings.config_dir)
+    if getattr(est.params, "armature", None) is not None:
+        from .estimators.friction import per_joint
+        model.armature = per_joint(est.params.armature, model.nv, "armature")
+    cal = calibrate(data["t"], data["q"], data["dq"], data["tau"], model, est.params.friction,
+                    refit=refit, joint_names=data["names"])
+    print(cal.report(), file=sys.stderr)
+    params = est.params.model_dump(mode="json", exclude_none=True)
+    params.update(cal.to_config())
+    fragment = {"estimators": [{"name": est.name, "type": est.type, **params}]}
+    text = (f"# gatewayd calibrate: {len(data['t'])} free-motion samples of {log_path}\n"
+            + yaml.safe_dump(fragment, sort_keys=False, default_flow_style=None))
+    if out:
+        with open(out, "w") as fh:
+            fh.write(text)
+        print(f"wrote {out}", file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+    return 0
