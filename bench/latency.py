@@ -441,33 +441,34 @@ def _health_delta(buf: list, i0: int, i1: int) -> dict | None:
 def _report(r: dict, prefix: str) -> None:
     print(f"end-to-end latency — {Path(r['config']).name}, window {r['window_s']:.1f} s"
           f"{' (interrupted)' if r['interrupted'] else ''}, {r['cpus']} CPUs; "
-          f"latency = subscriber rx − sample t (valid samples)")
-    print(f"{'key':26s} {'samples':>8s} {'rate Hz':>8s} {'valid':>6s} {'lost':>6s} {'p50 ms':>7s} "
-          f"{'p90 ms':>7s} {'p99 ms':>7s} {'p99.9':>7s} {'max ms':>7s} {'>1ms':>6s}")
+          f"latency = subscriber rx − sample t")
+    print(f"{'key':22s} {'samples':>7s} {'rate Hz':>7s} {'valid':>6s} {'lost':>6s}  {'over':5s} "
+          f"{'p50 ms':>7s} {'p90 ms':>7s} {'p99 ms':>7s} {'p99.9':>7s} {'max ms':>7s} {'>1ms':>6s}")
     for k, v in r["keys"].items():
-        lat = v.get("valid")
+        name = f"{prefix}/{k}"
         if not v["samples"]:
-            print(f"{prefix + '/' + k:26s} no samples")
+            print(f"{name:22s} no samples")
             continue
         lost = f"{100 * v.get('lost_fraction', 0):5.2f}%"
-        if lat is None:
-            print(f"{prefix + '/' + k:26s} {v['samples']:8d} {v['rate_hz']:8.1f} "
-                  f"{100 * v['valid_fraction']:5.1f}% {lost} (no valid samples)")
-            continue
-        print(f"{prefix + '/' + k:26s} {v['samples']:8d} {v['rate_hz']:8.1f} "
-              f"{100 * v['valid_fraction']:5.1f}% {lost} {lat['p50_ms']:7.3f} {lat['p90_ms']:7.3f} "
-              f"{lat['p99_ms']:7.3f} {lat['p999_ms']:7.3f} {lat['max_ms']:7.2f} "
-              f"{100 * lat['over_1ms']:5.2f}%")
+        head = f"{name:22s} {v['samples']:7d} {v['rate_hz']:7.1f} {100 * v['valid_fraction']:5.1f}% {lost}"
+        for which in ("all", "valid"):
+            lat = v.get(which)
+            if lat is None:
+                print(f"{head}  {which:5s} (none)")
+            else:
+                print(f"{head}  {which:5s} {lat['p50_ms']:7.3f} {lat['p90_ms']:7.3f} {lat['p99_ms']:7.3f} "
+                      f"{lat['p999_ms']:7.3f} {lat['max_ms']:7.2f} {100 * lat['over_1ms']:5.2f}%")
+            head = " " * len(head)
     for k, v in r["keys"].items():
-        lat = v.get("valid")
+        lat = v.get("all")
         if lat:
             ok = lat["p50_ms"] <= TARGET_P50_MS and lat["p99_ms"] <= TARGET_P99_MS
-            print(f"  {k}: p50 {lat['p50_ms']:.3f} ms (≤ {TARGET_P50_MS}), p99 {lat['p99_ms']:.3f} ms "
-                  f"(≤ {TARGET_P99_MS}): {'met' if ok else 'NOT met'}"
-                  f"{'' if k.startswith('wrench/') else '  [SPEC target is for wrench; shown for reference]'}")
+            note = "" if k.startswith("wrench/") else "  [SPEC's target is for wrench; for reference]"
+            print(f"  {k} (all samples): p50 {lat['p50_ms']:.3f} ms (≤ {TARGET_P50_MS}), p99 "
+                  f"{lat['p99_ms']:.3f} ms (≤ {TARGET_P99_MS}): {'met' if ok else 'NOT met'}{note}")
     if not any(k.startswith("wrench/") for k in r["keys"]):
-        print("  (config has no estimators: no wrench stream; the joints stream is the daemon's "
-              "whole cycle path minus estimation)")
+        print("  (no wrench key: the config has no estimators; joints is the whole cycle path "
+              "minus estimation)")
     rss = r["daemon_rss_kb"]
     fmt = lambda x: "n/a" if x is None else f"{x:.1f}"   # noqa: E731
     print(f"daemon CPU {fmt(r['daemon_cpu_pct'])} % of one core (user {fmt(r['daemon_cpu_user_pct'])}, "
