@@ -422,10 +422,29 @@ def main(argv: list[str] | None = None) -> int:
           f"{'met' if main_r['best'] >= 20 else 'NOT met'} ({main_r['best']:.1f}×)")
     print(f"sanity: {check}")
     if args.json:
+        co = summ["canopen +.raw"]
+        summary = [
+            _row("gatewayd decode (handlers), median", h["median_fps"], "frames/s", "≥ 100000",
+                 h["median_fps"] >= 1e5),
+            _row("gatewayd decode (BusRunner.dispatch), median", d["median_fps"], "frames/s"),
+            _row("canopen PDO map + .raw, median", co["median_fps"], "frames/s"),
+            _row("ratio canopen/gatewayd handlers, best/best", main_r["best"], "×", "≥ 20",
+                 main_r["best"] >= 20),
+            _row("ratio canopen/gatewayd handlers, median of reps", main_r["median"], "×", "≥ 20",
+                 main_r["median"] >= 20),
+            _row("gatewayd update() per cycle, median", upd_med / 1e3, "µs"),
+        ]
         Path(args.json).write_text(json.dumps({
-            "paths": summ, "update_us": {"best": upd_best / 1e3, "median": upd_med / 1e3},
+            "summary": summary, "paths": summ,
+            "update_us": {"best": upd_best / 1e3, "median": upd_med / 1e3},
             "ratios": rat, "pin": pin, "frames_per_rep": n_frames, "sanity": check}, indent=2))
     return 0
+
+
+def _row(metric: str, value: float, unit: str, target: str | None = None,
+         met: bool | None = None) -> dict:
+    """A summary row for bench/run_all.py."""
+    return {"metric": metric, "value": value, "unit": unit, "target": target, "met": met}
 
 
 def _sanity(drv, co_maps, cycles) -> str:

@@ -69,16 +69,31 @@ def _die_with_parent() -> None:
         pass
 
 
+def set_fifo(prio: int | None) -> str | None:
+    """SCHED_FIFO for the calling thread (threads it creates later inherit it); None: leave."""
+    if prio is None:
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        return None
+    except (OSError, AttributeError) as e:
+        return f"SCHED_FIFO {prio} refused: {e}"
+
+
 class Child:
     """A gatewayd subprocess in its own session, output to a log file, stopped with SIGTERM."""
 
-    def __init__(self, name: str, args: list[str], log: Path):
+    def __init__(self, name: str, args: list[str], log: Path, fifo: int | None = None):
         self.name = name
         self.log_path = log
         self._log = open(log, "wb")
+
+        def pre() -> None:
+            _die_with_parent()
+            set_fifo(fifo)
         self.p = subprocess.Popen([sys.executable, "-m", "gatewayd.cli", *args], cwd=ROOT,
                                   stdout=self._log, stderr=subprocess.STDOUT,
-                                  start_new_session=True, preexec_fn=_die_with_parent)
+                                  start_new_session=True, preexec_fn=pre)
         self.pid = self.p.pid
 
     def alive(self) -> bool:
@@ -138,6 +153,23 @@ def rss_kb(pid: int) -> int | None:
     return None
 
 
+def machine_cpu() -> tuple[float, float] | None:
+    """(busy, total) jiffies of all CPUs, from /proc/stat."""
+    try:
+        v = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    except (OSError, ValueError, IndexError):
+        return None
+    idle = v[3] + (v[4] if len(v) > 4 else 0)          # idle + iowait
+    return float(sum(v) - idle), float(sum(v))
+
+
+def loadavg() -> str:
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        return "n/a"
+
+
 def self_cpu_seconds() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
@@ -147,11 +179,17 @@ def self_cpu_seconds() -> float:
 # config
 # --------------------------------------------------------------------------------------------
 
-def derive_config(src: Path, tmp: Path, zport: int) -> tuple[Path, list[str], dict]:
-    """Temp copy of ``src``: every bus on its own udp_multicast group/port, Zenoh on ``zport``.
-    Returns the path, the matching ``--bus`` overrides, and the raw config data."""
+def derive_config(src: Path, tmp: Path, zport: int, *, realtime_priority: int | None = None,
+                  cpu_affinity: list[int] | None = None) -> tuple[Path, list[str], dict]:
+    """Temp copy of ``src``: every bus on its own udp_multicast group/port, Zenoh on ``zport``
+    (and optionally the daemon's ``runtime`` scheduling keys). Returns the path, the matching
+    ``--bus`` overrides, and the raw config data."""
     import yaml
     data = yaml.safe_load(src.read_text())
+    if realtime_priority is not None:
+        data.setdefault("runtime", {})["realtime_priority"] = realtime_priority
+    if cpu_affinity is not None:
+        data.setdefault("runtime", {})["cpu_affinity"] = cpu_affinity
     overrides = []
     for name, bus in (data.get("buses") or {}).items():
         group = f"239.74.{random.randint(1, 254)}.{random.randint(1, 254)}"
@@ -244,6 +282,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated keys under the prefix (default: joints + wrench/<name> "
                          "of every estimator)")
     ap.add_argument("--startup-timeout", type=float, default=45.0, help="s to wait for the first sample")
+    ap.add_argument("--realtime-priority", type=int, default=None, metavar="PRIO",
+                    help="set runtime.realtime_priority (SCHED_FIFO) for the daemon in the temp config")
+    ap.add_argument("--rt-all", type=int, default=None, metavar="PRIO",
+                    help="SCHED_FIFO PRIO for the simulator and this subscriber too (and the daemon, "
+                         "unless --realtime-priority is given): shields the measurement from other "
+                         "load on a shared machine")
+    ap.add_argument("--cpu-affinity", default=None, metavar="CPUS",
+                    help="set runtime.cpu_affinity for the daemon, e.g. 1 or 0,1")
     ap.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     ap.add_argument("--keep", action="store_true", help="keep the temp directory (config, logs)")
     args = ap.parse_args(argv)
@@ -258,7 +304,11 @@ def main(argv: list[str] | None = None) -> int:
     tmpdir = tempfile.TemporaryDirectory(prefix="gatewayd-bench-")
     tmp = Path(tmpdir.name)
     zport = free_port()
-    cfg, bus_overrides, _ = derive_config(src_cfg, tmp, zport)
+    if args.rt_all is not None and args.realtime_priority is None:
+        args.realtime_priority = args.rt_all
+    affinity = ([int(c) for c in args.cpu_affinity.split(",")] if args.cpu_affinity else None)
+    cfg, bus_overrides, _ = derive_config(src_cfg, tmp, zport, realtime_priority=args.realtime_priority,
+                                          cpu_affinity=affinity)
     endpoint = f"tcp/127.0.0.1:{zport}"
     bus_args = [a for o in bus_overrides for a in ("--bus", o)]
 
@@ -279,10 +329,13 @@ def main(argv: list[str] | None = None) -> int:
         children.append(daemon)
         sim_limit = args.startup_timeout + args.warmup + args.duration + 30
         sim = Child("sim", ["sim", "-c", str(cfg), *bus_args, "--connect", endpoint,
-                            "--duration", f"{sim_limit:.0f}"], tmp / "sim.log")
+                            "--duration", f"{sim_limit:.0f}"], tmp / "sim.log", fifo=args.rt_all)
         children.append(sim)
 
         import zenoh
+        rt_note = set_fifo(args.rt_all)        # before zenoh.open: its threads inherit it
+        if rt_note:
+            print(f"note: {rt_note}", file=sys.stderr)
         _wait_listening(zport, args.startup_timeout, daemon)
         zc = zenoh.Config()
         zc.insert_json5("mode", '"peer"')
@@ -326,6 +379,7 @@ def main(argv: list[str] | None = None) -> int:
         x0 = ctx_switches(daemon.pid)
         r0 = rss_kb(daemon.pid)
         s0 = self_cpu_seconds()
+        m0, la0 = machine_cpu(), loadavg()
         t0 = time.monotonic()
         end = t0 + args.duration
         try:
@@ -343,6 +397,12 @@ def main(argv: list[str] | None = None) -> int:
         x1 = ctx_switches(daemon.pid)
         r1 = rss_kb(daemon.pid)
         s1 = self_cpu_seconds()
+        m1, la1 = machine_cpu(), loadavg()
+        if args.rt_all is not None:
+            try:                                # analysis at normal priority
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass
         window = t1 - t0
 
         # stop receiving before analysing (the callbacks keep appending otherwise)
@@ -366,17 +426,22 @@ def main(argv: list[str] | None = None) -> int:
                 return 100.0 * (sum(b) - sum(a)) / window
             return 100.0 * (b[part] - a[part]) / window
         result = {"config": str(src_cfg), "window_s": window, "interrupted": interrupted,
+                  "daemon_sched": _sched_of(daemon.pid), "sim_sched": _sched_of(sim.pid),
+                  "bench_sched": _sched_of(os.getpid()), "daemon_log_warnings": _warnings(daemon),
                   "keys": per_key, "daemon_cpu_pct": pct("daemon"),
                   "daemon_cpu_user_pct": pct("daemon", 0), "daemon_cpu_sys_pct": pct("daemon", 1),
                   "daemon_ctx_switches_per_s": None if x0 is None or x1 is None else (x1 - x0) / window,
                   "sim_cpu_pct": pct("sim"),
                   "bench_cpu_pct": 100.0 * (s1 - s0) / window,
+                  "machine_busy_pct": (None if m0 is None or m1 is None or m1[1] == m0[1] else
+                                       100.0 * (m1[0] - m0[0]) / (m1[1] - m0[1])),
+                  "loadavg": [la0, la1],
                   "daemon_rss_kb": {"start": r0, "end": r1,
                                     "growth": None if r0 is None or r1 is None else r1 - r0},
                   "health": health, "cpus": os.cpu_count()}
         _report(result, prefix)
         if args.json:
-            Path(args.json).write_text(json.dumps(result, indent=2))
+            Path(args.json).write_text(json.dumps({"summary": _summary(result), **result}, indent=2))
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
@@ -405,6 +470,57 @@ def main(argv: list[str] | None = None) -> int:
         else:
             tmpdir.cleanup()
     return 0
+
+
+def _sched_of(pid: int) -> str:
+    """Scheduling policy/priority of the daemon's threads (e.g. "SCHED_OTHER" or "SCHED_FIFO 50")."""
+    names = {getattr(os, n): n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH",
+                                         "SCHED_IDLE") if hasattr(os, n)}
+    seen = set()
+    try:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            tid = int(task.name)
+            pol = os.sched_getscheduler(tid)
+            prio = os.sched_getparam(tid).sched_priority
+            seen.add(names.get(pol, str(pol)) + (f" {prio}" if prio else ""))
+    except (OSError, ValueError):
+        pass
+    return ", ".join(sorted(seen)) or "n/a"
+
+
+def _warnings(c: Child) -> list[str]:
+    try:
+        return [ln for ln in c.log_path.read_text(errors="replace").splitlines()
+                if ln.startswith(("WARNING", "ERROR", "CRITICAL"))][:20]
+    except OSError:
+        return []
+
+
+def _summary(r: dict) -> list[dict]:
+    """Rows for bench/run_all.py: metric, value, unit, target, met."""
+    def row(metric, value, unit, target=None, met=None):
+        return {"metric": metric, "value": value, "unit": unit, "target": target, "met": met}
+    rows = []
+    for k, v in r["keys"].items():
+        lat = v.get("all")
+        if lat is None:
+            rows.append(row(f"{k}: samples", v["samples"], ""))
+            continue
+        spec = k.startswith("wrench/")
+        rows += [row(f"{k} latency p50", lat["p50_ms"], "ms", f"≤ {TARGET_P50_MS}" if spec else None,
+                     lat["p50_ms"] <= TARGET_P50_MS if spec else None),
+                 row(f"{k} latency p99", lat["p99_ms"], "ms", f"≤ {TARGET_P99_MS}" if spec else None,
+                     lat["p99_ms"] <= TARGET_P99_MS if spec else None),
+                 row(f"{k} latency max", lat["max_ms"], "ms"),
+                 row(f"{k} rate / valid", v["rate_hz"], f"Hz, {100 * v['valid_fraction']:.1f} % valid")]
+    cpu = r["daemon_cpu_pct"]
+    rows.append(row("daemon CPU", cpu, "% of a core", "≤ 35 (whole daemon, all estimators)",
+                    None if cpu is None else cpu <= 35))
+    g = r["daemon_rss_kb"]["growth"]
+    rows.append(row(f"daemon RSS growth over {r['window_s']:.0f} s", None if g is None else g / 1024,
+                    "MiB", "< 2 MB over 10 min"))
+    rows.append(row("machine busy (all CPUs)", r["machine_busy_pct"], "%"))
+    return rows
 
 
 def _wait_listening(port: int, timeout: float, daemon: Child) -> None:
@@ -469,13 +585,23 @@ def _report(r: dict, prefix: str) -> None:
     if not any(k.startswith("wrench/") for k in r["keys"]):
         print("  (no wrench key: the config has no estimators; joints is the whole cycle path "
               "minus estimation)")
+    print(f"scheduling: daemon threads {r['daemon_sched']}; sim {r['sim_sched']}; "
+          f"subscriber {r['bench_sched']}")
+    for w in r["daemon_log_warnings"]:
+        print(f"  daemon log: {w}")
     rss = r["daemon_rss_kb"]
     fmt = lambda x: "n/a" if x is None else f"{x:.1f}"   # noqa: E731
     print(f"daemon CPU {fmt(r['daemon_cpu_pct'])} % of one core (user {fmt(r['daemon_cpu_user_pct'])}, "
           f"sys {fmt(r['daemon_cpu_sys_pct'])}; {fmt(r['daemon_ctx_switches_per_s'])} context "
           f"switches/s; SPEC whole-daemon budget ≤ 35 %)")
     print(f"other CPU: sim {fmt(r['sim_cpu_pct'])} %, this subscriber {fmt(r['bench_cpu_pct'])} % "
-          f"(all on {r['cpus']} CPUs)")
+          f"(all on {r['cpus']} CPUs); whole machine {fmt(r['machine_busy_pct'])} % busy of all CPUs, "
+          f"load average {r['loadavg'][0]} → {r['loadavg'][1]}")
+    mine = sum(x or 0 for x in (r["daemon_cpu_pct"], r["sim_cpu_pct"], r["bench_cpu_pct"]))
+    if r["machine_busy_pct"] is not None:
+        others = r["machine_busy_pct"] * r["cpus"] - mine
+        print(f"  other processes on the machine: ≈ {max(others, 0):.0f} % of one core"
+              f"{'  (noisy: figures above are pessimistic)' if others > 30 else ''}")
     if rss["start"] is not None and rss["end"] is not None:
         print(f"daemon RSS {rss['start'] / 1024:.1f} → {rss['end'] / 1024:.1f} MiB "
               f"(growth {rss['growth'] / 1024:+.2f} MiB over {r['window_s']:.0f} s; SPEC: < 2 MB over 10 min)")

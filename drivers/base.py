@@ -76,6 +76,16 @@ class Driver(ABC):
     def health(self, now: float) -> dict[str, Any]:
         """{"state", "counters", ...} for the health stream."""
 
+    def streams(self) -> dict[str, Any]:
+        """Extra streams this driver publishes each cycle: ``{name: codec}`` (gatewayd.codec),
+        e.g. ``{"fbg/peaks": PeaksCodec()}``; keys become ``<prefix>/<name>``."""
+        return {}
+
+    def stream_values(self, now: float) -> dict[str, dict[str, Any]]:
+        """Keyword arguments (all but ``seq``) of each stream's codec for this cycle; omit a
+        stream to publish nothing for it this cycle."""
+        return {}
+
     def has_data(self) -> bool:
         """True once every device of this source has delivered data (gates READY=1)."""
         return True

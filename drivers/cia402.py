@@ -214,6 +214,14 @@ class Cia402Driver(Driver):
         self._stamp = np.full(n, -np.inf)
         self._ok = np.zeros(n, bool)
 
+    @classmethod
+    def make_emulator(cls, params: Cia402Params, bus: Any, plant: Any, sim: Any, cycle_period_s: float,
+                      *, joint_offset: int = 0, may_step: bool = True):
+        from .cia402_emulator import Cia402Emulator
+        return Cia402Emulator(bus, params.nodes, plant, period_s=cycle_period_s, sync=sim.sync,
+                              heartbeat_s=sim.heartbeat_ms * 1e-3, joint_offset=joint_offset,
+                              steps_plant=may_step)
+
     # -- set-up ----------------------------------------------------------------------------
     def signals(self) -> list[SignalSpec]:
         return [SignalSpec("joints", [n.name for n in self.params.nodes], JOINT_FIELDS, self.max_age_s)]

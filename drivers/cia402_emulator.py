@@ -96,19 +96,26 @@ class EmulatedDrive:
 
 
 class Cia402Emulator:
-    """Drives of one bus, fed by a plant exposing ``step()``, ``q_meas``, ``dq_meas``, ``tau_joint_meas``."""
+    """Drives of one bus, fed by a plant exposing ``step()``, ``q_meas``, ``dq_meas``, ``tau_joint_meas``.
+
+    With ``steps_plant`` (the first CiA 402 emulator of a simulation) each SYNC advances the plant
+    and then calls ``after_step(t, plant)``; a second emulator on another bus only sends what
+    the plant shows when its own SYNC comes.
+    """
 
     def __init__(self, bus: can.BusABC, nodes: list[NodeParams], plant: Any, *, period_s: float,
                  sync: str = "produce", heartbeat_s: float = 0.1,
-                 on_step: Callable[[float, Any], None] | None = None, joint_offset: int = 0):
+                 on_step: Callable[[float, Any], None] | None = None, joint_offset: int = 0,
+                 steps_plant: bool = True):
         self.bus = bus
+        self.steps_plant = steps_plant
+        self.after_step = on_step
         self.joint_offset = joint_offset
         self.drives = [EmulatedDrive(n) for n in nodes]
         self.plant = plant
         self.period_s = period_s
         self.sync_mode = sync
         self.heartbeat_s = heartbeat_s
-        self.on_step = on_step
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._next_hb = 0.0
@@ -140,19 +147,23 @@ class Cia402Emulator:
     def cycle(self, now: float, *, sync_sent: bool) -> None:
         """One SYNC period: step the plant, send the TPDOs, heartbeats when due."""
         with self._lock:
-            self.plant.step()
+            if self.steps_plant:
+                self.plant.step()
             q, dq, tau = self.plant.q_meas, self.plant.dq_meas, self.plant.tau_joint_meas
             for j, d in enumerate(self.drives, start=self.joint_offset):
                 for m in d.frames(float(q[j]), float(dq[j]), float(tau[j]), now, sync=sync_sent):
                     self._send(m)
             self.cycles += 1
-            if self.on_step is not None:
-                self.on_step(now, self.plant)
+            if self.steps_plant and self.after_step is not None:
+                self.after_step(now, self.plant)
         if self.heartbeat_enabled and now >= self._next_hb:
             self._next_hb = now + self.heartbeat_s
             for d in self.drives:
                 self._send(can.Message(arbitration_id=HEARTBEAT_BASE + d.node_id, data=[d.nmt],
                                        is_extended_id=False))
+
+    def on_step(self, t: float, plant: Any) -> None:
+        """Nothing to do between SYNCs: TPDOs go out when a SYNC comes."""
 
     def _sync_loop(self) -> None:
         period_ns = int(self.period_s * 1e9)

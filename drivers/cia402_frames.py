@@ -15,6 +15,15 @@ HEARTBEAT_BASE = 0x700
 NMT_ID = 0x000
 TPDO_BASE = (0x180, 0x280, 0x380, 0x480)
 RPDO_BASE = (0x200, 0x300, 0x400, 0x500)
+SDO_RESPONSE_BASE = 0x580      # server → client (0x580 + node)
+SDO_REQUEST_BASE = 0x600       # client → server (0x600 + node)
+
+# PDO communication / mapping objects (CiA 301)
+TPDO_COMM_BASE = 0x1800        # 0x1800 + k: :01 COB-ID, :02 transmission type, :03 inhibit, :05 event timer
+TPDO_MAP_BASE = 0x1A00         # 0x1A00 + k: :00 number of entries, :01.. index<<16 | sub<<8 | bits
+PDO_COB_INVALID = 1 << 31      # bit 31 of 0x18xx:01: PDO does not exist / is not valid
+PDO_COB_NO_RTR = 1 << 30       # bit 30: no RTR allowed on this PDO
+HEARTBEAT_PRODUCER = 0x1017    # u16, ms
 
 # NMT commands and heartbeat states (CiA 301)
 NMT_START, NMT_STOP, NMT_PREOP, NMT_RESET_NODE, NMT_RESET_COMM = 0x01, 0x02, 0x80, 0x81, 0x82
@@ -27,6 +36,7 @@ ERROR_REGISTER_BITS = ("generic", "current", "voltage", "temperature", "communic
                        "profile", "reserved", "manufacturer")
 
 _FMT_BITS = {"b": 8, "B": 8, "h": 16, "H": 16, "i": 32, "I": 32}
+_BITS_FMT = {8: "b", 16: "h", 32: "i"}     # objects outside the vocabulary: signed, by size
 
 
 @dataclass(frozen=True)
@@ -118,6 +128,30 @@ def tpdo_cob_id(number: int, node_id: int) -> int:
     return TPDO_BASE[number - 1] + node_id
 
 
+def split_mapping_entry(entry: int) -> tuple[int, int, int]:
+    """(index, sub-index, bit length) of a 32-bit PDO mapping entry."""
+    return entry >> 16 & 0xFFFF, entry >> 8 & 0xFF, entry & 0xFF
+
+
+def object_for_entry(profile: str, entry: int) -> OdObject:
+    """The mapped object of a PDO mapping entry: the profile's vocabulary entry when it is one
+    (same index, sub-index and size), else an ``other`` object of the entry's size (8/16/32 bit,
+    decoded signed). Raises ValueError for sizes a byte-aligned layout cannot hold."""
+    index, sub, bits = split_mapping_entry(entry)
+    for o in PROFILES[profile].values():
+        if (o.index, o.sub) == (index, sub) and o.bits == bits:
+            return o
+    fmt = _BITS_FMT.get(bits)
+    if fmt is None:
+        raise ValueError(f"mapping entry 0x{entry:08X}: {bits}-bit objects are not supported")
+    return OdObject(f"0x{index:04X}:{sub:02X}", index, sub, fmt, "other")
+
+
+def layout_from_mapping(profile: str, cob_id: int, entries: list[int]) -> PdoLayout:
+    """Compile the layout of a PDO from its mapping entries (as read from 0x1Axx)."""
+    return compile_layout(cob_id, [object_for_entry(profile, e) for e in entries])
+
+
 # -- statusword (CiA 402 state machine) ------------------------------------------------------
 def statusword_state(sw: int) -> str:
     if sw & 0x4F == 0x08:
@@ -147,6 +181,27 @@ def parse_emcy(data: bytes) -> tuple[int, int, bytes]:
 
 def encode_emcy(code: int, register: int, manufacturer: bytes = b"\0" * 5) -> bytes:
     return EMCY.pack(code, register, manufacturer)
+
+
+#: CiA 301 emergency error code classes: (code, mask, description), most specific first
+EMCY_CLASSES = (
+    (0x0000, 0xFF00, "error reset / no error"), (0x1000, 0xFF00, "generic error"),
+    (0x2000, 0xF000, "current"), (0x3000, 0xF000, "voltage"), (0x4000, 0xF000, "temperature"),
+    (0x5000, 0xFF00, "device hardware"), (0x6000, 0xF000, "device software"),
+    (0x7000, 0xFF00, "additional modules"), (0x8110, 0xFFFF, "CAN overrun"),
+    (0x8120, 0xFFFF, "CAN error passive"), (0x8130, 0xFFFF, "life guard / heartbeat error"),
+    (0x8140, 0xFFFF, "recovered from bus off"), (0x8200, 0xFF00, "protocol error"),
+    (0x8000, 0xF000, "monitoring"), (0x9000, 0xFF00, "external error"),
+    (0xF000, 0xFF00, "additional functions"), (0xFF00, 0xFF00, "device specific"),
+)
+
+
+def emcy_description(code: int) -> str:
+    """The CiA 301 class of an emergency error code (e.g. 0x2310 → "current")."""
+    for c, mask, text in EMCY_CLASSES:
+        if code & mask == c:
+            return text
+    return "unknown"
 
 
 def error_register_names(register: int) -> list[str]:

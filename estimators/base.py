@@ -81,6 +81,11 @@ class Estimator(ABC):
     def step(self, t: float, inputs: Mapping[str, Any], valid: bool) -> EstimatorOutput:
         """Advance by one cycle with the inputs of time ``t``; ``valid`` is False if any input is stale."""
 
+    def extra_streams(self) -> dict[str, Any]:
+        """Streams besides wrench/contact: ``{name: codec}``; ``step`` puts their codec keyword
+        arguments (all but ``seq``) in ``EstimatorOutput.extra["streams"][name]``."""
+        return {}
+
     def reset(self) -> None:  # pragma: no cover - optional
         """Forget the filter state (called after an input outage)."""
 

@@ -38,8 +38,19 @@ def default_bus_factory(name: str, cfg: BusConfig) -> can.BusABC:
                     receive_buffer=cfg.receive_buffer, options=cfg.options)
 
 
+#: signal groups published as streams: group → (stream, codec class, fields, has valid_mask)
+GROUP_CODECS = {
+    "joints": ("joints", codec.JointsCodec, ("q", "dq", "tau", "current"), True),
+    "pressures": ("pressures", codec.PressuresCodec, ("p",), False),
+}
+
+
 class GroupView(dict):
-    """A signal group's field arrays, by key or attribute (``v["q"]`` or ``v.q``)."""
+    """A signal group's field arrays, by key or attribute (``v["q"]`` or ``v.q``); ``names``."""
+
+    def __init__(self, values: dict, names: list[str] | None = None):
+        super().__init__(values)
+        self.names = names or []
 
     def __getattr__(self, k: str) -> Any:
         try:
@@ -132,13 +143,22 @@ class Runtime:
         self.codecs: dict[str, Any] = {}
         self.encodings: dict[str, str] = {}
         for gname, g in self.state.groups.items():
-            if gname == "joints":
-                self._add_stream("joints", codec.JointsCodec(len(g), g.names))
+            if gname in GROUP_CODECS:
+                self._add_stream(GROUP_CODECS[gname][0], GROUP_CODECS[gname][1](len(g), g.names))
+        self._driver_streams: list[list[str]] = []
+        for d in self.drivers:
+            names = []
+            for sname, c in d.streams().items():
+                self._add_stream(sname, c)
+                names.append(sname)
+            self._driver_streams.append(names)
         for e in self.estimators:
             frame = getattr(e, "frame", "tcp")
             conv = getattr(e, "convention", "on_robot")
             self._add_stream(f"wrench/{e.name}", codec.WrenchCodec(e.name, frame, conv), "wrench")
             self._add_stream(f"contact/{e.name}", codec.ContactCodec(e.name), "contact")
+            for sname, c in e.extra_streams().items():
+                self._add_stream(sname, c)
         self.encodings["health"] = codec.JSON_ENCODING
         self.seq: dict[str, int] = {k: 0 for k in self.encodings}
         self._weights = [1 << i for i in range(64)]
@@ -257,27 +277,42 @@ class Runtime:
         self.heartbeat.tick()
 
     def _publish_cycle(self, now: float) -> None:
-        joints = self.state.groups.get("joints")
-        if joints is None:
-            return
-        fresh = joints.fresh(now)
-        valid = bool(fresh.all())
-        t = joints.newest()
-        if not math.isfinite(t):
-            t = now                    # never measured: the sample is invalid and says so
-        v = joints.values
-        mask = 0
-        w = self._weights
-        for i in np.flatnonzero(fresh):
-            mask |= w[i]
-        self._emit("joints", seq_payload=lambda seq: self.codecs["joints"](
-            seq=seq, t=t, q=v["q"], dq=v["dq"], tau=v["tau"], current=v["current"],
-            valid=valid, valid_mask=mask))
+        fresh_all: dict[str, bool] = {}
+        for gname, g in self.state.groups.items():
+            fresh = g.fresh(now)
+            fresh_all[gname] = valid = bool(fresh.all())
+            spec = GROUP_CODECS.get(gname)
+            if spec is None:
+                continue
+            t = g.newest()
+            if not math.isfinite(t):
+                t = now                    # never measured: the sample is invalid and says so
+            mask = 0
+            w = self._weights
+            for i in np.flatnonzero(fresh[:64]):
+                mask |= w[i]
+            enc = self.codecs[spec[0]]
+            kw = {f: g.values[f] for f in spec[2]}
+            self._emit(spec[0], seq_payload=lambda seq: enc(seq=seq, t=t, valid=valid, **kw,
+                                                             **({"valid_mask": mask} if spec[3] else {})))
+        for d, names in zip(self.drivers, self._driver_streams):
+            if names:
+                values = d.stream_values(now)
+                for sname in names:
+                    kw = values.get(sname)
+                    if kw is not None:
+                        enc = self.codecs[sname]
+                        self._emit(sname, seq_payload=lambda seq: enc(seq=seq, **kw))
         if not self.estimators:
             return
-        inputs = {"joints": GroupView(v)}
+        groups = self.state.groups
         for e in self.estimators:
             st = self.est_stats[e.name]
+            inputs = {g: GroupView(groups[g].values, names=groups[g].names) for g in e.inputs if g in groups}
+            valid = len(inputs) == len(e.inputs) and all(fresh_all[g] for g in e.inputs)
+            t = max((groups[g].newest() for g in inputs), default=now)
+            if not math.isfinite(t):
+                t = now
             t0 = time.perf_counter()
             try:
                 out = e.step(t, inputs, valid)
@@ -293,6 +328,7 @@ class Runtime:
                 st["invalid"] += 1
             st["p_contact"], st["contact"] = float(c_.p_contact), bool(c_.contact)
             st["force_norm"] = float(np.linalg.norm(w_.force))
+            st["valid"] = ok
             self._emit(f"wrench/{e.name}", seq_payload=lambda seq: self.codecs[f"wrench/{e.name}"](
                 seq=seq, t=w_.t, force=w_.force, torque=w_.torque, cov=w_.cov,
                 p_contact=c_.p_contact, contact=c_.contact, valid=ok))
@@ -301,6 +337,10 @@ class Runtime:
             self._emit(f"contact/{e.name}", seq_payload=lambda seq: self.codecs[f"contact/{e.name}"](
                 seq=seq, t=w_.t, p_contact=c_.p_contact, contact=c_.contact, threshold=c_.threshold,
                 direction=c_.direction, valid=ok and c_.valid))
+            for sname, kw in out.extra.get("streams", {}).items():
+                enc = self.codecs.get(sname)
+                if enc is not None:
+                    self._emit(sname, seq_payload=lambda seq: enc(seq=seq, **kw))
 
     def ros2_key(self, estimator: str) -> str:
         """rmw_zenoh key of an estimator's WrenchStamped mirror (docs/topics.md)."""

@@ -88,6 +88,8 @@ class SimSettings(_Strict):
     plant: str = Field(description="plant of `gatewayd sim` / `demo`, e.g. arm7")
     sync: Literal["produce", "follow"] = Field("produce", description="emulator sends SYNC or follows one")
     heartbeat_ms: float = Field(100.0, gt=0)
+    rate_hz: float | None = Field(None, gt=0, description="plant step rate when no emulator steps "
+                                                          "it (default: cycle.rate_hz)")
     seed: int = 0
     scenario: str = "default"
     params: dict[str, Any] = Field(default_factory=dict, description="plant-specific parameters")

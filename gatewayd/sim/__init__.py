@@ -1,30 +1,48 @@
-"""Simulated plants (ground-truth robots) for the drive emulators, the demo and benchmarks.
+"""Simulated plants (ground-truth robots) for the emulators, the demo and benchmarks.
 
-``make_plant(settings)`` builds the plant named by a config's ``sim.plant``; ``Simulator``
-wires it to the emulators of every source of the config on the given buses.
+``make_plant(sim)`` builds the plant named by a config's ``sim.plant``; :class:`Simulator` wires
+it to the emulator of every source of the config (each driver class offers ``make_emulator``,
+see docs/plugins.md). An emulator that steps the plant itself (the CiA 402 drives, on SYNC)
+drives the simulation; otherwise a plant clock thread steps it at ``sim.rate_hz``. After each
+step every emulator's ``on_step`` runs, then the simulator's own ``on_step`` (ground truth).
 """
 from __future__ import annotations
 
 import logging
+import threading
+import time
 from typing import Any, Callable
 
 import can
+
+from gatewayd import plugins
 
 log = logging.getLogger("gatewayd.sim")
 
 SCENARIO_LENGTH_S = 3600.0
 
+#: plant name → factory(sim_settings) ; more setups register here
+PLANTS: dict[str, Callable[[Any], Any]] = {}
+
+
+def _arm7(sim: Any) -> Any:
+    from .arm7 import Arm7Plant, Arm7SimParams, default_scenario, free_motion_scenario, step_scenario
+    scen = {"default": default_scenario, "free": free_motion_scenario, "step": step_scenario}.get(sim.scenario)
+    if scen is None:
+        raise ValueError(f"arm7 has no scenario {sim.scenario!r} (default, free, step)")
+    params = Arm7SimParams(seed=sim.seed, wrench=scen(SCENARIO_LENGTH_S, sim.seed), **sim.params)
+    return Arm7Plant(params)
+
+
+PLANTS["arm7"] = _arm7
+
 
 def make_plant(sim: Any) -> Any:
-    """The plant of ``sim`` (SimSettings): ``arm7``; ``sim.params`` are passed to its parameters."""
-    if sim.plant == "arm7":
-        from .arm7 import Arm7Plant, Arm7SimParams, default_scenario, free_motion_scenario
-        scen = {"default": default_scenario, "free": free_motion_scenario}.get(sim.scenario)
-        if scen is None:
-            raise ValueError(f"arm7 has no scenario {sim.scenario!r} (default, free)")
-        params = Arm7SimParams(seed=sim.seed, wrench=scen(SCENARIO_LENGTH_S, sim.seed), **sim.params)
-        return Arm7Plant(params)
-    raise ValueError(f"unknown plant {sim.plant!r}")
+    """The plant of ``sim`` (SimSettings); ``sim.params`` go to the plant's parameters."""
+    factory = PLANTS.get(sim.plant)
+    if factory is None:
+        raise ValueError(f"unknown plant {sim.plant!r} (have: {', '.join(sorted(PLANTS))})")
+    return factory(sim)
 
 
 class Simulator:
@@ -32,35 +50,72 @@ class Simulator:
 
     def __init__(self, settings: Any, bus_factory: Callable[[str, Any], can.BusABC],
                  on_step: Callable[[float, Any], None] | None = None):
-        from gatewayd.drivers.cia402_emulator import Cia402Emulator
         if settings.sim is None:
             raise ValueError(f"{settings.path}: no `sim` section: nothing to emulate")
         self.settings = settings
         self.plant = make_plant(settings.sim)
+        self.on_step = on_step
         self.buses: list[can.BusABC] = []
-        self.emulators = []
-        first = True
+        self.emulators: list[Any] = []
+        stepper = None
         offset = 0
         for src in settings.sources:
-            if src.driver != "cia402":
+            cls = plugins.driver(src.driver)
+            factory = getattr(cls, "make_emulator", None)
+            if factory is None:
                 log.warning("no emulator for driver %s (source %s)", src.driver, src.name)
                 continue
-            bus = bus_factory(src.params.bus, settings.buses[src.params.bus])
-            self.buses.append(bus)
-            # the first emulator steps the plant; the others would double-step it
-            emu = Cia402Emulator(bus, src.params.nodes, self.plant if first else _Frozen(self.plant),
-                                 period_s=settings.cycle.period_s, sync=settings.sim.sync,
-                                 heartbeat_s=settings.sim.heartbeat_ms * 1e-3,
-                                 on_step=on_step if first else None, joint_offset=offset)
-            offset += len(src.params.nodes)
+            bus_name = getattr(src.params, "bus", None)
+            bus = None
+            if bus_name is not None:
+                bus = bus_factory(bus_name, settings.buses[bus_name])
+                self.buses.append(bus)
+            emu = factory(src.params, bus, self.plant, settings.sim, settings.cycle.period_s,
+                          joint_offset=offset, may_step=stepper is None)
+            offset += len(getattr(src.params, "nodes", []))
+            if emu.steps_plant and stepper is None:
+                stepper = emu
             self.emulators.append(emu)
-            first = False
+        self.stepper = stepper
+        if stepper is not None:
+            stepper.after_step = self._after_step
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.steps = 0
+
+    def _after_step(self, t: float, plant: Any) -> None:
+        self.steps += 1
+        for e in self.emulators:
+            if e is not self.stepper:
+                e.on_step(t, plant)
+        if self.on_step is not None:
+            self.on_step(t, plant)
+
+    def _clock(self) -> None:
+        rate = self.settings.sim.rate_hz or self.settings.cycle.rate_hz
+        period_ns = int(1e9 / rate)
+        next_ns = time.perf_counter_ns()
+        while not self._stop.is_set():
+            next_ns += period_ns
+            self.plant.step()
+            self._after_step(time.time(), self.plant)
+            delay = next_ns - time.perf_counter_ns()
+            if delay > 0:
+                time.sleep(delay * 1e-9)
+            elif delay < -10 * period_ns:
+                next_ns = time.perf_counter_ns()
 
     def start(self) -> None:
         for e in self.emulators:
             e.start()
+        if self.stepper is None:
+            self._thread = threading.Thread(target=self._clock, name="sim-plant", daemon=True)
+            self._thread.start()
 
     def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
         for e in self.emulators:
             e.stop()
         for b in self.buses:
@@ -68,16 +123,3 @@ class Simulator:
                 b.shutdown()
             except Exception:
                 pass
-
-
-class _Frozen:
-    """A plant view that does not advance (for a second bus fed by the same plant)."""
-
-    def __init__(self, plant: Any):
-        self._p = plant
-
-    def step(self) -> None:
-        pass
-
-    def __getattr__(self, k: str) -> Any:
-        return getattr(self._p, k)

@@ -572,6 +572,18 @@ def default_scenario(duration_s: float, seed: int = 0) -> list[WrenchSegment]:
     return segs
 
 
+#: the constant wrench of :func:`step_scenario` (on the robot, TCP origin, base axes): N, N·m
+STEP_WRENCH = np.array([12.0, -8.0, 15.0, 0.8, -0.5, 0.4])
+STEP_AT_S = 4.0
+
+
+def step_scenario(duration_s: float, seed: int = 0) -> list[WrenchSegment]:
+    """Free for 4 s, then :data:`STEP_WRENCH` held to the end (HIL tests of convergence)."""
+    del seed
+    return [WrenchSegment(0.0, STEP_AT_S, "free"),
+            WrenchSegment(STEP_AT_S, float(duration_s), "step", STEP_WRENCH.copy())]
+
+
 def free_motion_scenario(duration_s: float, seed: int = 0) -> list[WrenchSegment]:
     """Zero wrench throughout (calibration runs); ``seed`` is accepted for symmetry."""
     del seed

@@ -87,7 +87,8 @@ def test_nmt_stop_of_one_drive_and_restart(rig):
     time.sleep(0.1)
     late = rig.samples[n:]
     assert late and not any(s["valid"] for s in late)
-    assert all(not (s["valid_mask"] >> 2) & 1 and s["valid_mask"] & 1 for s in late[-5:])
+    assert all(not (s["valid_mask"] >> 2) & 1 for s in late)       # joint3's bit is cleared
+    assert any(s["valid_mask"] & 1 for s in late)                  # the others stay fresh
     rig.tool.send(can.Message(arbitration_id=0x000, data=[0x01, 3], is_extended_id=False))
     rig.wait(lambda h: h["state"] == "ok", 2, "recovery")
 

@@ -1,0 +1,568 @@
+#!/usr/bin/env python3
+"""Kalman wrench estimator vs generalized momentum observers on simulated arm7 data (SPEC §6).
+
+Mirrors the experimental comparison of Wahrburg et al. (Sec. III-D) on the arm7 simulator
+(gatewayd.sim.arm7: ±5 % inertia mismatch, joint- and speed-dependent friction-model error,
+current noise), seen through the daemon's data path (gatewayd.sim.measure.drive_measurements:
+encoder increments, velocity differentiated over SYNC periods, current in drive units).
+All runs use one physical robot (``ROBOT_SEED``); runs differ by their ``seed``.
+
+1. Calibration (paper III-B): free-motion runs (``free_motion_scenario``) → per run
+   ``estimators.calibration.calibrate`` with the nominal model (URDF + ARM7_ARMATURE) and the
+   nominal friction (FrictionParams.arm7_nominal); β per joint = median of the runs' change
+   points, then the variances re-estimated with that β and pooled over the runs.
+2. Tuning (paper III-B3): wrench runs (``default_scenario``, their own seeds): Q_f of the
+   Kalman filter (force and torque level) and K_O of each momentum observer by a small
+   coordinate grid search minimising J = RMS_F / RMS(F_true) + RMS_T / RMS(T_true) on the
+   tuning runs only.
+3. Evaluation on held-out wrench runs (other seeds): for kf (Kalman), gmo (Jᵀ⁺) and
+   gmo_weighted (eq. 17) — RMS force / torque error, 90 % rise time on steps, false contacts per
+   minute on zero-wrench stretches, NEES of the 6-D wrench estimate (and the Kalman NIS), the
+   improvement of kf over gmo, the Kalman step time, and closed-form vs scipy expm (Van Loan)
+   discretization in the same run.
+
+Metric definitions (the first ``WARMUP_S`` of every run are left out):
+
+* RMS force error = sqrt(mean_k ‖F̂_k − F_k‖²) over all samples (N), likewise torque (N·m);
+  row k of a run compares the estimate from the sample at t_{k+1} with the wrench that acted
+  over [t_k, t_{k+1}) (the plant's alignment, gatewayd.sim.arm7 docstring).
+* rise time: per ``step`` segment with ‖F‖ ≥ 5 N (force) or ‖T‖ ≥ 0.5 N·m (torque): time from
+  the onset until the estimate, projected on the step direction and taken relative to its
+  mean over the 100 ms before the onset, first reaches 90 % of the step height; steps whose
+  estimate never gets there within the segment are counted as "not reached".
+* false contacts / min: rising edges of the contact decision (EstimatorOutput.contact.contact)
+  at samples where the true wrench is exactly zero, per minute of such samples.
+* NEES = mean_k e_kᵀ Σ_k⁻¹ e_k, e = ŵ − w (6-D), Σ the estimator's wrench covariance;
+  consistent ≈ 6.  NIS = mean νᵀS⁻¹ν of the Kalman innovation; consistent ≈ N = 7.
+
+Benchmarks print; they never assert.  Runs in about 4-5 min on the 2-core dev machine;
+``--quick`` in about 1 min.
+
+    .venv/bin/python bench/kalman_vs_gmo.py [--quick] [--out config/arm7_estimators.generated.yaml]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:      # pragma: no cover - run as a script from anywhere
+    sys.path.insert(0, str(ROOT))
+
+from gatewayd.estimators.base import SetupContext                      # noqa: E402
+from gatewayd.estimators.calibration import NoiseCalibration, calibrate  # noqa: E402
+from gatewayd.estimators.friction import FrictionModel                  # noqa: E402
+from gatewayd.estimators.friction import FrictionParams as EstFrictionParams  # noqa: E402
+from gatewayd.estimators.kalman import (ClosedFormDiscretization, KalmanWrenchEstimator,  # noqa: E402
+                                        MomentumObserverEstimator,
+                                        WeightedMomentumObserverEstimator, continuous_model,
+                                        discretize_closed_form, discretize_expm)
+from gatewayd.settings import load_settings                             # noqa: E402
+from gatewayd.sim.arm7 import (ARM7_ARMATURE, Arm7Plant, Arm7SimParams, FrictionParams,  # noqa: E402
+                               default_scenario, free_motion_scenario, load_arm7_model, run)
+from gatewayd.sim.measure import DriveArrays, drive_measurements       # noqa: E402
+
+CONFIG = ROOT / "config" / "arm7.yaml"
+DEFAULT_OUT = ROOT / "config" / "arm7_estimators.generated.yaml"
+URDF_SPEC = "package:robots/arm7.urdf"
+DT = 1e-3
+ROBOT_SEED = 7
+WARMUP_S = 0.5
+
+# (seeds, seconds per run) of each phase; the seed sets are disjoint
+FULL = {"calibration": (list(range(1001, 1005)), 30.0),
+        "tuning": (list(range(2001, 2003)), 25.0),
+        "evaluation": (list(range(3001, 3007)), 40.0)}
+QUICK = {"calibration": (list(range(1001, 1003)), 15.0),
+         "tuning": ([2001], 15.0),
+         "evaluation": (list(range(3001, 3003)), 15.0)}
+
+# targets (SPEC §6)
+TARGET_FORCE_IMPROVEMENT = 0.40
+TARGET_TORQUE_IMPROVEMENT = 0.64
+TARGET_NEES_REL = 0.20
+TARGET_STEP_US = 40.0
+TARGET_DISC_RATIO = 10.0
+
+CONTACT = {"threshold": 0.9973}        # the estimators' contact decision (Pilch's 3σ default)
+
+ESTIMATORS = {"kf": ("kalman", KalmanWrenchEstimator),
+              "gmo": ("gmo", MomentumObserverEstimator),
+              "gmo_weighted": ("gmo_weighted", WeightedMomentumObserverEstimator)}
+
+clock = time.perf_counter
+
+
+# --------------------------------------------------------------------------------------------
+# data
+# --------------------------------------------------------------------------------------------
+def simulate(seed: int, duration_s: float, scenario, drives: DriveArrays,
+             robot_seed: int = ROBOT_SEED) -> dict[str, Any]:
+    """One arm7 run through the daemon's data path (drive_measurements)."""
+    wrench = scenario(duration_s, seed)
+    plant = Arm7Plant(Arm7SimParams(seed=seed, robot_seed=robot_seed, dt=DT, wrench=wrench))
+    r = run(plant, int(round(duration_s / DT)))
+    q, dq, tau = drive_measurements(r["t"], r["q"], r["tau"], drives, DT)
+    return {"seed": seed, "t": r["t"], "q": q, "dq": dq, "tau": tau, "f_true": r["f_true"],
+            "segments": wrench, "truth": r, "plant": plant}
+
+
+def nominal_friction() -> EstFrictionParams:
+    f = FrictionParams.arm7_nominal()
+    return EstFrictionParams(c_C=f.c_C.tolist(), c_S=f.c_S.tolist(), v_S=f.v_S.tolist(),
+                             c_V=f.c_V.tolist())
+
+
+def pooled_calibration(runs: list[dict], model, friction: EstFrictionParams,
+                       names: tuple[str, ...]) -> tuple[NoiseCalibration, list[NoiseCalibration]]:
+    """Calibrate each free-motion run; β = median change point; variances pooled by counts."""
+    first = [calibrate(r["t"], r["q"], r["dq"], r["tau"], model, friction, joint_names=names)
+             for r in runs]
+    beta = np.median([c.beta for c in first], axis=0)
+    cals = [calibrate(r["t"], r["q"], r["dq"], r["tau"], model, friction, beta=beta,
+                      joint_names=names) for r in runs]
+    n_st = np.array([c.n_standstill for c in cals], float)
+    n_mv = np.array([c.n_moving for c in cals], float)
+    w_run = np.array([r["t"].size for r in runs], float)[:, None]
+
+    def pool(vals, w):
+        w = np.asarray(w, float)
+        tot = w.sum(axis=0)
+        return np.where(tot > 0, (np.asarray(vals) * w).sum(axis=0) / np.where(tot > 0, tot, 1), 0.0)
+
+    Q_qdot = pool([c.Q_qdot for c in cals], np.broadcast_to(w_run, n_st.shape))
+    v_st = pool([c.Q_p_standstill for c in cals], n_st)
+    v_mv = pool([c.Q_p_moving for c in cals], n_mv)
+    # a joint with no standstill samples anywhere gets the moving variance (and vice versa)
+    v_st = np.where(n_st.sum(0) > 0, v_st, v_mv)
+    v_mv = np.where(n_mv.sum(0) > 0, v_mv, v_st)
+    m_st = pool([c.mean_standstill for c in cals], n_st)
+    m_mv = pool([c.mean_moving for c in cals], n_mv)
+    cal = NoiseCalibration(Q_qdot, v_st, v_mv, beta, cals[0].sample_period_s,
+                           FrictionModel.from_params(friction, len(names)), False, m_st, m_mv,
+                           n_st.sum(0).astype(int), n_mv.sum(0).astype(int), names)
+    return cal, first
+
+
+# --------------------------------------------------------------------------------------------
+# estimators
+# --------------------------------------------------------------------------------------------
+def base_params(cal: NoiseCalibration) -> dict[str, Any]:
+    p = {"urdf": URDF_SPEC, "tcp_frame": "tcp", "armature": [float(a) for a in ARM7_ARMATURE]}
+    p.update(cal.to_config())
+    p["contact"] = dict(CONTACT)
+    return p
+
+
+def estimator_params(kind: str, base: dict[str, Any], knob: Any) -> dict[str, Any]:
+    p = dict(base)
+    if kind == "kalman":
+        p["Q_f"] = [float(v) for v in knob]
+    else:
+        p["K_O"] = float(knob)
+    return p
+
+
+def make_estimator(name: str, kind: str, params: dict[str, Any], setup: SetupContext):
+    cls = {"kalman": KalmanWrenchEstimator, "gmo": MomentumObserverEstimator,
+           "gmo_weighted": WeightedMomentumObserverEstimator}[kind]
+    return cls.from_config(name, cls.params_model.model_validate(params), setup)
+
+
+def run_estimator(est, data: dict, timing: bool = False) -> dict[str, np.ndarray]:
+    """Step ``est`` through one run; returns the wrench mean/cov, contact decisions, NIS, times."""
+    t, q, dq, tau = data["t"], data["q"], data["dq"], data["tau"]
+    K = t.size
+    W = np.empty((K, 6))
+    C = np.empty((K, 6, 6))
+    contact = np.zeros(K, bool)
+    nis = np.full(K, np.nan)
+    times = np.empty(K) if timing else None
+    joints = {"q": q[0], "dq": dq[0], "tau": tau[0]}
+    inputs = {"joints": joints}
+    step = est.step
+    tl = t.tolist()
+    for k in range(K):
+        joints["q"] = q[k]
+        joints["dq"] = dq[k]
+        joints["tau"] = tau[k]
+        if timing:
+            t0 = clock()
+            out = step(tl[k], inputs, True)
+            times[k] = clock() - t0
+        else:
+            out = step(tl[k], inputs, True)
+        w = out.wrench
+        W[k, :3] = w.force
+        W[k, 3:] = w.torque
+        C[k] = w.cov
+        contact[k] = out.contact.contact
+        v = out.extra.get("nis")
+        if v is not None:
+            nis[k] = v
+    return {"W": W, "C": C, "contact": contact, "nis": nis, "times": times}
+
+
+# --------------------------------------------------------------------------------------------
+# metrics
+# --------------------------------------------------------------------------------------------
+def _keep(data: dict) -> np.ndarray:
+    return data["t"] > WARMUP_S
+
+
+def error_sums(data: dict, res: dict) -> dict[str, float]:
+    keep = _keep(data)
+    e = (res["W"] - data["f_true"])[keep]
+    f = data["f_true"][keep]
+    return {"n": int(keep.sum()), "sF": float(np.sum(e[:, :3] ** 2)), "sT": float(np.sum(e[:, 3:] ** 2)),
+            "tF": float(np.sum(f[:, :3] ** 2)), "tT": float(np.sum(f[:, 3:] ** 2))}
+
+
+def rms_from_sums(sums: list[dict]) -> dict[str, float]:
+    n = sum(s["n"] for s in sums)
+    out = {k: math.sqrt(sum(s[k] for s in sums) / n) for k in ("sF", "sT", "tF", "tT")}
+    return {"rms_F": out["sF"], "rms_T": out["sT"], "ref_F": out["tF"], "ref_T": out["tT"],
+            "J": out["sF"] / out["tF"] + out["sT"] / out["tT"]}
+
+
+def rise_times(data: dict, res: dict) -> dict[str, list[float]]:
+    """90 % rise times (s) of the force and torque parts of every step segment (nan: not reached)."""
+    W = res["W"]
+    out: dict[str, list[float]] = {"force": [], "torque": []}
+    n_pre = int(round(0.1 / DT))
+    for sg in data["segments"]:
+        if sg.kind != "step":
+            continue
+        r0 = int(math.ceil(sg.t0 / DT - 1e-9))
+        r1 = min(int(math.ceil(sg.t1 / DT - 1e-9)), W.shape[0])
+        if r0 - n_pre < 0 or r1 <= r0 or sg.t0 < WARMUP_S:
+            continue
+        for part, sl, h_min in (("force", slice(0, 3), 5.0), ("torque", slice(3, 6), 0.5)):
+            w = sg.wrench6[sl]
+            h = float(np.linalg.norm(w))
+            if h < h_min:
+                continue
+            d = w / h
+            y = W[:, sl] @ d
+            base = float(y[r0 - n_pre:r0].mean())
+            hit = np.flatnonzero(y[r0:r1] - base >= 0.9 * h)
+            out[part].append(float((hit[0] + 1) * DT) if hit.size else math.nan)
+    return out
+
+
+def free_mask(data: dict) -> np.ndarray:
+    return _keep(data) & np.all(data["f_true"] == 0.0, axis=1)
+
+
+def false_contacts(data: dict, res: dict) -> tuple[int, float]:
+    """(rising edges of the contact decision on zero-wrench samples, seconds of such samples)."""
+    c = res["contact"]
+    free = free_mask(data)
+    rise = np.zeros_like(c)
+    rise[1:] = c[1:] & ~c[:-1]
+    return int(np.sum(rise & free)), float(free.sum() * DT)
+
+
+def nees(data: dict, res: dict) -> np.ndarray:
+    keep = _keep(data)
+    e = (res["W"] - data["f_true"])[keep]
+    C = res["C"][keep]
+    x = np.linalg.solve(C, e[:, :, None])[:, :, 0]
+    return np.einsum("ki,ki->k", e, x)
+
+
+def evaluate(data_runs: list[dict], results: list[dict]) -> dict[str, Any]:
+    sums = [error_sums(d, r) for d, r in zip(data_runs, results)]
+    m = rms_from_sums(sums)
+    rt = {"force": [], "torque": []}
+    n_fc, t_free = 0, 0.0
+    ne, ne_free, nis, nis_free = [], [], [], []
+    for d, r in zip(data_runs, results):
+        x = rise_times(d, r)
+        rt["force"] += x["force"]
+        rt["torque"] += x["torque"]
+        a, b = false_contacts(d, r)
+        n_fc += a
+        t_free += b
+        v = nees(d, r)
+        ne.append(v)
+        ne_free.append(v[free_mask(d)[_keep(d)]])
+        keep = _keep(d)
+        nis.append(r["nis"][keep])
+        nis_free.append(r["nis"][free_mask(d)])
+    ne = np.concatenate(ne)
+    ne_free = np.concatenate(ne_free)
+    nis = np.concatenate(nis)
+    nis_free = np.concatenate(nis_free)
+    m.update({
+        "rise_F": rt["force"], "rise_T": rt["torque"],
+        "false_per_min": n_fc / (t_free / 60.0) if t_free > 0 else math.nan,
+        "n_false": n_fc, "free_s": t_free,
+        "nees": float(ne.mean()), "nees_median": float(np.median(ne)),
+        "nees_free": float(ne_free.mean()) if ne_free.size else math.nan,
+        "nis": float(np.nanmean(nis)) if np.isfinite(nis).any() else math.nan,
+        "nis_free": float(np.nanmean(nis_free)) if np.isfinite(nis_free).any() else math.nan,
+    })
+    return m
+
+
+def score(kind: str, params: dict, runs: list[dict], setup: SetupContext) -> dict[str, float]:
+    sums = []
+    for d in runs:
+        est = make_estimator("tune", kind, params, setup)
+        sums.append(error_sums(d, run_estimator(est, d)))
+    return rms_from_sums(sums)
+
+
+# --------------------------------------------------------------------------------------------
+# tuning: coordinate grid search on the tuning runs
+# --------------------------------------------------------------------------------------------
+def tune_kalman(base: dict, runs: list[dict], setup: SetupContext, quick: bool, log) -> tuple[list[float], list]:
+    cache: dict[tuple[float, float], dict] = {}
+
+    def J(a: float, b: float) -> float:
+        key = (float(f"{a:.6g}"), float(f"{b:.6g}"))
+        if key not in cache:
+            s = score("kalman", estimator_params("kalman", base, [a] * 3 + [b] * 3), runs, setup)
+            cache[key] = s
+            log(f"    Q_f force {a:9.4g} N²/s, torque {b:9.4g} (N·m)²/s: RMS F {s['rms_F']:6.3f} N, "
+                f"T {s['rms_T']:6.3f} N·m, J {s['J']:.4f}")
+        return cache[key]["J"]
+
+    grid_a = [10.0 ** e for e in ((1, 2, 3, 4) if quick else (1, 2, 3, 4, 5))]
+    b = 1.0
+    a = min(grid_a, key=lambda x: J(x, b))
+    grid_b = [10.0 ** e for e in ((-1, 0, 1, 2) if quick else (-2, -1, 0, 1, 2))]
+    b = min(grid_b, key=lambda x: J(a, x))
+    for _ in range(1 if quick else 2):                 # refine by half decades
+        a = min([a / math.sqrt(10), a, a * math.sqrt(10)], key=lambda x: J(x, b))
+        b = min([b / math.sqrt(10), b, b * math.sqrt(10)], key=lambda x: J(a, x))
+    return [a] * 3 + [b] * 3, sorted(cache.items(), key=lambda kv: kv[1]["J"])
+
+
+def tune_gmo(kind: str, base: dict, runs: list[dict], setup: SetupContext, quick: bool, log) -> tuple[float, list]:
+    cache: dict[float, dict] = {}
+
+    def J(k: float) -> float:
+        key = float(f"{k:.6g}")
+        if key not in cache:
+            s = score(kind, estimator_params(kind, base, k), runs, setup)
+            cache[key] = s
+            log(f"    K_O {k:8.4g} 1/s: RMS F {s['rms_F']:6.3f} N, T {s['rms_T']:6.3f} N·m, J {s['J']:.4f}")
+        return cache[key]["J"]
+
+    grid = [1.0, 3.0, 10.0, 30.0, 100.0, 300.0] if not quick else [3.0, 10.0, 30.0, 100.0]
+    k = min(grid, key=J)
+    for f in ((1.7,) if quick else (1.7, 1.3)):
+        k = min([k / f, k, min(k * f, 900.0)], key=J)
+    return k, sorted(cache.items(), key=lambda kv: kv[1]["J"])
+
+
+# --------------------------------------------------------------------------------------------
+# discretization timing (same run)
+# --------------------------------------------------------------------------------------------
+def discretization_timing(model, reps: int = 20) -> dict[str, float]:
+    import pinocchio as pin
+    rng = np.random.default_rng(0)
+    N, n = model.nv, 6
+    data = model.createData()
+    q = np.array([0.1, 0.6, -0.1, -1.4, 0.1, 0.9, 0.0])
+    JT = pin.computeFrameJacobian(model, data, q, model.getFrameId("tcp"), pin.LOCAL_WORLD_ALIGNED).T.copy()
+    qcp = rng.uniform(1e-4, 1e-2, N)
+    qcf = np.array([100.0, 100, 100, 1, 1, 1])
+    disc = ClosedFormDiscretization(N, n)
+    A_c, B_c, Q_c = continuous_model(JT, qcp, qcf)
+    closed, van_loan = [], []
+    for _ in range(reps):                     # alternate batches: both see the same load
+        t0 = clock()
+        for _ in range(200):
+            disc(JT, qcp, qcf, DT)
+        closed.append((clock() - t0) / 200)
+        t0 = clock()
+        for _ in range(20):
+            A_c[:N, N:] = JT
+            Q_c[:N, :N].flat[:: N + 1] = qcp
+            discretize_expm(A_c, B_c, Q_c, DT)
+        van_loan.append((clock() - t0) / 20)
+    c, v = np.array(closed) * 1e6, np.array(van_loan) * 1e6
+    A1, B1, Q1 = discretize_closed_form(JT, qcp, qcf, DT)
+    A2, B2, Q2 = discretize_expm(A_c, B_c, Q_c, DT)
+    err = max(np.abs(A1 - A2).max(), np.abs(B1 - B2).max(), np.abs(Q1 - Q2).max() / np.abs(Q2).max())
+    return {"closed_med": float(np.median(c)), "closed_best": float(c.min()),
+            "expm_med": float(np.median(v)), "expm_best": float(v.min()),
+            "ratio_med": float(np.median(v) / np.median(c)), "ratio_best": float(v.min() / c.min()),
+            "max_diff": float(err)}
+
+
+# --------------------------------------------------------------------------------------------
+# output
+# --------------------------------------------------------------------------------------------
+def write_config(path: Path, entries: list[dict], header: str) -> None:
+    text = yaml.safe_dump(entries, sort_keys=False, default_flow_style=None, width=100)
+    path.write_text(header + text)
+
+
+def validate_config(path: Path, setup: SetupContext) -> list[str]:
+    """Load the written YAML back and build each estimator through its params_model."""
+    entries = yaml.safe_load(path.read_text())
+    names = []
+    for e in entries:
+        kind = e["type"]
+        raw = {k: v for k, v in e.items() if k not in ("name", "type")}
+        make_estimator(e["name"], kind, raw, setup)      # params_model.model_validate + from_config
+        names.append(f"{e['name']} ({kind})")
+    return names
+
+
+def fmt_rise(v: list[float]) -> str:
+    a = np.array(v, float)
+    ok = a[np.isfinite(a)]
+    if a.size == 0:
+        return "n/a"
+    med = f"{np.median(ok) * 1e3:.0f} ms" if ok.size else "—"
+    miss = a.size - ok.size
+    return med + (f" ({miss}/{a.size} n.r.)" if miss else f" (n={a.size})")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer and shorter runs (~1 min)")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="tuned estimator config (YAML)")
+    ap.add_argument("--no-write", action="store_true", help="do not write the config")
+    args = ap.parse_args(argv)
+    plan = QUICK if args.quick else FULL
+    t_start = clock()
+
+    def log(msg: str) -> None:
+        print(f"[{clock() - t_start:6.1f} s] {msg}", flush=True)
+
+    settings = load_settings(CONFIG)
+    nodes = settings.sources[0].params.nodes
+    drives = DriveArrays(nodes)
+    names = tuple(n.name for n in nodes)
+    setup = SetupContext(robot="arm7", config_dir=str(CONFIG.parent), joint_names=names, cycle_period_s=DT)
+    model = load_arm7_model()                          # nominal: URDF + ARM7_ARMATURE
+    friction = nominal_friction()
+
+    print(f"arm7 Kalman vs momentum observer ({'quick' if args.quick else 'full'}), robot_seed {ROBOT_SEED}, "
+          f"1 kHz, daemon data path (config/arm7.yaml drives)")
+    for phase, (seeds, dur) in plan.items():
+        print(f"  {phase:11s} seeds {seeds} × {dur:g} s")
+
+    # 1. calibration ---------------------------------------------------------------------------
+    seeds, dur = plan["calibration"]
+    cal_runs = [simulate(s, dur, free_motion_scenario, drives) for s in seeds]
+    cal, per_run = pooled_calibration(cal_runs, model, friction, names)
+    log("calibration (pooled over the free-motion runs; β = median change point "
+        f"{np.array2string(np.median([c.beta for c in per_run], axis=0), precision=4)} rad/s):")
+    print(cal.report())
+    base = base_params(cal)
+    del cal_runs
+
+    # 2. tuning ---------------------------------------------------------------------------------
+    seeds, dur = plan["tuning"]
+    tune_runs = [simulate(s, dur, default_scenario, drives) for s in seeds]
+    log(f"tuning on {len(tune_runs)} run(s), {sum(r['t'].size for r in tune_runs) * DT:g} s")
+    log("  kf: Q_f")
+    Q_f, kf_table = tune_kalman(base, tune_runs, setup, args.quick, log)
+    K_O = {}
+    for name in ("gmo", "gmo_weighted"):
+        log(f"  {name}: K_O")
+        K_O[name], _ = tune_gmo(name, base, tune_runs, setup, args.quick, log)
+    tuned = {"kf": estimator_params("kalman", base, Q_f),
+             "gmo": estimator_params("gmo", base, K_O["gmo"]),
+             "gmo_weighted": estimator_params("gmo_weighted", base, K_O["gmo_weighted"])}
+    log(f"tuned: kf Q_f = {Q_f}, gmo K_O = {K_O['gmo']:g} 1/s, gmo_weighted K_O = {K_O['gmo_weighted']:g} 1/s")
+    del tune_runs
+
+    # 3. evaluation -----------------------------------------------------------------------------
+    seeds, dur = plan["evaluation"]
+    eval_runs = [simulate(s, dur, default_scenario, drives) for s in seeds]
+    log(f"evaluation on {len(eval_runs)} held-out run(s), {sum(r['t'].size for r in eval_runs) * DT:g} s")
+    metrics, kf_times = {}, []
+    for name, (kind, _) in ESTIMATORS.items():
+        results = []
+        for d in eval_runs:
+            est = make_estimator(name, kind, tuned[name], setup)
+            res = run_estimator(est, d, timing=(name == "kf"))
+            if name == "kf":
+                kf_times.append(res["times"][10:])          # the first steps: warm-up
+            results.append(res)
+        metrics[name] = evaluate(eval_runs, results)
+        del results
+        log(f"  {name}: RMS F {metrics[name]['rms_F']:.3f} N, T {metrics[name]['rms_T']:.3f} N·m")
+    kt = np.concatenate(kf_times) * 1e6
+    disc = discretization_timing(model)
+
+    # 4. report ---------------------------------------------------------------------------------
+    kf, gmo, gw = metrics["kf"], metrics["gmo"], metrics["gmo_weighted"]
+    imp_F = 1.0 - kf["rms_F"] / gmo["rms_F"]
+    imp_T = 1.0 - kf["rms_T"] / gmo["rms_T"]
+    imp_Fw = 1.0 - kf["rms_F"] / gw["rms_F"]
+    imp_Tw = 1.0 - kf["rms_T"] / gw["rms_T"]
+    nees_lo, nees_hi = 6 * (1 - TARGET_NEES_REL), 6 * (1 + TARGET_NEES_REL)
+
+    def pf(ok: bool) -> str:
+        return "PASS" if ok else "MISS"
+
+    print()
+    print(f"held-out evaluation: seeds {plan['evaluation'][0]} × {plan['evaluation'][1]:g} s "
+          f"(first {WARMUP_S:g} s of each run left out); true wrench RMS: "
+          f"force {kf['ref_F']:.2f} N, torque {kf['ref_T']:.3f} N·m; zero-wrench time {kf['free_s']:.0f} s")
+    hdr = f"{'metric':34s} {'kf':>16s} {'gmo (Jᵀ⁺)':>16s} {'gmo_weighted':>16s}"
+    print(hdr)
+    print("-" * len(hdr))
+    rows = [
+        ("tuning knob", f"Q_f {Q_f[0]:.3g}/{Q_f[3]:.3g}", f"K_O {K_O['gmo']:.3g}", f"K_O {K_O['gmo_weighted']:.3g}"),
+        ("RMS force error (N)", *(f"{m['rms_F']:.3f}" for m in (kf, gmo, gw))),
+        ("RMS torque error (N·m)", *(f"{m['rms_T']:.4f}" for m in (kf, gmo, gw))),
+        ("90 % rise, force steps (median)", *(fmt_rise(m["rise_F"]) for m in (kf, gmo, gw))),
+        ("90 % rise, torque steps (median)", *(fmt_rise(m["rise_T"]) for m in (kf, gmo, gw))),
+        ("false contacts / min (free)", *(f"{m['false_per_min']:.2f}" for m in (kf, gmo, gw))),
+        ("NEES mean (6-D; ideal 6)", *(f"{m['nees']:.3g}" for m in (kf, gmo, gw))),
+        ("NEES median (χ²₆ median 5.35)", *(f"{m['nees_median']:.3g}" for m in (kf, gmo, gw))),
+        ("NEES mean, zero-wrench stretches", *(f"{m['nees_free']:.3g}" for m in (kf, gmo, gw))),
+        ("NIS mean (ideal 7) all / free", f"{kf['nis']:.3g} / {kf['nis_free']:.3g}", "—", "—"),
+    ]
+    for r in rows:
+        print(f"{r[0]:34s} {r[1]:>16s} {r[2]:>16s} {r[3]:>16s}")
+    print()
+    print("targets (SPEC §6)")
+    checks = [
+        (f"RMS force error kf vs gmo: {imp_F * 100:+.1f} % lower (kf vs gmo_weighted {imp_Fw * 100:+.1f} %)",
+         f"≥ {TARGET_FORCE_IMPROVEMENT * 100:.0f} %", imp_F >= TARGET_FORCE_IMPROVEMENT),
+        (f"RMS torque error kf vs gmo: {imp_T * 100:+.1f} % lower (kf vs gmo_weighted {imp_Tw * 100:+.1f} %)",
+         f"≥ {TARGET_TORQUE_IMPROVEMENT * 100:.0f} %", imp_T >= TARGET_TORQUE_IMPROVEMENT),
+        (f"kf NEES mean {kf['nees']:.3g}", f"{nees_lo:.1f}–{nees_hi:.1f}", nees_lo <= kf["nees"] <= nees_hi),
+        (f"kf step: mean {kt.mean():.1f} µs, median {np.median(kt):.1f} µs (over {kt.size} evaluation steps)",
+         f"≤ {TARGET_STEP_US:.0f} µs (median)", float(np.median(kt)) <= TARGET_STEP_US),
+        (f"discretization: closed form {disc['closed_med']:.1f} µs vs expm/Van Loan {disc['expm_med']:.1f} µs "
+         f"(medians; bests {disc['closed_best']:.1f} / {disc['expm_best']:.1f}): {disc['ratio_med']:.1f}× "
+         f"(bests {disc['ratio_best']:.1f}×), max diff {disc['max_diff']:.1e}",
+         f"≥ {TARGET_DISC_RATIO:.0f}× (medians)", disc["ratio_med"] >= TARGET_DISC_RATIO),
+    ]
+    for text, target, ok in checks:
+        print(f"  {pf(ok)}  {text}  [target {target}]")
+
+    if not args.no_write:
+        entries = [{"name": n, "type": ESTIMATORS[n][0], **tuned[n]} for n in ESTIMATORS]
+        header = (f"# Generated by bench/kalman_vs_gmo.py{' --quick' if args.quick else ''}: arm7 estimators, "
+                  f"noise calibrated on free-motion runs\n# (robot_seed {ROBOT_SEED}, seeds "
+                  f"{plan['calibration'][0]}), Q_f / K_O tuned on wrench runs (seeds {plan['tuning'][0]}).\n"
+                  "# The `estimators:` list of a config (paste under `estimators:`). Do not edit by hand.\n")
+        write_config(args.out, entries, header)
+        ok = validate_config(args.out, setup)
+        log(f"wrote {args.out} ({', '.join(ok)} validated through their params_model)")
+    log("done")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
