@@ -103,11 +103,13 @@ clock = time.perf_counter
 # --------------------------------------------------------------------------------------------
 # data
 # --------------------------------------------------------------------------------------------
-def simulate(seed: int, duration_s: float, scenario, drives: DriveArrays,
-             robot_seed: int = ROBOT_SEED) -> dict[str, Any]:
+SIM_KW: dict[str, Any] = {"robot_seed": ROBOT_SEED}   # Arm7SimParams of every run (options can change it)
+
+
+def simulate(seed: int, duration_s: float, scenario, drives: DriveArrays) -> dict[str, Any]:
     """One arm7 run through the daemon's data path (drive_measurements)."""
     wrench = scenario(duration_s, seed)
-    plant = Arm7Plant(Arm7SimParams(seed=seed, robot_seed=robot_seed, dt=DT, wrench=wrench))
+    plant = Arm7Plant(Arm7SimParams(seed=seed, dt=DT, wrench=wrench, **SIM_KW))
     r = run(plant, int(round(duration_s / DT)))
     q, dq, tau = drive_measurements(r["t"], r["q"], r["tau"], drives, DT)
     return {"seed": seed, "t": r["t"], "q": q, "dq": dq, "tau": tau, "f_true": r["f_true"],
@@ -324,45 +326,77 @@ def score(kind: str, params: dict, runs: list[dict], setup: SetupContext) -> dic
 # --------------------------------------------------------------------------------------------
 # tuning: coordinate grid search on the tuning runs
 # --------------------------------------------------------------------------------------------
-def tune_kalman(base: dict, runs: list[dict], setup: SetupContext, quick: bool, log) -> tuple[list[float], list]:
+def pattern_search(J, start: list[float], bounds: list[tuple[float, float]], step: float = 0.5,
+                   max_evals: int = 40) -> list[float]:
+    """Coordinate pattern search on log10 of the knobs: move one knob by ``step`` decades while J
+    improves (in the direction that improves first), cycle through the knobs until none moves."""
+    x = list(start)
+    best = J(x)
+    evals = [0]
+
+    def f(y):
+        evals[0] += 1
+        return J(y)
+
+    moved_any = True
+    while moved_any and evals[0] < max_evals:
+        moved_any = False
+        for i in range(len(x)):
+            for direction in (+1.0, -1.0):
+                moved = False
+                while evals[0] < max_evals:
+                    y = list(x)
+                    y[i] = min(max(x[i] + direction * step, bounds[i][0]), bounds[i][1])
+                    if y[i] == x[i]:
+                        break
+                    v = f(y)
+                    if v >= best:
+                        break
+                    x, best, moved = y, v, True
+                if moved:
+                    moved_any = True
+                    break
+    return x
+
+
+def tune_kalman(base: dict, runs: list[dict], setup: SetupContext, quick: bool, log) -> tuple[list[float], dict]:
+    """Q_f = [a, a, a, b, b, b]: a decade grid over a (b = 1), then a half-decade pattern search
+    over (log a, log b)."""
     cache: dict[tuple[float, float], dict] = {}
 
-    def J(a: float, b: float) -> float:
-        key = (float(f"{a:.6g}"), float(f"{b:.6g}"))
+    def J(x: list[float]) -> float:
+        key = (round(x[0], 3), round(x[1], 3))
         if key not in cache:
+            a, b = 10.0 ** key[0], 10.0 ** key[1]
             s = score("kalman", estimator_params("kalman", base, [a] * 3 + [b] * 3), runs, setup)
             cache[key] = s
             log(f"    Q_f force {a:9.4g} N²/s, torque {b:9.4g} (N·m)²/s: RMS F {s['rms_F']:6.3f} N, "
                 f"T {s['rms_T']:6.3f} N·m, J {s['J']:.4f}")
         return cache[key]["J"]
 
-    grid_a = [10.0 ** e for e in ((1, 2, 3, 4) if quick else (1, 2, 3, 4, 5))]
-    b = 1.0
-    a = min(grid_a, key=lambda x: J(x, b))
-    grid_b = [10.0 ** e for e in ((-1, 0, 1, 2) if quick else (-2, -1, 0, 1, 2))]
-    b = min(grid_b, key=lambda x: J(a, x))
-    for _ in range(1 if quick else 2):                 # refine by half decades
-        a = min([a / math.sqrt(10), a, a * math.sqrt(10)], key=lambda x: J(x, b))
-        b = min([b / math.sqrt(10), b, b * math.sqrt(10)], key=lambda x: J(a, x))
-    return [a] * 3 + [b] * 3, sorted(cache.items(), key=lambda kv: kv[1]["J"])
+    grid = [1.0, 2.0, 3.0, 4.0] if quick else [1.0, 2.0, 3.0, 4.0, 5.0]
+    la = min(grid, key=lambda e: J([e, 0.0]))
+    x = pattern_search(J, [la, 0.0], [(-1.0, 7.0), (-5.0, 4.0)], step=0.5, max_evals=10 if quick else 24)
+    return [10.0 ** x[0]] * 3 + [10.0 ** x[1]] * 3, cache
 
 
-def tune_gmo(kind: str, base: dict, runs: list[dict], setup: SetupContext, quick: bool, log) -> tuple[float, list]:
+def tune_gmo(kind: str, base: dict, runs: list[dict], setup: SetupContext, quick: bool, log) -> tuple[float, dict]:
+    """K_O (one value for all joints): a half-decade grid, then quarter-decade steps."""
     cache: dict[float, dict] = {}
 
-    def J(k: float) -> float:
-        key = float(f"{k:.6g}")
+    def J(x: list[float]) -> float:
+        key = round(x[0], 3)
         if key not in cache:
+            k = 10.0 ** key
             s = score(kind, estimator_params(kind, base, k), runs, setup)
             cache[key] = s
             log(f"    K_O {k:8.4g} 1/s: RMS F {s['rms_F']:6.3f} N, T {s['rms_T']:6.3f} N·m, J {s['J']:.4f}")
         return cache[key]["J"]
 
-    grid = [1.0, 3.0, 10.0, 30.0, 100.0, 300.0] if not quick else [3.0, 10.0, 30.0, 100.0]
-    k = min(grid, key=J)
-    for f in ((1.7,) if quick else (1.7, 1.3)):
-        k = min([k / f, k, min(k * f, 900.0)], key=J)
-    return k, sorted(cache.items(), key=lambda kv: kv[1]["J"])
+    grid = [0.5, 1.0, 1.5, 2.0] if quick else [0.0, 0.5, 1.0, 1.5, 2.0, 2.5]
+    lk = min(grid, key=lambda e: J([e]))
+    x = pattern_search(J, [lk], [(-1.0, 2.95)], step=0.25, max_evals=4 if quick else 8)
+    return 10.0 ** x[0], cache
 
 
 # --------------------------------------------------------------------------------------------
@@ -434,10 +468,28 @@ def fmt_rise(v: list[float]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer and shorter runs (~1 min)")
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="tuned estimator config (YAML)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help=f"tuned estimator config (YAML); default {DEFAULT_OUT.relative_to(ROOT)} "
+                         "(not written by default with the diagnostic options below)")
     ap.add_argument("--no-write", action="store_true", help="do not write the config")
+    diag = ap.add_argument_group("diagnostics (change the simulated robot; every phase alike)")
+    diag.add_argument("--robot-seed", type=int, default=ROBOT_SEED, help="physical robot (default %(default)s)")
+    diag.add_argument("--inertia-mismatch", type=float, default=None,
+                      help="half-range of the true links' mass/inertia factors (simulator default 0.05)")
+    diag.add_argument("--friction-error", type=float, nargs=2, default=None, metavar=("GAIN", "QUAD"),
+                      help="friction_gain_error, friction_quad_error of the truth (simulator default 0.05 0.2)")
     args = ap.parse_args(argv)
     plan = QUICK if args.quick else FULL
+    SIM_KW["robot_seed"] = args.robot_seed
+    diagnostic = args.robot_seed != ROBOT_SEED or args.inertia_mismatch is not None or args.friction_error
+    if args.inertia_mismatch is not None:
+        SIM_KW["inertia_mismatch"] = args.inertia_mismatch
+    if args.friction_error:
+        SIM_KW["friction_gain_error"], SIM_KW["friction_quad_error"] = args.friction_error
+    if args.out is None and not diagnostic:
+        args.out = DEFAULT_OUT
+    if args.out is None:
+        args.no_write = True
     t_start = clock()
 
     def log(msg: str) -> None:
@@ -451,8 +503,9 @@ def main(argv: list[str] | None = None) -> int:
     model = load_arm7_model()                          # nominal: URDF + ARM7_ARMATURE
     friction = nominal_friction()
 
-    print(f"arm7 Kalman vs momentum observer ({'quick' if args.quick else 'full'}), robot_seed {ROBOT_SEED}, "
-          f"1 kHz, daemon data path (config/arm7.yaml drives)")
+    print(f"arm7 Kalman vs momentum observer ({'quick' if args.quick else 'full'}), "
+          f"{', '.join(f'{k} {v}' for k, v in SIM_KW.items())}, 1 kHz, daemon data path (config/arm7.yaml drives)")
+    print("command: " + " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:])))
     for phase, (seeds, dur) in plan.items():
         print(f"  {phase:11s} seeds {seeds} × {dur:g} s")
 
@@ -471,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
     tune_runs = [simulate(s, dur, default_scenario, drives) for s in seeds]
     log(f"tuning on {len(tune_runs)} run(s), {sum(r['t'].size for r in tune_runs) * DT:g} s")
     log("  kf: Q_f")
-    Q_f, kf_table = tune_kalman(base, tune_runs, setup, args.quick, log)
+    Q_f, _ = tune_kalman(base, tune_runs, setup, args.quick, log)
     K_O = {}
     for name in ("gmo", "gmo_weighted"):
         log(f"  {name}: K_O")
@@ -554,7 +607,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_write:
         entries = [{"name": n, "type": ESTIMATORS[n][0], **tuned[n]} for n in ESTIMATORS]
         header = (f"# Generated by bench/kalman_vs_gmo.py{' --quick' if args.quick else ''}: arm7 estimators, "
-                  f"noise calibrated on free-motion runs\n# (robot_seed {ROBOT_SEED}, seeds "
+                  f"noise calibrated on free-motion runs\n# (robot_seed {SIM_KW['robot_seed']}, seeds "
                   f"{plan['calibration'][0]}), Q_f / K_O tuned on wrench runs (seeds {plan['tuning'][0]}).\n"
                   "# The `estimators:` list of a config (paste under `estimators:`). Do not edit by hand.\n")
         write_config(args.out, entries, header)

@@ -180,12 +180,23 @@ def self_cpu_seconds() -> float:
 # --------------------------------------------------------------------------------------------
 
 def derive_config(src: Path, tmp: Path, zport: int, *, realtime_priority: int | None = None,
-                  cpu_affinity: list[int] | None = None) -> tuple[Path, list[str], dict]:
+                  cpu_affinity: list[int] | None = None,
+                  add_estimators: list[str] | None = None) -> tuple[Path, list[str], dict]:
     """Temp copy of ``src``: every bus on its own udp_multicast group/port, Zenoh on ``zport``
-    (and optionally the daemon's ``runtime`` scheduling keys). Returns the path, the matching
-    ``--bus`` overrides, and the raw config data."""
+    (and optionally the daemon's ``runtime`` scheduling keys and extra estimators given as
+    ``TYPE[:NAME]``, default parameters). Returns the path, the matching ``--bus`` overrides,
+    and the raw config data."""
     import yaml
     data = yaml.safe_load(src.read_text())
+    for spec in add_estimators or []:
+        etype, _, ename = spec.partition(":")
+        ests = data.get("estimators") or []
+        ename = ename or etype
+        if any(e.get("name") == ename for e in ests):
+            print(f"note: {src.name} already has an estimator named {ename!r}; not adding {spec}",
+                  file=sys.stderr)
+            continue
+        data["estimators"] = ests + [{"name": ename, "type": etype}]
     if realtime_priority is not None:
         data.setdefault("runtime", {})["realtime_priority"] = realtime_priority
     if cpu_affinity is not None:
@@ -284,6 +295,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--startup-timeout", type=float, default=45.0, help="s to wait for the first sample")
     ap.add_argument("--realtime-priority", type=int, default=None, metavar="PRIO",
                     help="set runtime.realtime_priority (SCHED_FIFO) for the daemon in the temp config")
+    ap.add_argument("--add-estimator", action="append", default=[], metavar="TYPE[:NAME]",
+                    help="add an estimator with default parameters to the temp config (repeatable), "
+                         "e.g. kalman:kf, so that its wrench/<NAME> stream is measured")
     ap.add_argument("--rt-all", type=int, default=None, metavar="PRIO",
                     help="SCHED_FIFO PRIO for the simulator and this subscriber too (and the daemon, "
                          "unless --realtime-priority is given): shields the measurement from other "
@@ -295,11 +309,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from gatewayd.settings import load_settings
+    from gatewayd.yamlconf import ConfigError
     src_cfg = Path(args.config).resolve()
-    base = load_settings(src_cfg)                        # validate the source config first
-    prefix = base.prefix
-    keys = ([k.strip() for k in args.keys.split(",") if k.strip()] if args.keys else
-            ["joints"] + [f"wrench/{e.name}" for e in base.estimators])
+    load_settings(src_cfg)                               # validate the source config first
 
     tmpdir = tempfile.TemporaryDirectory(prefix="gatewayd-bench-")
     tmp = Path(tmpdir.name)
@@ -308,7 +320,16 @@ def main(argv: list[str] | None = None) -> int:
         args.realtime_priority = args.rt_all
     affinity = ([int(c) for c in args.cpu_affinity.split(",")] if args.cpu_affinity else None)
     cfg, bus_overrides, _ = derive_config(src_cfg, tmp, zport, realtime_priority=args.realtime_priority,
-                                          cpu_affinity=affinity)
+                                          cpu_affinity=affinity, add_estimators=args.add_estimator)
+    try:
+        base = load_settings(cfg)                        # what the daemon will run
+    except ConfigError as e:
+        print(f"derived config is invalid:\n{e}", file=sys.stderr)
+        tmpdir.cleanup()
+        return 2
+    prefix = base.prefix
+    keys = ([k.strip() for k in args.keys.split(",") if k.strip()] if args.keys else
+            ["joints"] + [f"wrench/{e.name}" for e in base.estimators])
     endpoint = f"tcp/127.0.0.1:{zport}"
     bus_args = [a for o in bus_overrides for a in ("--bus", o)]
 
@@ -425,7 +446,7 @@ def main(argv: list[str] | None = None) -> int:
             if part is None:
                 return 100.0 * (sum(b) - sum(a)) / window
             return 100.0 * (b[part] - a[part]) / window
-        result = {"config": str(src_cfg), "window_s": window, "interrupted": interrupted,
+        result = {"config": str(src_cfg), "added_estimators": args.add_estimator, "window_s": window, "interrupted": interrupted,
                   "daemon_sched": _sched_of(daemon.pid), "sim_sched": _sched_of(sim.pid),
                   "bench_sched": _sched_of(os.getpid()), "daemon_log_warnings": _warnings(daemon),
                   "keys": per_key, "daemon_cpu_pct": pct("daemon"),
@@ -469,7 +490,7 @@ def main(argv: list[str] | None = None) -> int:
             tmpdir._finalizer.detach()        # noqa: SLF001 - keep the directory
         else:
             tmpdir.cleanup()
-    return 0
+    return 130 if interrupted else 0
 
 
 def _sched_of(pid: int) -> str:
@@ -555,7 +576,8 @@ def _health_delta(buf: list, i0: int, i1: int) -> dict | None:
 
 
 def _report(r: dict, prefix: str) -> None:
-    print(f"end-to-end latency — {Path(r['config']).name}, window {r['window_s']:.1f} s"
+    added = f" + estimators {', '.join(r['added_estimators'])}" if r.get("added_estimators") else ""
+    print(f"end-to-end latency — {Path(r['config']).name}{added}, window {r['window_s']:.1f} s"
           f"{' (interrupted)' if r['interrupted'] else ''}, {r['cpus']} CPUs; "
           f"latency = subscriber rx − sample t")
     print(f"{'key':22s} {'samples':>7s} {'rate Hz':>7s} {'valid':>6s} {'lost':>6s}  {'over':5s} "

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import os
 import socket
 import threading
 import time
@@ -68,10 +69,22 @@ def _keep_multicast_on_loopback(bus: can.BusABC) -> None:
     sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, group + lo)
 
 
+def set_realtime(priority: int | None) -> None:
+    """SCHED_FIFO for the calling thread (Linux: pid 0 is the thread); needs LimitRTPRIO=."""
+    if not priority:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as e:
+        log.warning("realtime priority %s not set: %s (LimitRTPRIO= in the unit?)", priority, e)
+
+
 class BusRunner:
     """A named bus: handler table, receive thread, reconnects, counters."""
 
-    def __init__(self, name: str, opener: Callable[[], can.BusABC], *, own_loop: bool = True):
+    def __init__(self, name: str, opener: Callable[[], can.BusABC], *, own_loop: bool = True,
+                 rt_priority: int | None = None):
+        self.rt_priority = rt_priority
         self.name = name
         self._opener = opener
         self.handlers: dict[int, Handler] = {}
@@ -160,6 +173,7 @@ class BusRunner:
             log.exception("handler for 0x%03X failed", msg.arbitration_id)
 
     def _loop(self) -> None:
+        set_realtime(self.rt_priority)
         backoff = 0.05
         while not self._stop.is_set():
             bus = self.bus

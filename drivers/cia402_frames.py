@@ -85,6 +85,8 @@ CURRENT_UNIT = {"generic": "per_thousand", "elmo": "per_thousand", "epos4": "mA"
 VELOCITY_UNIT = {"generic": "counts_per_s", "elmo": "counts_per_s", "epos4": "rpm"}
 #: unit of 0x6076 motor rated torque
 RATED_TORQUE_UNIT = {"generic": "mNm", "elmo": "mNm", "epos4": "uNm"}
+#: TPDO transmission types a profile accepts (absent: any CiA 301 type)
+TRANSMISSION_TYPES = {"elmo": (1, 254, 255)}
 
 
 def lookup_object(profile: str, name: str) -> OdObject:

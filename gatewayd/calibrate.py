@@ -29,10 +29,12 @@ def record_joints(settings: Any, path: str) -> dict[str, np.ndarray]:
     def sink(key: str, encoding: str, payload: bytes) -> None:
         if not key.endswith("/joints"):
             return
-        g = rt_box[0].state.groups["joints"]
+        rt = rt_box[0]
+        g = rt.state.groups["joints"]
         if g.fresh(clock.now).all():
             v = g.values
-            rows.append((g.newest(), v["q"].copy(), v["dq"].copy(), v["tau"].copy()))
+            rows.append((g.newest(), v["q"].copy(), v["dq"].copy(), v["tau"].copy(),
+                         rt.trigger.sync_count))
 
     quiet = settings.model_copy(update={"estimators": []})
     rt = Runtime(quiet, session=None, clock=clock, live=False, sink=sink)
@@ -41,11 +43,29 @@ def record_joints(settings: Any, path: str) -> dict[str, np.ndarray]:
         feed_log(rt, clock, path)
     finally:
         rt.stop()
-    if not rows:
+    if len(rows) < 3:
         raise ValueError(f"{path}: no valid joint samples")
-    t = np.array([r[0] for r in rows])
-    return {"t": t, "q": np.array([r[1] for r in rows]), "dq": np.array([r[2] for r in rows]),
-            "tau": np.array([r[3] for r in rows]), "names": list(rt.state.groups["joints"].names)}
+    return {**uniform_grid(rows, settings.cycle.period_s),
+            "names": list(rt.state.groups["joints"].names)}
+
+
+def uniform_grid(rows: list[tuple], period_s: float) -> dict[str, np.ndarray]:
+    """Samples on the SYNC grid: cycle k at k·T (receive times jitter; the drives sample on SYNC).
+
+    Missed cycles are filled by linear interpolation (counted in ``filled``); without SYNC
+    counts the nominal grid nearest to each receive time is used.
+    """
+    t_rx = np.array([r[0] for r in rows])
+    k = np.array([r[4] for r in rows], dtype=np.int64)
+    if not k.any():
+        k = np.round((t_rx - t_rx[0]) / period_s).astype(np.int64)
+    k, first = np.unique(k, return_index=True)          # one sample per cycle
+    full = np.arange(k[0], k[-1] + 1)
+    out = {"t": (full - k[0]) * period_s + t_rx[first[0]], "filled": np.array(len(full) - len(k))}
+    for j, name in ((1, "q"), (2, "dq"), (3, "tau")):
+        a = np.array([rows[i][j] for i in first])
+        out[name] = np.column_stack([np.interp(full, k, a[:, c]) for c in range(a.shape[1])])
+    return out
 
 
 def cmd_calibrate(settings: Any, log_path: str, estimator: str | None, out: str | None,
@@ -63,6 +83,7 @@ def cmd_calibrate(settings: Any, log_path: str, estimator: str | None, out: str 
         model.armature = per_joint(est.params.armature, model.nv, "armature")
     cal = calibrate(data["t"], data["q"], data["dq"], data["tau"], model, est.params.friction,
                     refit=refit, joint_names=data["names"])
+    print(f"{len(data['t'])} cycles ({int(data['filled'])} missed cycles interpolated)", file=sys.stderr)
     print(cal.report(), file=sys.stderr)
     params = est.params.model_dump(mode="json", exclude_none=True)
     params.update(cal.to_config())

@@ -22,8 +22,9 @@ def setup_path(name: str) -> Path:
     return Path(str(files("gatewayd.setups") / f"{name}.yaml"))
 
 
-def _zenoh_opts() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(add_help=False)
+def _zenoh_opts(sub: bool = False) -> argparse.ArgumentParser:
+    """Global options, accepted before and after the command (after wins)."""
+    p = argparse.ArgumentParser(add_help=False, argument_default=argparse.SUPPRESS if sub else None)
     g = p.add_argument_group("Zenoh")
     g.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="Zenoh listen endpoint (repeatable); overrides the config")
@@ -32,16 +33,17 @@ def _zenoh_opts() -> argparse.ArgumentParser:
     p.add_argument("--bus", action="append", metavar="NAME=IFACE[:CHANNEL]",
                    help="override a configured bus, e.g. can0=socketcan:vcan0 or "
                         "can0=udp_multicast:239.74.163.2")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    p.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS if sub else 0,
+                   help="more log output")
     return p
 
 
 def build_parser() -> argparse.ArgumentParser:
-    z = _zenoh_opts()
-    ap = argparse.ArgumentParser(prog="gatewayd", parents=[z],
+    ap = argparse.ArgumentParser(prog="gatewayd", parents=[_zenoh_opts()],
                                  description="Hardware gateway daemon for force-sensitive robots")
     ap.add_argument("--version", action="version", version=f"gatewayd {__version__}")
     sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    z = _zenoh_opts(sub=True)
 
     p = sub.add_parser("run", parents=[z], help="run the daemon (what the systemd unit runs)")
     p.add_argument("-c", "--config", required=True)
@@ -156,6 +158,9 @@ def cmd_sim(args) -> int:
     from .sim import Simulator
     from .zenohio import build_config, close_session
     s = _load_or_exit(args.config, args.bus)
+    if s.sim is None:
+        print(f"{s.path}:1: no `sim` section: nothing to emulate")
+        return 2
     session = zenoh.open(build_config(s.zenoh, listen=args.listen, connect=args.connect,
                                       config_dir=s.config_dir, role="sim"))
     truth = _truth_publisher(session, s)
@@ -209,11 +214,12 @@ def cmd_demo(args) -> int:
             print(line, flush=True)
     if tty:
         print()
+    final = status_line(rt.health())
     sim.stop()
     rt.stop()
     truth.close()
     close_session(session)
-    print(status_line(rt.health()), flush=True)
+    print(f"final: {final}", flush=True)
     return 0
 
 

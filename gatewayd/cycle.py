@@ -59,20 +59,17 @@ class CycleTrigger:
     # -- called from a timer (live) or the log feeder (replay) -----------------------------
     def poll(self, now: float) -> None:
         opened = self.opened_at
-        if opened is not None and now - opened >= self.deadline_s:
-            if self.mask:
+        if self.mask:
+            if opened is not None and now - opened >= self.deadline_s:
                 self._fire(self.last_input_t, False, now)
-            elif now - opened >= self.idle_period_s:
-                # a SYNC with no inputs at all for a whole idle period
-                self._fire(self.last_input_t, False, now, idle=True)
-        elif opened is None and now - self.last_fire_t >= self.idle_period_s:
+        elif now - self.last_fire_t >= self.idle_period_s:
+            # no input at all for an idle period (with or without SYNCs on the bus)
             self._fire(self.last_input_t, False, now, idle=True)
 
     def next_deadline(self, now: float) -> float:
         """Clock time at which :meth:`poll` next has something to do."""
-        opened = self.opened_at
-        if opened is not None:
-            return opened + (self.deadline_s if self.mask else self.idle_period_s)
+        if self.mask and self.opened_at is not None:
+            return self.opened_at + self.deadline_s
         return self.last_fire_t + self.idle_period_s
 
     def _fire(self, t_input: float, complete: bool, now: float, idle: bool = False) -> None:
@@ -80,7 +77,8 @@ class CycleTrigger:
             if complete and self.mask != self.full:
                 return                      # someone else fired this cycle already
             self.mask = 0
-            self.opened_at = None
+            if not idle:
+                self.opened_at = None
             self.last_fire_t = now
             self.cycles += 1
             if idle:
@@ -93,7 +91,9 @@ class CycleTrigger:
 class TimerThread:
     """Polls a trigger at its deadlines with wall time; ticks a heartbeat every loop."""
 
-    def __init__(self, trigger: CycleTrigger, clock: Callable[[], float], tick: Callable[[], None]):
+    def __init__(self, trigger: CycleTrigger, clock: Callable[[], float], tick: Callable[[], None],
+                 rt_priority: int | None = None):
+        self.rt_priority = rt_priority
         self.trigger = trigger
         self.clock = clock
         self.tick = tick
@@ -108,6 +108,8 @@ class TimerThread:
         self._thread.join(timeout=1.0)
 
     def _loop(self) -> None:
+        from .drivers.canbus import set_realtime
+        set_realtime(self.rt_priority)
         trig = self.trigger
         while not self._stop.is_set():
             now = self.clock()

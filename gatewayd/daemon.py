@@ -184,11 +184,6 @@ def _apply_runtime_settings(s: Settings) -> None:
             os.sched_setaffinity(0, r.cpu_affinity)
         except OSError as e:
             log.warning("cpu_affinity: %s", e)
-    if r.realtime_priority:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(r.realtime_priority))
-        except OSError as e:
-            log.warning("realtime_priority: %s (needs LimitRTPRIO= in the unit)", e)
     if r.lock_memory:
         try:
             import ctypes

@@ -18,6 +18,42 @@ from . import codec
 from .runtime import Runtime
 
 
+class _OneLine(tuple):
+    def close(self) -> None:      # the parser "closes" its file after the last line
+        pass
+
+
+class TolerantCandumpReader(can.CanutilsLogReader):
+    """candump .log reader that counts and skips records it cannot parse (SPEC §5).
+
+    python-can's parser stays the one parser: each line is handed to it on its own.
+    """
+
+    def __init__(self, file: Any, **kw: Any):
+        super().__init__(file, **kw)
+        self.bad_records = 0
+
+    def __iter__(self):
+        lines = self.file
+        try:
+            for line in lines:
+                self.file = _OneLine((line,))
+                try:
+                    yield from super().__iter__()
+                except (ValueError, IndexError, TypeError):
+                    self.bad_records += 1
+        finally:
+            self.file = lines
+            lines.close()
+
+
+def open_log(path: str) -> Any:
+    """A python-can reader for ``path`` (candump logs tolerate bad records)."""
+    if str(path).endswith(".log"):
+        return TolerantCandumpReader(path)
+    return can.LogReader(path)
+
+
 class _LogClock:
     def __init__(self) -> None:
         self.now = 0.0
@@ -75,7 +111,7 @@ def feed_log(rt: Runtime, clock: _LogClock, path: str, *, realtime: bool = False
     unmapped = records = 0
     health_period = 1.0 / settings.publish.health_rate_hz
     next_health = None
-    reader = can.LogReader(path)
+    reader = open_log(path)
     source = can.MessageSync(reader) if realtime else reader
     for msg in source:
         records += 1
@@ -95,4 +131,5 @@ def feed_log(rt: Runtime, clock: _LogClock, path: str, *, realtime: bool = False
             rt._emit("health", seq_payload=lambda seq: codec.encode_json({**h, "seq": seq}))
     clock.now += settings.cycle.deadline_s
     rt.trigger.poll(clock.now)           # flush the last incomplete cycle
-    return {"records": records, "unmapped": unmapped, "health": rt.health(clock.now)}
+    return {"records": records, "unmapped": unmapped,
+            "bad_records": getattr(reader, "bad_records", 0), "health": rt.health(clock.now)}

@@ -99,7 +99,8 @@ class Runtime:
             if name == sync_bus and s.cycle.sync_producer and cfg.interface in ("socketcan", "virtual"):
                 # hear our own SYNC (with its kernel timestamp) like any other node's
                 cfg = cfg.model_copy(update={"options": {**cfg.options, "receive_own_messages": True}})
-            self.buses[name] = BusRunner(name, (lambda n=name, c=cfg: bus_factory(n, c)), own_loop=live)
+            self.buses[name] = BusRunner(name, (lambda n=name, c=cfg: bus_factory(n, c)), own_loop=live,
+                                         rt_priority=s.runtime.realtime_priority)
         self._sync_task = None
         ctx = DriverContext(bus=self.buses.__getitem__, cycle_period_s=s.cycle.period_s,
                             clock=clock, config_dir=s.config_dir)
@@ -206,7 +207,8 @@ class Runtime:
         if self.live:
             for b in self.buses.values():
                 b.start()
-            self.timer = TimerThread(self.trigger, self.clock, self.heartbeat.tick)
+            self.timer = TimerThread(self.trigger, self.clock, self.heartbeat.tick,
+                                     rt_priority=self.settings.runtime.realtime_priority)
             self.timer.start()
             t = threading.Thread(target=self._health_loop, name="gatewayd-health", daemon=True)
             t.start()

@@ -20,6 +20,10 @@ from .yamlconf import (ConfigError, LineMap, format_problem, load_yaml,
                        problems_from_validation_error)
 
 
+#: streams whose encoding `publish.encodings` may set (health and meta are always JSON)
+STREAM_KINDS = ("joints", "pressures", "wrench", "contact", "fbg/peaks", "fbg/shape")
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -56,6 +60,14 @@ class PublishSettings(_Strict):
     encodings: dict[str, Literal["binary", "json"]] = Field(
         default_factory=dict, description="per-stream override, e.g. {joints: json}")
     health_rate_hz: float = Field(5.0, ge=1.0, le=10.0)
+
+    @model_validator(mode="after")
+    def _known_streams(self) -> "PublishSettings":
+        from .yamlconf import LocatedError
+        for k in self.encodings:
+            if k not in STREAM_KINDS:
+                raise LocatedError(("encodings", k), f"no stream {k!r} (have: {', '.join(STREAM_KINDS)})")
+        return self
     express: bool = Field(True, description="Zenoh express (no batching) for cycle-rate streams")
     ros2: Ros2Mirror = Field(default_factory=Ros2Mirror)
 
@@ -93,6 +105,18 @@ class SimSettings(_Strict):
     seed: int = 0
     scenario: str = "default"
     params: dict[str, Any] = Field(default_factory=dict, description="plant-specific parameters")
+
+    @model_validator(mode="after")
+    def _known_plant(self) -> "SimSettings":
+        from .sim import PLANTS, SCENARIOS
+        from .yamlconf import LocatedError
+        if self.plant not in PLANTS:
+            raise LocatedError(("plant",), f"unknown plant {self.plant!r} (have: {', '.join(sorted(PLANTS))})")
+        known = SCENARIOS.get(self.plant)
+        if known is not None and self.scenario not in known:
+            raise LocatedError(("scenario",), f"plant {self.plant} has no scenario {self.scenario!r} "
+                                              f"(have: {', '.join(known)})")
+        return self
 
 
 class SourceSettings(BaseModel):

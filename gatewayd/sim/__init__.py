@@ -23,6 +23,8 @@ SCENARIO_LENGTH_S = 3600.0
 
 #: plant name → factory(sim_settings) ; more setups register here
 PLANTS: dict[str, Callable[[Any], Any]] = {}
+#: plant name → its scenario names (checked by `gatewayd check-config`)
+SCENARIOS: dict[str, tuple[str, ...]] = {"arm7": ("default", "free", "step")}
 
 
 def _arm7(sim: Any) -> Any:

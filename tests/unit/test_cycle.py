@@ -46,13 +46,16 @@ def test_idle_cycles_when_silent():
     for k in range(1, 101):
         trig.poll(0.05 + k * 0.01)       # the timer polls often; idle cycles come at 10 Hz
     assert 9 <= trig.idle <= 11 and all(not c for _, c in fired)
-    trig.idle = 10
-    # a SYNC that brings no inputs at all also ends in an idle cycle after the idle period
-    trig.sync(2.0)
-    trig.poll(2.05)
-    assert trig.idle == 10
-    trig.poll(2.11)
-    assert trig.idle == 11
+    # SYNCs that bring no inputs at all (drives silent, SYNC producer alive) still give idle cycles
+    n = trig.idle
+    for k in range(100):
+        trig.sync(2.0 + k * 1e-3)
+        trig.poll(2.0 + k * 1e-3 + 5e-4)
+    assert trig.idle == n + 1          # one at 2.0 (silent since 1.05), none again before 2.1
+    for k in range(100, 300):
+        trig.sync(2.0 + k * 1e-3)
+        trig.poll(2.0 + k * 1e-3 + 5e-4)
+    assert trig.idle == n + 3
 
 
 def test_without_sync_first_input_opens_the_cycle():

@@ -57,5 +57,8 @@ def test_replay_of_garbage_log_fails_cleanly(tmp_path):
     r = subprocess.run([sys.executable, "-m", "gatewayd.cli", "replay", str(bad), "-c",
                         str(CONFIG / "arm7.yaml"), "--no-zenoh"], cwd=ROOT, capture_output=True,
                        text=True, timeout=60)
-    assert r.returncode in (0, 1)
+    assert r.returncode == 0, r.stdout + r.stderr
     assert "Traceback" not in r.stderr, r.stderr
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["bad_records"] == 2 and summary["records"] == 1
+    assert summary["sources"]["drives"]["malformed"] == 1     # the 2-byte TPDO

@@ -1,0 +1,52 @@
+"""HIL: the emulator's plant applies a known wrench at the TCP; the daemon's Kalman estimate
+(published over Zenoh in another process) converges to it and P_C rises; with no wrench P_C
+stays low. Truth comes from `<prefix>/sim/truth/wrench` in the same frame and convention."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from conftest import derived_config, udp_bus
+
+pytestmark = pytest.mark.hil
+
+
+def _step(data):
+    data["sim"]["scenario"] = "step"
+
+
+def test_kalman_converges_to_applied_wrench(tmp_path, mcast, zport, procs, collector):
+    cfg = derived_config(tmp_path, bus=udp_bus(mcast), zenoh_port=zport, patch=_step)
+    procs("run", "-c", str(cfg))
+    col = collector(zport, "gatewayd/arm7/**")
+    procs("sim", "-c", str(cfg))
+    # wait for the step in the truth stream (4 s of free motion first)
+    col.wait_for(lambda: [w for w in col.of("/sim/truth/wrench") if w["contact"]], 30, "applied wrench")
+    truth = col.of("/sim/truth/wrench")
+    t_step = next(w["t"] for w in truth if w["contact"])
+    f_true = np.array(next(w for w in truth if w["contact"])["force"])
+    m_true = np.array(next(w for w in truth if w["contact"])["torque"])
+    time.sleep(3.0)
+    kf = [w for w in col.of("/wrench/kf") if w["valid"]]
+    free = [w for w in kf if t_step - 2.5 < w["t"] < t_step - 0.05]
+    held = [w for w in kf if w["t"] > t_step + 1.5]
+    assert len(free) > 500 and len(held) > 500, (len(free), len(held))
+
+    # no wrench: P_C stays low, no contact decision
+    assert np.mean([w["contact"] for w in free]) < 0.02
+    assert np.median([w["p_contact"] for w in free]) < 0.9
+
+    # known wrench: the estimate converges (mean over the held part) and P_C rises
+    F = np.array([w["force"] for w in held])
+    M = np.array([w["torque"] for w in held])
+    f_err = np.linalg.norm(F.mean(axis=0) - f_true)
+    m_err = np.linalg.norm(M.mean(axis=0) - m_true)
+    print(f"true f {f_true}, est {F.mean(axis=0)}, |err| {f_err:.2f} N; torque |err| {m_err:.3f} N·m")
+    assert f_err < 0.15 * np.linalg.norm(f_true) + 1.0
+    assert m_err < 0.25 * np.linalg.norm(m_true) + 0.2
+    assert np.mean([w["contact"] for w in held]) > 0.95
+    assert np.median([w["p_contact"] for w in held]) > 0.99
+    # the baseline observers run on the same data
+    assert col.of("/wrench/gmo") and col.of("/wrench/gmo_weighted")
