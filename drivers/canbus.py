@@ -41,8 +41,9 @@ def open_bus(interface: str, channel: Any, *, bitrate: int | None = None,
     bus = can.Bus(interface=interface, channel=channel, **kw)
     if interface == "udp_multicast" and loopback_only:
         _keep_multicast_on_loopback(bus)
-    if interface == "socketcan" and receive_buffer:
-        sock = getattr(bus, "socket", None)
+    if receive_buffer and interface in ("socketcan", "udp_multicast"):
+        # SocketCAN's raw socket, or the multicast socket under python-can's udp_multicast
+        sock = getattr(bus, "socket", None) or getattr(getattr(bus, "_multicast", None), "_socket", None)
         if sock is not None:
             try:
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer)

@@ -48,12 +48,14 @@ class CycleTrigger:
         self.opened_at = t
 
     def mark(self, bit: int, t: float) -> None:
-        if self.mask == 0 and self.opened_at is None:
-            self.opened_at = t
-        self.mask |= 1 << bit
-        if t > self.last_input_t:
-            self.last_input_t = t
-        if self.mask == self.full:
+        with self._lock:                 # the deadline thread clears the mask under this lock
+            if self.mask == 0 and self.opened_at is None:
+                self.opened_at = t
+            self.mask |= 1 << bit
+            if t > self.last_input_t:
+                self.last_input_t = t
+            complete = self.mask == self.full
+        if complete:
             self._fire(t, True, t)
 
     # -- called from a timer (live) or the log feeder (replay) -----------------------------
