@@ -22,6 +22,9 @@ sources:
     bus: can0
     max_age_ms: 5               # joint samples older than 5 cycles are invalid
     heartbeat_timeout_ms: 350   # drives produce heartbeats every 100 ms
+    configure: false            # true: gatewayd sets the drives up over SDO/NMT at start
+                                # (motor data check, TPDO remap, 0x1017, NMT start; docs/canopen.md)
+    heartbeat_producer_ms: 100  # configure: 0x1017 written to every drive
     nodes:
       # EPOS4: TPDO1 = position (i32) + current 0x30D1:02 (i32, mA) on every SYNC;
       #        TPDO2 = statusword + mode, on change (type 255)

@@ -1,5 +1,10 @@
 """CiA 402 motor drives (Maxon EPOS4, Elmo, generic) over any python-can bus.
 
+Start-up (``configure: true``): a thread started by :meth:`Cia402Driver.start` configures each
+node over SDO/NMT with the ``canopen`` library (drivers.cia402_setup, docs/canopen.md): motor data
+read and cross-checked, TPDOs remapped from the config, heartbeat producer set, NMT start. The
+receive path below never uses ``canopen``.
+
 Receive path: one handler per TPDO COB-ID stores the frame's ``unpack_from`` tuple and its receive
 timestamp in a raw register and marks the cycle input; heartbeat and EMCY frames update the
 node's supervision state. On each cycle :meth:`Cia402Driver.update` converts the whole set of raw
@@ -9,7 +14,9 @@ from differentiating the position over SYNC periods.
 """
 from __future__ import annotations
 
+import logging
 import math
+import threading
 from typing import Any, Callable, Literal
 
 import can
@@ -21,9 +28,12 @@ from gatewayd.yamlconf import LocatedError
 
 from .base import Driver, DriverContext, SignalSpec
 from .cia402_frames import (
-    CURRENT_UNIT, EMCY_BASE, HB_OPERATIONAL, HB_STATE_NAMES, HEARTBEAT_BASE, VELOCITY_UNIT,
-    PdoLayout, compile_layout, error_register_names, lookup_object, statusword_state, tpdo_cob_id,
+    CURRENT_UNIT, EMCY_BASE, HB_OPERATIONAL, HB_STATE_NAMES, HEARTBEAT_BASE, SDO_RESPONSE_BASE,
+    TRANSMISSION_TYPES, VELOCITY_UNIT, PdoLayout, compile_layout, emcy_description,
+    error_register_names, lookup_object, statusword_state, tpdo_cob_id,
 )
+
+log = logging.getLogger("gatewayd.cia402")
 
 JOINT_FIELDS = ("q", "dq", "tau", "current")
 
@@ -36,6 +46,9 @@ class TpdoParams(BaseModel):
     cob_id: int | None = Field(None, ge=1, le=0x7FF, description="default 0x180/0x280/… + node id")
     transmission: int = Field(1, ge=0, le=255, description="1..240 every n-th SYNC, 254/255 event")
     cycle: bool | None = Field(None, description="part of the cycle's inputs (default: synchronous)")
+    inhibit_ms: float | None = Field(None, ge=0, le=6553.5,
+                                     description="configure: 0x18xx:03 inhibit time (default 0 for "
+                                                 "synchronous, 1 ms for event TPDOs)")
 
     @property
     def synchronous(self) -> bool:
@@ -56,6 +69,8 @@ class NodeParams(BaseModel):
     direction: Literal[1, -1] = 1
     offset: float = Field(0.0, description="rad added to the joint angle")
     tpdos: list[TpdoParams] | None = None
+    trust_device: bool = Field(False, description="configure: use the motor data read from the "
+                                                  "drive when it differs from this config by > 1 %")
 
     def effective_tpdos(self) -> list[TpdoParams]:
         if self.tpdos is not None:
@@ -96,6 +111,13 @@ class Cia402Params(BaseModel):
     bus: str = Field(description="name of a bus in `buses`")
     max_age_ms: float = Field(5.0, gt=0, description="samples older than this are invalid")
     heartbeat_timeout_ms: float | None = Field(350.0, gt=0, description="null: no heartbeat consumer")
+    configure: bool = Field(False, description="start-up over SDO/NMT: read motor data, remap the "
+                                               "TPDOs, set 0x1017, NMT start (docs/canopen.md)")
+    heartbeat_producer_ms: int | None = Field(100, ge=0, le=65535,
+                                              description="configure: 0x1017 written to every node "
+                                                          "(null: left as it is)")
+    sdo_timeout_ms: float = Field(100.0, gt=0, le=5000, description="configure: per SDO request")
+    setup_timeout_s: float = Field(5.0, gt=0, le=120, description="configure: whole start-up")
     nodes: list[NodeParams] = Field(min_length=1)
 
     @model_validator(mode="after")
@@ -116,6 +138,22 @@ class Cia402Params(BaseModel):
                 if cob in seen_cob:
                     raise LocatedError(("nodes", i, "tpdos"), f"COB-ID 0x{cob:03X} used twice")
                 seen_cob[cob] = i
+        if self.configure:
+            for i, n in enumerate(self.nodes):
+                allowed = TRANSMISSION_TYPES.get(n.profile)
+                for k, t in enumerate(n.effective_tpdos()):
+                    if allowed is not None and t.transmission not in allowed:
+                        raise LocatedError(("nodes", i, "tpdos", k, "transmission"),
+                                           f"profile {n.profile} accepts transmission types "
+                                           f"{', '.join(map(str, allowed))} only")
+            if self.heartbeat_producer_ms and self.heartbeat_timeout_ms is not None \
+                    and self.heartbeat_timeout_ms <= self.heartbeat_producer_ms:
+                raise LocatedError(("heartbeat_timeout_ms",),
+                                   "heartbeat_timeout_ms must be longer than heartbeat_producer_ms")
+            if self.heartbeat_producer_ms == 0 and self.heartbeat_timeout_ms is not None:
+                raise LocatedError(("heartbeat_producer_ms",),
+                                   "heartbeat_producer_ms 0 switches the drives' heartbeat off: "
+                                   "set heartbeat_timeout_ms: null too")
         return self
 
 
@@ -123,7 +161,7 @@ class _Node:
     """Supervision state of one drive."""
 
     __slots__ = ("name", "node_id", "hb_state", "hb_t", "statusword", "emcy_code", "emcy_register",
-                 "emcy_t", "emcy_count", "hb_lost", "_hb_was_ok")
+                 "emcy_data", "emcy_t", "emcy_count", "hb_lost", "_hb_was_ok")
 
     def __init__(self, name: str, node_id: int):
         self.name, self.node_id = name, node_id
@@ -132,6 +170,7 @@ class _Node:
         self.statusword: int | None = None
         self.emcy_code = 0
         self.emcy_register = 0
+        self.emcy_data = b""
         self.emcy_t = -math.inf
         self.emcy_count = 0
         self.hb_lost = 0
@@ -149,22 +188,14 @@ class Cia402Driver(Driver):
         self.max_age_s = p.max_age_ms * 1e-3
         self.hb_timeout_s = None if p.heartbeat_timeout_ms is None else p.heartbeat_timeout_ms * 1e-3
         # scale factors, one entry per joint (gatewayd.units is the one place of conversion)
-        sc = [drive_scales(counts_per_turn=nd.counts_per_turn, gear_ratio=nd.gear_ratio,
-                           velocity_unit=nd.velocity_unit or VELOCITY_UNIT[nd.profile],
-                           current_unit=CURRENT_UNIT[nd.profile], torque_constant=nd.torque_constant,
-                           rated_current_ma=nd.rated_current_ma, rated_torque_nm=nd.rated_torque,
-                           direction=nd.direction, offset_rad=nd.offset) for nd in p.nodes]
+        sc = [_scales(nd) for nd in p.nodes]
         self.k_pos = np.array([s.position for s in sc])
         self.k_vel = np.array([s.velocity for s in sc])
         self.k_cur = np.array([s.current for s in sc])
         self.k_tq = np.array([s.torque for s in sc])
         self.k_i2t = np.array([s.current_to_torque for s in sc])
         self.offset = np.array([s.offset for s in sc])
-        # raw registers per joint, filled from frame tuples at update time
-        self.pos_raw = np.zeros(n)
-        self.vel_raw = np.zeros(n)
-        self.cur_raw = np.zeros(n)
-        self.tq_raw = np.zeros(n)
+        # which quantities each joint's TPDOs carry
         self.has_vel = np.zeros(n, bool)
         self.has_cur = np.zeros(n, bool)
         self.has_tq = np.zeros(n, bool)
@@ -172,23 +203,17 @@ class Cia402Driver(Driver):
         self.layouts: list[PdoLayout] = []
         self.slot_node: list[int] = []
         self.slot_cycle: list[bool] = []
-        self._slot_fields: list[list[tuple[int, np.ndarray | None, int]]] = []
         for j, nd in enumerate(p.nodes):
             for t in nd.effective_tpdos():
                 objs = [lookup_object(nd.profile, o) for o in t.objects]
                 lay = compile_layout(t.cob_id or tpdo_cob_id(t.number, nd.node_id), objs)
-                fields = []
-                for k, o in enumerate(objs):
-                    target = {"position": self.pos_raw, "velocity": self.vel_raw,
-                              "current": self.cur_raw, "torque": self.tq_raw}.get(o.quantity)
-                    fields.append((k, target if o.quantity != "statusword" else None, j))
+                for o in objs:
                     if o.quantity == "velocity":
                         self.has_vel[j] = True
                     elif o.quantity == "current":
                         self.has_cur[j] = True
                     elif o.quantity == "torque":
                         self.has_tq[j] = True
-                self._slot_fields.append(fields)
                 self.layouts.append(lay)
                 self.slot_node.append(j)
                 self.slot_cycle.append(t.cycle if t.cycle is not None else t.synchronous)
@@ -196,8 +221,8 @@ class Cia402Driver(Driver):
                           for lay in self.layouts]
         ns = len(self.layouts)
         self.raw: list[tuple | None] = [None] * ns
-        self.slot_t = np.full(ns, -np.inf)
-        self.slot_sync = np.zeros(ns, dtype=np.int64)
+        self.slot_t: list[float] = [-math.inf] * ns      # lists: element writes are cheap
+        self.slot_sync: list[int] = [0] * ns
         self.slot_frames = [0] * ns
         self.malformed = 0
         self.frames = 0
@@ -207,12 +232,28 @@ class Cia402Driver(Driver):
         # node → its slots (cycle slots determine the joint's freshness)
         self._node_slots = [[s for s in range(ns) if self.slot_node[s] == j and self.slot_cycle[s]]
                             or [s for s in range(ns) if self.slot_node[s] == j] for j in range(n)]
-        self._q_prev = np.zeros(n)
-        self._t_prev = np.full(n, -np.inf)
-        self._sync_prev = np.zeros(n, dtype=np.int64)
-        self._dq = np.zeros(n)
+        # update() plan: one flat register list [pos…, vel…, cur…, tq…] filled from frame tuples
+        reg_base = {"position": 0, "velocity": n, "current": 2 * n, "torque": 3 * n}
+        self._plan = [tuple((k, reg_base[o.quantity] + self.slot_node[sl])
+                            for k, o in enumerate(self.layouts[sl].objects) if o.quantity in reg_base)
+                      for sl in range(ns)]
+        self._regs = [0.0] * (4 * n)
+        self._reg_arr = np.zeros((4, n))
+        self._one_slot = all(len(sl) == 1 for sl in self._node_slots)
+        self._first_slot = [sl[0] for sl in self._node_slots]
+        self._all_cur = bool(self.has_cur.all())
+        self._no_vel = not self.has_vel.any()
+        self._views = None
+        self._vel = np.zeros(n)
+        self._dq_l = [0.0] * n
+        self._t_prev_l = [-math.inf] * n
+        self._q_prev_l = [0.0] * n
+        self._sync_prev_l = [0] * n
         self._stamp = np.full(n, -np.inf)
         self._ok = np.zeros(n, bool)
+        # start-up over SDO/NMT (configure: true), created in bind() on the source's bus
+        self.setup = None
+        self._setup_thread: threading.Thread | None = None
 
     @classmethod
     def make_emulator(cls, params: Cia402Params, bus: Any, plant: Any, sim: Any, cycle_period_s: float,
@@ -220,7 +261,10 @@ class Cia402Driver(Driver):
         from .cia402_emulator import Cia402Emulator
         return Cia402Emulator(bus, params.nodes, plant, period_s=cycle_period_s, sync=sim.sync,
                               heartbeat_s=sim.heartbeat_ms * 1e-3, joint_offset=joint_offset,
-                              steps_plant=may_step)
+                              steps_plant=may_step,
+                              # drives that the daemon configures (configure: true) start at
+                              # factory state; otherwise commissioned as the config says
+                              preconfigured=not params.configure)
 
     # -- set-up ----------------------------------------------------------------------------
     def signals(self) -> list[SignalSpec]:
@@ -234,6 +278,8 @@ class Cia402Driver(Driver):
         ids = [lay.cob_id for lay in self.layouts]
         for nd in self.nodes:
             ids += [HEARTBEAT_BASE + nd.node_id, EMCY_BASE + nd.node_id]
+            if self.params.configure:
+                ids.append(SDO_RESPONSE_BASE + nd.node_id)
         return ids
 
     def bind(self, mark: Callable[[int, float], None], first_bit: int) -> None:
@@ -246,6 +292,46 @@ class Cia402Driver(Driver):
         for j, nd in enumerate(self.nodes):
             bus.register(HEARTBEAT_BASE + nd.node_id, self._hb_handler(nd))
             bus.register(EMCY_BASE + nd.node_id, self._emcy_handler(nd))
+        if self.params.configure:
+            from .cia402_setup import Cia402Setup
+            p = self.params
+            self.setup = Cia402Setup(bus, p.nodes, sdo_timeout_s=p.sdo_timeout_ms * 1e-3,
+                                     heartbeat_producer_ms=p.heartbeat_producer_ms,
+                                     time_budget_s=p.setup_timeout_s,
+                                     on_motor_data=self._apply_motor_data)
+            for cob in self.setup.response_ids():     # SDO responses: queued for the setup thread
+                bus.register(cob, self.setup.on_frame)
+
+    def start(self) -> None:
+        """Start-up over SDO/NMT in its own thread (configure: true); returns at once."""
+        if self.setup is not None and self._setup_thread is None:
+            self._setup_thread = threading.Thread(target=self.setup.run, daemon=True,
+                                                  name=f"gatewayd-setup-{self.name}")
+            self._setup_thread.start()
+
+    def stop(self) -> None:
+        if self.setup is not None:
+            self.setup.stop()
+        if self._setup_thread is not None:
+            self._setup_thread.join(timeout=2.0)
+
+    def wait_setup(self, timeout: float | None = None) -> bool:
+        """Block until the start-up finished (True) or ``timeout`` passed; True without configure."""
+        return self.setup is None or self.setup.done.wait(timeout)
+
+    def _apply_motor_data(self, node_id: int, md: Any) -> None:
+        """Set-up thread: the motor data to convert with (before the node's NMT start)."""
+        j = next(k for k, nd in enumerate(self.params.nodes) if nd.node_id == node_id)
+        nd = self.params.nodes[j]
+        try:
+            s = _scales(nd, counts_per_turn=md.counts_per_turn, gear_ratio=md.gear_ratio,
+                        torque_constant=md.torque_constant, rated_current_ma=md.rated_current_ma,
+                        rated_torque=md.rated_torque)
+        except ValueError as e:       # e.g. no rated current for a per-thousand current
+            log.error("node %d: motor data %s not applied: %s", node_id, md, e)
+            return
+        self.k_pos[j], self.k_vel[j], self.k_cur[j] = s.position, s.velocity, s.current
+        self.k_tq[j], self.k_i2t[j] = s.torque, s.current_to_torque
 
     def on_sync(self, t: float, counter: int) -> None:
         self.sync_count = counter
@@ -287,6 +373,7 @@ class Cia402Driver(Driver):
                 return
             nd.emcy_code = data[0] | data[1] << 8
             nd.emcy_register = data[2]
+            nd.emcy_data = bytes(data[3:8])
             nd.emcy_t = msg.timestamp
             if nd.emcy_code:
                 nd.emcy_count += 1
@@ -295,48 +382,63 @@ class Cia402Driver(Driver):
 
     # -- cycle -----------------------------------------------------------------------------
     def update(self, blocks: list[Any], now: float) -> None:
-        (blk,) = blocks
-        raw, fields_of = self.raw, self._slot_fields
-        for s in range(len(raw)):
+        views = self._views
+        if views is None or views[0] is not blocks[0]:
+            blk = blocks[0]
+            views = self._views = (blk, blk.field("q"), blk.field("dq"), blk.field("tau"),
+                                   blk.field("current"), blk.stamp, blk.ok)
+        _, q, dq, tau, cur, blk_stamp, blk_ok = views
+        raw, regs = self.raw, self._regs
+        for s, plan in enumerate(self._plan):
             vals = raw[s]
             if vals is None:
                 continue
-            for k, target, j in fields_of[s]:
-                if target is not None:
-                    target[j] = vals[k]
+            for k, r in plan:
+                regs[r] = vals[k]
             sw = self._sw_field[s]
             if sw >= 0:
                 self.nodes[self.slot_node[s]].statusword = vals[sw]
-        stamp = self._stamp
-        for j, slots in enumerate(self._node_slots):
-            stamp[j] = min(self.slot_t[s] for s in slots)
-        q = blk.field("q")
-        np.multiply(self.pos_raw, self.k_pos, out=q)
+        R = self._reg_arr
+        R.flat[:] = regs
+        pos_raw, vel_raw, cur_raw, tq_raw = R
+        slot_t, slot_sync = self.slot_t, self.slot_sync
+        if self._one_slot:
+            stamp = [slot_t[s] for s in self._first_slot]
+        else:
+            stamp = [min(slot_t[s] for s in slots) for slots in self._node_slots]
+        np.multiply(pos_raw, self.k_pos, out=q)
         q += self.offset
-        dq = blk.field("dq")
-        # velocity: mapped object, else position difference over SYNC periods (or frame times)
-        new = stamp > self._t_prev
-        if new.any():
-            pos_sync = np.array([self.slot_sync[slots[0]] for slots in self._node_slots])
-            dsync = pos_sync - self._sync_prev
-            dt = np.where(dsync > 0, dsync * self.sync_period_s, stamp - self._t_prev)
-            upd = new & np.isfinite(self._t_prev) & (dt > 0)
-            np.divide(q - self._q_prev, dt, out=self._dq, where=upd)
-            self._dq[new & ~np.isfinite(self._t_prev)] = 0.0
-            self._q_prev[new] = q[new]
-            self._t_prev[new] = stamp[new]
-            self._sync_prev[new] = pos_sync[new]
-        np.copyto(dq, np.where(self.has_vel, self.vel_raw * self.k_vel, self._dq))
-        cur = blk.field("current")
-        tau = blk.field("tau")
-        np.copyto(cur, np.where(self.has_cur, self.cur_raw * self.k_cur,
-                                self.tq_raw * self.k_tq / self.k_i2t))
-        np.copyto(tau, np.where(self.has_cur, cur * self.k_i2t, self.tq_raw * self.k_tq))
-        blk.stamp[:] = stamp
-        ok = self._ok
-        for j, nd in enumerate(self.nodes):
-            ok[j] = self._hb_ok(nd, now)
-        blk.ok[:] = ok
+        # velocity: mapped object, else the position difference over SYNC periods (frame times
+        # when there is no SYNC); scalar loop: cheaper than a dozen numpy calls on 7 elements
+        if not self._no_vel:
+            np.multiply(vel_raw, self.k_vel, out=self._vel)
+        qs = q.tolist()
+        d, t_prev, q_prev, s_prev = self._dq_l, self._t_prev_l, self._q_prev_l, self._sync_prev_l
+        T = self.sync_period_s
+        for j, sl in enumerate(self._first_slot):
+            t = stamp[j]
+            if t > t_prev[j]:
+                if t_prev[j] > -math.inf:
+                    n_sync = slot_sync[sl] - s_prev[j]
+                    dt = n_sync * T if n_sync > 0 else t - t_prev[j]
+                    if dt > 0:
+                        d[j] = (qs[j] - q_prev[j]) / dt
+                else:
+                    d[j] = 0.0
+                t_prev[j], q_prev[j], s_prev[j] = t, qs[j], slot_sync[sl]
+        if self._no_vel:
+            dq[:] = d
+        else:
+            np.copyto(dq, np.where(self.has_vel, self._vel, d))
+        if self._all_cur:                  # τ = gear · k_t · I
+            np.multiply(cur_raw, self.k_cur, out=cur)
+            np.multiply(cur, self.k_i2t, out=tau)
+        else:
+            np.copyto(cur, np.where(self.has_cur, cur_raw * self.k_cur, tq_raw * self.k_tq / self.k_i2t))
+            np.copyto(tau, np.where(self.has_cur, cur * self.k_i2t, tq_raw * self.k_tq))
+        blk_stamp[:] = stamp
+        self._stamp[:] = stamp
+        blk_ok[:] = [self._hb_ok(nd, now) for nd in self.nodes]
 
     def _hb_ok(self, nd: _Node, now: float) -> bool:
         if self.hb_timeout_s is None:
@@ -368,9 +470,11 @@ class Cia402Driver(Driver):
                                 f"NMT {HB_STATE_NAMES.get(nd.hb_state, hex(nd.hb_state))}")
             if drive_state in ("fault", "fault_reaction_active"):
                 problems.append("drive fault")
-            state = "error" if problems else "ok"
-            if state == "error":
-                worst = "error"
+            rep = self.setup.reports[nd.node_id] if self.setup is not None else None
+            state = "error" if problems else \
+                "degraded" if rep is not None and (rep.failed or rep.degraded) else "ok"
+            if state == "error" or (state == "degraded" and worst == "ok"):
+                worst = state
             entry: dict[str, Any] = {
                 "node_id": nd.node_id, "state": state, "problems": problems,
                 "age_s": age, "nmt": HB_STATE_NAMES.get(nd.hb_state) if nd.hb_state is not None else None,
@@ -379,8 +483,12 @@ class Cia402Driver(Driver):
                 "frames": sum(self.slot_frames[s] for s in range(len(self.layouts)) if self.slot_node[s] == j),
                 "heartbeat_lost": nd.hb_lost,
             }
+            if rep is not None:
+                entry.update(rep.health())
             if nd.emcy_count or nd.emcy_code:
                 entry["emcy"] = {"code": f"0x{nd.emcy_code:04X}", "register": nd.emcy_register,
+                                 "description": emcy_description(nd.emcy_code),
+                                 "manufacturer": nd.emcy_data.hex(),
                                  "register_bits": error_register_names(nd.emcy_register),
                                  "count": nd.emcy_count,
                                  "age_s": now - nd.emcy_t if math.isfinite(nd.emcy_t) else None}
@@ -392,3 +500,13 @@ class Cia402Driver(Driver):
 
     def frame_count(self) -> int:
         return sum(self.slot_frames)
+
+
+def _scales(nd: NodeParams, **motor: Any):
+    """Scale factors of one node from its config, with motor-data overrides (start-up)."""
+    g = lambda k: motor[k] if motor.get(k) is not None else getattr(nd, k)  # noqa: E731
+    return drive_scales(counts_per_turn=g("counts_per_turn"), gear_ratio=g("gear_ratio"),
+                        velocity_unit=nd.velocity_unit or VELOCITY_UNIT[nd.profile],
+                        current_unit=CURRENT_UNIT[nd.profile], torque_constant=g("torque_constant"),
+                        rated_current_ma=g("rated_current_ma"), rated_torque_nm=g("rated_torque"),
+                        direction=nd.direction, offset_rad=nd.offset)

@@ -52,6 +52,10 @@ class SetupFailed(Exception):
     """A step of the start-up could not be done (the message is the health reason)."""
 
 
+class BusUnavailable(SetupFailed):
+    """Nothing can be sent on the bus (not open, e.g. log replay): the other nodes fail alike."""
+
+
 class PortBus:
     """The part of a python-can bus that ``canopen.Network`` uses, over a driver's BusPort."""
 
@@ -284,9 +288,13 @@ class Cia402Setup:
     def run(self) -> dict[int, NodeSetupReport]:
         """Configure every node in turn within the time budget; never raises."""
         deadline = time.monotonic() + self.time_budget_s
+        no_bus: str | None = None
         try:
             for p in self.nodes:
                 rep = self.reports[p.node_id]
+                if no_bus is not None:
+                    rep.status = no_bus
+                    continue
                 if self._stop.is_set():
                     rep.status = "failed: stopped before set-up"
                     continue
@@ -295,6 +303,8 @@ class Cia402Setup:
                     continue
                 try:
                     self.configure_node(p, deadline)
+                    if rep.status.startswith("failed: probe: cannot send"):
+                        no_bus = rep.status
                 except Exception as e:       # a bug here must not take the driver down
                     rep.status = f"failed: internal error: {e}"
                     log.exception("set-up of node %d failed", p.node_id)
@@ -326,7 +336,7 @@ class Cia402Setup:
                 return self._read(rn, 0x1000, 0, "I", deadline)
             except can.CanError as e:          # bus not open (yet), send buffer full, …
                 if time.monotonic() >= bus_wait_until:
-                    raise SetupFailed(f"cannot send on the bus: {e}") from None
+                    raise BusUnavailable(f"cannot send on the bus: {e}") from None
                 self._stop.wait(0.02)
             except SdoCommunicationError:
                 attempts += 1
@@ -395,8 +405,14 @@ class Cia402Setup:
             rn.nmt.send_command(NMT_START)
             nmt_touched = False
             rep.status = "ok"
-        except (SetupFailed, SdoAbortedError, SdoCommunicationError, can.CanError) as e:
-            reason = str(e) if not isinstance(e, SdoCommunicationError) else f"SDO: {e}"
+        except Exception as e:           # never raises: the daemon keeps the config's values
+            if isinstance(e, SdoCommunicationError):
+                reason = f"SDO: {e}"
+            elif isinstance(e, (SetupFailed, SdoAbortedError, can.CanError)):
+                reason = str(e)
+            else:                        # a bug: logged with its traceback
+                reason = f"internal error: {type(e).__name__}: {e}"
+                log.exception("set-up of node %d", p.node_id)
             rep.status = f"failed: {stage}: {reason}"
             log.error("node %d (%s) set-up failed at %s: %s", p.node_id, p.name, stage, reason)
             if nmt_touched:                 # never leave a node pre-operational

@@ -10,7 +10,7 @@ import pytest
 
 from conftest import CONFIG, ROOT
 
-SHIPPED = sorted(CONFIG.glob("*.yaml"))
+SHIPPED = sorted(p for p in CONFIG.glob("*.yaml") if not p.name.endswith(".generated.yaml"))
 
 
 def check(*paths):

@@ -1,0 +1,429 @@
+"""What the FBG interrogator drivers share (drivers.hyperion, drivers.sm130; docs/fbg.md).
+
+Config model (gratings, window, ages, timeouts, backoff), the I/O thread with reconnection and
+exponential backoff, scan bookkeeping (serial gaps, time source, peak → grating assignment,
+counters) and the cycle side (``update``, ``health``, the ``fbg/peaks`` stream). A subclass
+implements :meth:`FbgDriver._session`: connect, set-up queries, then receive scans and hand
+each to :meth:`FbgDriver._on_scan` until the link fails (raise) or the driver stops (return).
+
+Threading: the I/O thread is the only writer of the counters and of ``_latest`` (a new
+immutable record per scan, swapped in by one reference assignment); the cycle and health
+threads only read. Nothing here blocks the cycle.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import threading
+from dataclasses import dataclass
+from typing import Any, Callable, ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from gatewayd import codec
+from gatewayd.yamlconf import LocatedError
+
+from .base import Driver, DriverContext, SignalSpec
+from .fbg_frames import ParseError, PeakAssigner, Scan
+
+log = logging.getLogger("gatewayd.fbg")
+
+GROUP = "gratings"
+FIELDS = ("wavelength",)
+
+
+class GratingParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(min_length=1, description="grating (signal) name, e.g. f1_g3")
+    channel: int = Field(ge=1, le=64, description="interrogator channel, 1-based")
+    nominal_nm: float = Field(gt=0, description="nominal (unstrained) Bragg wavelength, nm")
+
+
+class BackoffParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    min: float = Field(100.0, gt=0, description="first retry delay, ms")
+    max: float = Field(5000.0, gt=0, description="longest retry delay, ms (doubling from min)")
+
+    @model_validator(mode="after")
+    def _order(self) -> "BackoffParams":
+        if self.max < self.min:
+            raise LocatedError(("max",), f"max ({self.max:g} ms) is shorter than min ({self.min:g} ms)")
+        return self
+
+
+class FbgParams(BaseModel):
+    """Keys shared by every FBG interrogator source."""
+
+    model_config = ConfigDict(extra="forbid")
+    #: highest channel number the device type has
+    max_channel: ClassVar[int] = 64
+    #: scan rate assumed when ``scan_rate_hz`` is not set (for the default max age)
+    default_rate_hz: ClassVar[float] = 1000.0
+
+    host: str = Field("127.0.0.1", min_length=1, description="interrogator address")
+    gratings: list[GratingParams] = Field(min_length=1, description="gratings, in signal order")
+    window_nm: float = Field(1.5, gt=0, le=50, description="a peak belongs to the grating of its "
+                                                           "channel with the nearest nominal "
+                                                           "wavelength within ± window_nm")
+    max_age_ms: float | None = Field(None, gt=0, description="samples older than this are stale "
+                                                             "(default: two scan periods)")
+    timeout_ms: float = Field(1000.0, gt=0, le=60000, description="connect / reply / silence "
+                                                                  "timeout: then reconnect")
+    reconnect_backoff_ms: BackoffParams = Field(default_factory=BackoffParams)
+    cycle: bool = Field(True, description="every scan is a cycle input")
+    timestamp: Literal["auto", "device", "receive"] = Field(
+        "auto", description="sample time: the interrogator's scan time when plausible (auto), "
+                            "always the interrogator's (device), or the receive time (receive)")
+    clock_tolerance_ms: float = Field(50.0, gt=0, description="auto: the scan time is plausible "
+                                                              "when within this of the receive time")
+    stream: str = Field("fbg/peaks", pattern=r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$",
+                        description="key suffix of the raw peaks stream")
+    peaks_stream: Literal["scan", "cycle"] = Field(
+        "scan", description="scan: publish each new scan once (at the first cycle after it "
+                            "arrived: the interrogator rate); cycle: the latest scan every cycle")
+
+    @property
+    def nominal_rate_hz(self) -> float:
+        rate = getattr(self, "scan_rate_hz", None)
+        return float(rate) if rate else self.default_rate_hz
+
+    @property
+    def max_age_s(self) -> float:
+        if self.max_age_ms is not None:
+            return self.max_age_ms * 1e-3
+        return 2.0 / self.nominal_rate_hz
+
+    @model_validator(mode="after")
+    def _check_gratings(self) -> "FbgParams":
+        names: dict[str, int] = {}
+        by_ch: dict[int, list[tuple[float, int]]] = {}
+        for i, g in enumerate(self.gratings):
+            if g.name in names:
+                raise LocatedError(("gratings", i, "name"),
+                                   f"grating name {g.name!r} already used by gratings[{names[g.name]}]")
+            names[g.name] = i
+            if g.channel > self.max_channel:
+                raise LocatedError(("gratings", i, "channel"),
+                                   f"channel {g.channel}: this interrogator has channels "
+                                   f"1..{self.max_channel}")
+            by_ch.setdefault(g.channel, []).append((g.nominal_nm, i))
+        for ch, lst in by_ch.items():
+            lst.sort()
+            for (a, ia), (b, ib) in zip(lst, lst[1:]):
+                if b - a < 2 * self.window_nm:
+                    raise LocatedError(("gratings", ib, "nominal_nm"),
+                                       f"{b:g} nm is {b - a:g} nm from gratings[{ia}] ({a:g} nm) on "
+                                       f"channel {ch}: windows of ±{self.window_nm:g} nm overlap "
+                                       "(space nominal wavelengths by at least 2 × window_nm)")
+        return self
+
+
+@dataclass(frozen=True, slots=True)
+class LatestScan:
+    """The newest scan, as the cycle sees it (immutable; replaced as a whole)."""
+
+    serial: int
+    stamp: float                 # sample time (s since epoch)
+    t_rx: float                  # receive time
+    peaks: list[list[float]]     # raw peaks per channel (nm)
+    wavelength: np.ndarray       # per grating, NaN where missing
+    found: np.ndarray            # per grating: a peak was assigned
+    missing: int
+    error: int
+
+
+COUNTERS = ("scans", "frames", "dropped", "duplicates", "serial_resets", "malformed",
+            "garbage_bytes", "reconnects", "connect_failures", "timeouts", "missing_peaks",
+            "extra_peaks", "ambiguous_peaks", "clock_fallbacks", "device_errors")
+
+
+class LinkDown(ConnectionError):
+    """The interrogator closed the connection or stopped answering."""
+
+
+class DeviceError(RuntimeError):
+    """The interrogator refused a set-up request (e.g. a non-zero Hyperion status)."""
+
+
+def recv_exact(sock: socket.socket, n: int) -> bytes:
+    buf = bytearray()
+    while len(buf) < n:
+        chunk = sock.recv(n - len(buf))
+        if not chunk:
+            raise LinkDown("connection closed by the interrogator")
+        buf += chunk
+    return bytes(buf)
+
+
+class FbgDriver(Driver):
+    """Base of the interrogator drivers: I/O thread, bookkeeping, state, health, stream."""
+
+    params_model: ClassVar[type[FbgParams]] = FbgParams
+    #: serial numbers wrap at 2**serial_bits
+    serial_bits: ClassVar[int] = 64
+    protocol: ClassVar[str] = "fbg"
+
+    def __init__(self, name: str, params: FbgParams, ctx: DriverContext):
+        super().__init__(name, params, ctx)
+        p = params
+        self.clock: Callable[[], float] = ctx.clock
+        self.grating_names = [g.name for g in p.gratings]
+        self.assigner = PeakAssigner([(g.channel, g.nominal_nm) for g in p.gratings], p.window_nm)
+        self.max_age_s = p.max_age_s
+        self.period_s = 1.0 / p.nominal_rate_hz
+        self.timeout_s = p.timeout_ms * 1e-3
+        self.tolerance_s = p.clock_tolerance_ms * 1e-3
+        self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        self._latest: LatestScan | None = None
+        self._written: LatestScan | None = None
+        self._published: LatestScan | None = None
+        self._every_cycle = p.peaks_stream == "cycle"
+        self._last_serial: int | None = None
+        self._last_stamp = -math.inf
+        self.clock_offset_s: float | None = None
+        self.time_source: str | None = None
+        self.connected = False
+        self.connects = 0
+        self.last_error: str | None = None
+        self.device: dict[str, Any] = {}
+        self.setup_problems: list[str] = []
+        self._mark: Callable[[int, float], None] | None = None
+        self._bit = -1
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._socks: set[socket.socket] = set()
+        self._socks_lock = threading.Lock()
+        self._codec = codec.PeaksCodec()
+
+    # -- plugin interface --------------------------------------------------------------------
+    def signals(self) -> list[SignalSpec]:
+        return [SignalSpec(GROUP, list(self.grating_names), FIELDS, self.max_age_s)]
+
+    def cycle_inputs(self) -> list[str]:
+        return [f"{self.name}/scan"] if self.params.cycle else []
+
+    def bind(self, mark: Callable[[int, float], None], first_bit: int) -> None:
+        if self.params.cycle:
+            self._mark, self._bit = mark, first_bit
+
+    def start(self) -> None:
+        """Start the I/O thread (returns at once; connecting happens there)."""
+        if self._thread is not None and self._thread.is_alive():
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, daemon=True,
+                                        name=f"gatewayd-{self.protocol}-{self.name}")
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._close_all()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+
+    def update(self, blocks: list[Any], now: float) -> None:
+        lt = self._latest
+        if lt is None or lt is self._written:
+            return
+        (blk,) = blocks
+        blk.field("wavelength")[:] = lt.wavelength
+        blk.stamp[:] = lt.stamp
+        blk.ok[:] = lt.found
+        self._written = lt
+
+    def has_data(self) -> bool:
+        return self._latest is not None
+
+    def streams(self) -> dict[str, Any]:
+        return {self.params.stream: self._codec}
+
+    def stream_values(self, now: float) -> dict[str, dict[str, Any]]:
+        lt = self._latest
+        if lt is None or (lt is self._published and not self._every_cycle):
+            return {}
+        self._published = lt
+        return {self.params.stream: {"t": lt.stamp, "serial": lt.serial, "peaks": lt.peaks,
+                                     "valid": now - lt.stamp <= self.max_age_s}}
+
+    def health(self, now: float) -> dict[str, Any]:
+        lt = self._latest
+        age = None if lt is None else now - lt.stamp
+        problems: list[str] = []
+        state = "ok"
+        if not self.connected:
+            problems.append("disconnected" + (f": {self.last_error}" if self.last_error else ""))
+            state = "error"
+        if lt is None:
+            problems.append("no data")
+            state = "error"
+        elif age is not None and age > self.max_age_s:
+            problems.append(f"stale ({age * 1e3:.1f} ms > {self.max_age_s * 1e3:g} ms)")
+            state = "error"
+        degraded = list(self.setup_problems)
+        missing: list[str] = []
+        if lt is not None:
+            if lt.missing:
+                missing = [n for n, f in zip(self.grating_names, lt.found) if not f]
+                degraded.append(f"{len(missing)} grating(s) without a peak")
+            if lt.error:
+                degraded.append(f"interrogator error code {lt.error}")
+        problems += degraded
+        if state == "ok" and degraded:
+            state = "degraded"
+        c = dict(self.counters)
+        return {
+            "state": state, "problems": problems, "counters": c,
+            "connected": self.connected, "last_error": self.last_error,
+            "age_s": age, "serial": None if lt is None else lt.serial,
+            "missing_gratings": missing, "device": dict(self.device),
+            "time_source": self.time_source,
+            "clock_offset_ms": None if self.clock_offset_s is None else self.clock_offset_s * 1e3,
+            "endpoint": self.endpoint(),
+        }
+
+    # -- for subclasses ----------------------------------------------------------------------
+    def endpoint(self) -> str:
+        return self.params.host
+
+    def _session(self) -> None:
+        """Connect, query, receive until the link fails (raise) or ``_stop`` is set (return)."""
+        raise NotImplementedError
+
+    def _open(self, port: int) -> socket.socket:
+        """A TCP connection to host:port with the driver's timeout, registered for stop()."""
+        s = socket.create_connection((self.params.host, port), timeout=self.timeout_s)
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        s.settimeout(self.timeout_s)
+        with self._socks_lock:
+            self._socks.add(s)
+        if self._stop.is_set():
+            self._close(s)
+            raise LinkDown("stopping")
+        return s
+
+    def _close(self, s: socket.socket) -> None:
+        with self._socks_lock:
+            self._socks.discard(s)
+        try:
+            s.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        try:
+            s.close()
+        except OSError:
+            pass
+
+    def _close_all(self) -> None:
+        with self._socks_lock:
+            socks = list(self._socks)
+        for s in socks:
+            self._close(s)
+
+    def _connected(self) -> None:
+        """The link is up and set up: count a reconnection after the first connection."""
+        if self.connects:
+            self.counters["reconnects"] += 1
+        self.connects += 1
+        self._last_serial = None           # an outage is a reconnection, not dropped scans
+        self._last_stamp = -math.inf
+        self.connected = True
+        self.last_error = None
+        log.info("%s: connected to %s", self.name, self.endpoint())
+
+    # -- I/O thread ----------------------------------------------------------------------------
+    def _run(self) -> None:
+        b = self.params.reconnect_backoff_ms
+        backoff = b.min * 1e-3
+        while not self._stop.is_set():
+            scans_before = self.counters["scans"]
+            err: str | None = None
+            try:
+                self._session()
+            except (TimeoutError, socket.timeout) as e:
+                self.counters["timeouts"] += 1
+                err = f"timeout ({e or 'no reply'})"
+            except (OSError, ParseError, ValueError, DeviceError) as e:   # LinkDown: OSError
+                err = f"{type(e).__name__}: {e}"
+            except Exception as e:                              # a bug: keep the thread alive
+                log.exception("%s: I/O thread", self.name)
+                err = f"{type(e).__name__}: {e}"
+            finally:
+                self._close_all()
+            was_up = self.connected
+            self.connected = False
+            if self._stop.is_set():
+                break
+            if not was_up:
+                self.counters["connect_failures"] += 1
+            self.last_error = err
+            if was_up:
+                log.warning("%s: link to %s lost: %s", self.name, self.endpoint(), err)
+            else:
+                log.debug("%s: connecting to %s failed: %s", self.name, self.endpoint(), err)
+            if self.counters["scans"] > scans_before:
+                backoff = b.min * 1e-3              # the link worked: start over at min
+            if self._stop.wait(backoff):
+                break
+            backoff = min(backoff * 2.0, b.max * 1e-3)
+
+    def _serial_delta(self, serial: int, last: int) -> int:
+        bits = self.serial_bits
+        d = (serial - last) & ((1 << bits) - 1)
+        return d - (1 << bits) if d >= 1 << (bits - 1) else d
+
+    def _on_scan(self, scan: Scan, t_rx: float) -> bool:
+        """Book-keep one scan; False when it repeats the last serial (not a new scan)."""
+        c = self.counters
+        last = self._last_serial
+        if last is not None:
+            d = self._serial_delta(scan.serial, last)
+            if d == 0:
+                c["duplicates"] += 1
+                return False
+            if d < 0:
+                c["serial_resets"] += 1
+            elif d > 1:
+                c["dropped"] += d - 1
+        self._last_serial = scan.serial
+        t_dev = scan.timestamp
+        self.clock_offset_s = t_rx - t_dev
+        mode = self.params.timestamp
+        if mode == "receive":
+            stamp, src = t_rx, "receive"
+        elif mode == "device":
+            stamp, src = t_dev, "device"
+        elif abs(t_rx - t_dev) <= self.tolerance_s:
+            stamp, src = min(t_dev, t_rx), "device"      # never later than it was received
+            if stamp < self._last_stamp:                # monotonic within a connection
+                stamp = self._last_stamp
+        else:
+            stamp, src = t_rx, "receive"
+            c["clock_fallbacks"] += 1
+            if stamp < self._last_stamp:
+                stamp = self._last_stamp
+        self._last_stamp = stamp
+        self.time_source = src
+        wl, ac = self.assigner.assign(scan.peaks)
+        c["missing_peaks"] += ac.missing
+        c["extra_peaks"] += ac.extra
+        c["ambiguous_peaks"] += ac.ambiguous
+        if scan.error:
+            c["device_errors"] += 1
+        self._latest = LatestScan(scan.serial, stamp, t_rx, scan.peaks, wl, ~np.isnan(wl),
+                                  ac.missing, scan.error)
+        c["scans"] += 1
+        c["frames"] = c["scans"]               # the runtime's rate_hz counts "frames"
+        mark = self._mark
+        if mark is not None:
+            mark(self._bit, stamp)
+        return True
+
+    def _decoder_counts(self, dec: Any, prev: list[int]) -> None:
+        """Add a decoder's new garbage bytes / resyncs (one malformed each) to the counters."""
+        g, r = dec.garbage_bytes, dec.resyncs
+        self.counters["garbage_bytes"] += g - prev[0]
+        self.counters["malformed"] += r - prev[1]
+        prev[0], prev[1] = g, r

@@ -1,0 +1,110 @@
+"""Micron Optics sm125 / sm130 FBG interrogators (ENLIGHT protocol, TCP port 1852).
+
+The I/O thread (started by :meth:`Sm130Driver.start`) connects, asks ``#IDN?``, then polls
+``#GET_DATA`` (or ``#GET_UNBUFFERED_DATA``, ``data_command``) at ``scan_rate_hz`` with absolute
+deadlines. Every reply is a 10-byte ASCII length and a payload (drivers.fbg_frames.ReplyDecoder:
+partial reads, resync over garbage); a data payload is the 88-byte header and u32 peaks ÷
+granularity (nm). ``#GET_DATA`` reads the instrument's scan buffer: when a reply says the buffer
+still holds scans (word 12, fill %), the driver asks again at once (at most 64 times per period)
+so that it never lags behind; a reply repeating the last serial is counted as a duplicate and
+ignored. A closed connection or a reply missing for ``timeout_ms`` ends the session:
+reconnection with exponential backoff. docs/fbg.md has the details.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Any, ClassVar, Literal
+
+from pydantic import Field
+
+from .base import DriverContext
+from .fbg_base import FbgDriver, FbgParams, LinkDown
+from .fbg_frames import (
+    SM130_CHANNELS, SM130_PORT, ParseError, ReplyDecoder, encode_command, parse_sm130_peaks,
+)
+
+MAX_DRAIN = 64
+
+
+class Sm130Params(FbgParams):
+    max_channel: ClassVar[int] = SM130_CHANNELS
+    default_rate_hz: ClassVar[float] = 100.0
+
+    port: int = Field(SM130_PORT, ge=1, le=65535)
+    scan_rate_hz: float = Field(100.0, gt=0, le=10000, description="#GET_DATA polling rate")
+    data_command: Literal["#GET_DATA", "#GET_UNBUFFERED_DATA"] = Field(
+        "#GET_DATA", description="buffered (every scan) or unbuffered (latest scan) data")
+
+
+class Sm130Driver(FbgDriver):
+    params_model = Sm130Params
+    serial_bits = 32
+    protocol = "sm130"
+
+    def __init__(self, name: str, params: Sm130Params, ctx: DriverContext):
+        super().__init__(name, params, ctx)
+        self.decoder: ReplyDecoder | None = None
+        self.polls = 0
+
+    @classmethod
+    def make_emulator(cls, params: Sm130Params, bus: Any, plant: Any, sim: Any,
+                      cycle_period_s: float, *, joint_offset: int = 0, may_step: bool = True):
+        """An sm130 on params.host:port scanning ``plant.wavelengths_nm`` at ``scan_rate_hz``;
+        never steps the plant."""
+        from .fbg_emulator import Sm130Emulator
+        return Sm130Emulator([g.channel for g in params.gratings], plant, host=params.host,
+                             port=params.port, scan_rate_hz=params.scan_rate_hz)
+
+    def endpoint(self) -> str:
+        return f"{self.params.host}:{self.params.port}"
+
+    def _session(self) -> None:
+        p = self.params
+        sock = self._open(p.port)
+        dec = ReplyDecoder()
+        self.decoder = dec
+        prev = [0, 0]
+        pending: deque[bytes] = deque()
+
+        def request(command: str) -> bytes:
+            sock.sendall(encode_command(command))
+            while not pending:
+                data = sock.recv(1 << 16)
+                if not data:
+                    raise LinkDown("connection closed by the interrogator")
+                pending.extend(dec.feed(data))
+                if dec.garbage_bytes != prev[0]:
+                    self._decoder_counts(dec, prev)
+            return pending.popleft()
+
+        idn = request("#IDN?").decode("ascii", "replace").strip()
+        self.device = {"idn": idn}
+        self._connected()
+        period = 1.0 / p.scan_rate_hz
+        cmd, clock, stop = p.data_command, self.clock, self._stop
+        next_t = time.monotonic()
+        drains = 0
+        while not stop.is_set():
+            payload = request(cmd)
+            t_rx = clock()
+            self.polls += 1
+            new = False
+            try:
+                scan = parse_sm130_peaks(payload)
+            except ParseError as e:
+                self.counters["malformed"] += 1
+                self.last_error = f"bad data reply: {e}"
+            else:
+                new = self._on_scan(scan, t_rx)
+                if new and scan.buffer > 0 and drains < MAX_DRAIN:
+                    drains += 1
+                    continue                       # the instrument holds more scans: read on
+            drains = 0
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                if stop.wait(delay):
+                    break
+            elif delay < -10 * period:             # far behind (stall): do not burst
+                next_t = time.monotonic()
