@@ -29,6 +29,7 @@ class CycleTrigger:
         self.deadline_s = deadline_s
         self.idle_period_s = 1.0 / idle_rate_hz
         self._lock = threading.Lock()
+        self.wake = threading.Event()       # set when a cycle opens: the timer re-plans its wait
         self.opened_at: float | None = None  # time the open cycle started (SYNC or first input)
         self.last_input_t = float("-inf")
         self.last_fire_t = float("-inf")     # clock time of the last fire
@@ -46,10 +47,12 @@ class CycleTrigger:
             self.late_syncs += 1
             self._fire(self.last_input_t, False, t)
         self.opened_at = t
+        self.wake.set()
 
     def mark(self, bit: int, t: float) -> None:
         with self._lock:                 # the deadline thread clears the mask under this lock
-            if self.mask == 0 and self.opened_at is None:
+            opening = self.mask == 0
+            if opening and self.opened_at is None:
                 self.opened_at = t
             self.mask |= 1 << bit
             if t > self.last_input_t:
@@ -57,6 +60,8 @@ class CycleTrigger:
             complete = self.mask == self.full
         if complete:
             self._fire(t, True, t)
+        elif opening:
+            self.wake.set()
 
     # -- called from a timer (live) or the log feeder (replay) -----------------------------
     def poll(self, now: float) -> None:
@@ -118,5 +123,7 @@ class TimerThread:
             trig.poll(now)
             self.tick()
             wait = trig.next_deadline(self.clock()) - self.clock()
-            # never sleep longer than 50 ms so that the heartbeat keeps ticking
-            time.sleep(min(max(wait, 2e-4), 0.05))
+            # never sleep longer than 50 ms so that the heartbeat keeps ticking; wake early when
+            # a cycle opens (its deadline may be sooner than planned)
+            if trig.wake.wait(min(max(wait, 2e-4), 0.05)):
+                trig.wake.clear()

@@ -244,7 +244,7 @@ def _validate_plugins(items: Any, key: str, kind_key: str, own_keys: set[str], g
                                                f"{item[kind_key]} takes no parameters"))
             continue
         try:
-            params = model.model_validate(raw)
+            params = model.model_validate(raw, context={"config_dir": os.path.dirname(os.path.abspath(path))})
         except ValidationError as e:
             problems += problems_from_validation_error(e, lines, path, prefix=(key, i))
             continue

@@ -28,17 +28,21 @@ class TruthPublisher:
         self._n += 1
         if self._n % self.every:
             return
-        if self._joints is None:
-            names = list(getattr(plant, "joint_names", [f"joint{i + 1}" for i in range(len(plant.q_meas))]))
-            self._joints = codec.JointsCodec(len(names), names)
-            self.streams.declare("joints", self._joints.encoding)
         seq = self._n
-        tau = plant.tau_joint_meas
-        self.streams.put("joints", self._joints.binary(seq=seq, t=t, q=plant.q_meas, dq=plant.dq_meas,
-                                                       tau=tau, current=None))
+        q = getattr(plant, "q_meas", None)
+        if q is not None:
+            if self._joints is None:
+                names = list(getattr(plant, "joint_names", [f"joint{i + 1}" for i in range(len(q))]))
+                self._joints = codec.JointsCodec(len(names), names)
+                self.streams.declare("joints", self._joints.encoding)
+            self.streams.put("joints", self._joints.binary(
+                seq=seq, t=t, q=q, dq=getattr(plant, "dq_meas", None) if getattr(plant, "dq_meas", None)
+                is not None else np.zeros(len(q)), tau=getattr(plant, "tau_joint_meas", None), current=None))
         if hasattr(plant, "truth_wrench"):
             f, m = plant.truth_wrench()
-            contact = bool(np.any(f) or np.any(m))
+            contact = bool(np.any(f) or (m is not None and np.any(m)))
+            if m is None and self._cov.shape != (3, 3):
+                self._cov = np.zeros((3, 3))
             self.streams.put("wrench", self._wrench.binary(seq=seq, t=t, force=f, torque=m, cov=self._cov,
                                                            p_contact=1.0 if contact else 0.0,
                                                            contact=contact))

@@ -1,0 +1,464 @@
+"""Serial pressure transmitters polled over Modbus RTU (e.g. KELLER Series 30 X-line, RS-485).
+
+Protocol (byte by byte in drivers.serial_pressure_frames and docs/drivers.md): gatewayd is the
+Modbus master. Every poll round it reads, slave by slave, the registers of the configured
+channels with function 0x03 (read holding registers, the KELLER default) or 0x04 (read input
+registers): one request per run of adjacent registers of one slave and function (at most 125
+registers), waits for the response up to ``timeout_ms``, then keeps the RTU inter-frame silence
+(3.5 character times, 1.75 ms above 19200 baud) before the next request. A channel's value is a
+``float32``, ``int32``, ``uint32``, ``int16`` or ``uint16`` register value (32-bit values high word
+first unless ``word_order: little``); p = (value · scale + offset) · Pa-per-unit
+(drivers.sensor_units). A KELLER Series 30 transmitter gives P1 as float32 in bar at register
+0x0002 and as int32 in 1/100 mbar (= Pa) at 0x0012.
+
+I/O thread (started by :meth:`SerialPressureDriver.start`; the cycle only copies the newest
+values under a short lock): opens the port with pyserial ``serial_for_url`` (a device path such as
+``/dev/ttyUSB0`` or a pseudo-terminal, or any pyserial URL). Per request:
+
+* bytes waiting before the request are discarded and counted as ``garbage_bytes``;
+* no valid response within ``timeout_ms`` → ``timeouts`` (+ ``partial`` if part of a frame had
+  arrived); bytes that cannot belong to the response → ``garbage_bytes``;
+* a frame-shaped response whose CRC fails (followed by line silence) → ``crc_errors``;
+* an exception response → ``exceptions`` (the code is reported in health);
+* a NaN/infinite float (KELLER: channel error) → ``invalid_values``, the channel is not ok.
+
+A port error (device unplugged, pty closed) closes the port; it is reopened with exponential
+backoff (50 ms … 2 s), and every successful reopen counts in ``reconnects``.
+
+Samples are stamped with the time their response was complete. Cycle inputs: none by default (the
+pressures are used by whatever cycle the other sources drive); with ``cycle: true`` one input,
+marked when a poll round got every response.
+
+The emulator (drivers.serial_pressure_emulator) is a Modbus slave on a pseudo-terminal pair.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from gatewayd.yamlconf import LocatedError
+
+from . import serial_pressure_frames as mb
+from .base import Driver, DriverContext, SignalSpec
+from .sensor_units import pressure_factor
+
+log = logging.getLogger("gatewayd.serial_pressure")
+
+
+class ChannelParams(BaseModel):
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+    name: str = Field(min_length=1, description="chamber name (pressures stream)")
+    address: int = Field(1, ge=1, le=247, description="Modbus slave address")
+    reg: int = Field(alias="register", ge=0, le=0xFFFF,
+                     description="first register (0-based, as on the wire)")
+    function: Literal[3, 4] = Field(3, description="0x03 holding / 0x04 input registers")
+    format: Literal["float32", "int32", "uint32", "int16", "uint16"] = "float32"
+    word_order: Literal["big", "little"] = Field("big", description="32-bit values: high word first (big)")
+    unit: str = Field("bar", description="unit of value · scale + offset")
+    scale: float = 1.0
+    offset: float = 0.0
+
+    @property
+    def count(self) -> int:
+        return mb.FORMATS[self.format]
+
+
+class SerialPressureParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    port: str = Field(description="serial device path (or pty path, or pyserial URL)")
+    baudrate: int = Field(9600, gt=0, le=4_000_000)
+    parity: Literal["N", "E", "O"] = "N"
+    stopbits: Literal[1, 2] = 1
+    channels: list[ChannelParams] = Field(min_length=1)
+    rate_hz: float = Field(20.0, gt=0, le=1000, description="poll rounds per second")
+    timeout_ms: float = Field(100.0, gt=0, le=10000, description="response timeout per request")
+    max_age_ms: float | None = Field(None, gt=0, description="default 3 poll periods + timeout_ms")
+    max_register_gap: int = Field(0, ge=0, le=120, description="unused registers one request may span")
+    cycle: bool = Field(False, description="a complete poll round is a cycle input")
+
+    @property
+    def char_bits(self) -> int:
+        return 1 + 8 + (0 if self.parity == "N" else 1) + self.stopbits
+
+    @property
+    def silence_s(self) -> float:
+        """RTU inter-frame silence t3.5 (fixed 1.75 ms above 19200 baud)."""
+        return 1.75e-3 if self.baudrate > 19200 else 3.5 * self.char_bits / self.baudrate
+
+    def plan(self) -> list["ReadBlock"]:
+        return plan_reads(self.channels, self.max_register_gap)
+
+    def round_time_s(self) -> float:
+        """Estimated duration of one poll round on the wire: requests, responses and one
+        inter-frame silence per request (the slaves' reply latency is not included)."""
+        return sum((mb.REQUEST_LENGTH + mb.response_length(b.count)) * self.char_bits / self.baudrate
+                   + self.silence_s for b in self.plan())
+
+    @model_validator(mode="after")
+    def _check(self) -> "SerialPressureParams":
+        seen: dict[str, int] = {}
+        regs: dict[tuple[int, int, int], int] = {}
+        for i, ch in enumerate(self.channels):
+            if ch.name in seen:
+                raise LocatedError(("channels", i, "name"), f"channel name {ch.name!r} used twice")
+            seen[ch.name] = i
+            if ch.reg + ch.count > 0x10000:
+                raise LocatedError(("channels", i, "register"), "register range ends past 0xFFFF")
+            for r in range(ch.reg, ch.reg + ch.count):
+                k = (ch.address, ch.function, r)
+                if k in regs:
+                    raise LocatedError(("channels", i, "register"),
+                                       f"register {r} of slave {ch.address} is already read by "
+                                       f"channel {self.channels[regs[k]].name!r}")
+                regs[k] = i
+            try:
+                pressure_factor(ch.unit)
+            except ValueError as e:
+                raise LocatedError(("channels", i, "unit"), str(e)) from None
+        t = self.round_time_s()
+        if t > 1.0 / self.rate_hz:
+            raise LocatedError(("rate_hz",), f"a poll round takes ≈ {t * 1e3:.1f} ms at {self.baudrate} "
+                                             f"baud: at most {1.0 / t:.1f} Hz")
+        return self
+
+
+@dataclass
+class ReadBlock:
+    """One read request: registers ``start … start + count − 1`` of one slave and function."""
+
+    address: int
+    function: int
+    start: int
+    count: int
+    channels: list[tuple[int, int]] = field(default_factory=list)   # (channel index, register offset)
+
+    def request(self) -> bytes:
+        return mb.encode_read_request(self.address, self.function, self.start, self.count)
+
+
+def plan_reads(channels: list[ChannelParams], max_gap: int = 0) -> list[ReadBlock]:
+    """Group channels into read requests: per slave and function, runs of registers no further
+    than ``max_gap`` apart and at most 125 registers long; in slave-address order."""
+    by_key: dict[tuple[int, int], list[int]] = {}
+    for i, ch in enumerate(channels):
+        by_key.setdefault((ch.address, ch.function), []).append(i)
+    blocks: list[ReadBlock] = []
+    for (addr, fc), idx in sorted(by_key.items()):
+        idx.sort(key=lambda i: channels[i].reg)
+        cur: ReadBlock | None = None
+        for i in idx:
+            ch = channels[i]
+            end = ch.reg + ch.count
+            if cur is not None and ch.reg - (cur.start + cur.count) <= max_gap \
+                    and end - cur.start <= mb.MAX_READ_COUNT:
+                cur.count = max(cur.count, end - cur.start)
+            else:
+                cur = ReadBlock(addr, fc, ch.reg, ch.count)
+                blocks.append(cur)
+            cur.channels.append((i, ch.reg - cur.start))
+    return blocks
+
+
+class _Device:
+    """Counters and state of one slave."""
+
+    def __init__(self, address: int):
+        self.address = address
+        self.requests = 0
+        self.responses = 0
+        self.timeouts = 0
+        self.partial = 0
+        self.crc_errors = 0
+        self.exceptions = 0
+        self.invalid_values = 0
+        self.last_exception: int | None = None
+        self.last_result = ""                # newest request: ok | timeout | crc | exception
+
+
+class SerialPressureDriver(Driver):
+    params_model = SerialPressureParams
+
+    def __init__(self, name: str, params: SerialPressureParams, ctx: DriverContext):
+        super().__init__(name, params, ctx)
+        p = params
+        self.blocks = p.plan()
+        self.period_s = 1.0 / p.rate_hz
+        self.timeout_s = p.timeout_ms * 1e-3
+        self.max_age_s = (p.max_age_ms * 1e-3 if p.max_age_ms is not None
+                          else 3 * self.period_s + self.timeout_s)
+        n = len(p.channels)
+        self._k = np.array([ch.scale * pressure_factor(ch.unit) for ch in p.channels])
+        self._o = np.array([ch.offset * pressure_factor(ch.unit) for ch in p.channels])
+        self._p = np.full(n, np.nan)
+        self._stamp = np.full(n, -math.inf)
+        self._ok = np.zeros(n, bool)
+        self._seen = np.zeros(n, bool)
+        self._lock = threading.Lock()
+        self.devices = {a: _Device(a) for a in sorted({ch.address for ch in p.channels})}
+        self.port_state = "closed"           # closed | up | reconnecting
+        self.last_error = ""
+        self.reconnects = 0
+        self.port_errors = 0
+        self.garbage_bytes = 0
+        self.rounds = 0
+        self.overruns = 0
+        self._opened_once = False
+        self._ser: Any = None
+        self._mark: Callable[[int, float], None] | None = None
+        self._bit = -1
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @classmethod
+    def make_emulator(cls, params: SerialPressureParams, bus: Any, plant: Any, sim: Any,
+                      cycle_period_s: float, **_: Any):
+        from .serial_pressure_emulator import SerialPressureEmulator
+        return SerialPressureEmulator(params, plant, link=params.port, announce=True)
+
+    # -- set-up ----------------------------------------------------------------------------
+    def signals(self) -> list[SignalSpec]:
+        return [SignalSpec("pressures", [ch.name for ch in self.params.channels], ("p",), self.max_age_s)]
+
+    def cycle_inputs(self) -> list[str]:
+        return [f"{self.name}/round"] if self.params.cycle else []
+
+    def bind(self, mark: Callable[[int, float], None], first_bit: int) -> None:
+        if self.params.cycle:
+            self._mark, self._bit = mark, first_bit
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name=f"gatewayd-serial-{self.name}", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self._close()
+        self.port_state = "closed"
+
+    # -- I/O thread ------------------------------------------------------------------------
+    def _open(self) -> None:
+        import serial
+        p = self.params
+        ser = serial.serial_for_url(p.port, do_not_open=True, baudrate=p.baudrate, bytesize=8,
+                                    parity=p.parity, stopbits=p.stopbits, timeout=self.timeout_s,
+                                    write_timeout=max(1.0, self.timeout_s))
+        if "://" not in p.port:
+            ser.exclusive = True            # no second process on the same RS-485 line
+        ser.open()
+        self._ser = ser
+
+    def _close(self) -> None:
+        ser, self._ser = self._ser, None
+        if ser is not None:
+            try:
+                ser.close()
+            except Exception:              # pragma: no cover - closing a vanished device
+                pass
+
+    def _run(self) -> None:
+        backoff = 0.05
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            if self._ser is None:
+                try:
+                    self._open()
+                except Exception as e:      # SerialException, OSError, ValueError (bad URL)
+                    self.port_state = "reconnecting"
+                    self.last_error = str(e)
+                    self._stop.wait(backoff)
+                    backoff = min(2 * backoff, 2.0)
+                    continue
+                if self._opened_once:
+                    self.reconnects += 1
+                    log.warning("%s: serial port %s reopened", self.name, self.params.port)
+                self._opened_once = True
+                self.port_state = "up"
+                backoff = 0.05
+                next_t = time.monotonic()
+            try:
+                self._round()
+            except Exception as e:          # port vanished mid-round
+                self.port_errors += 1
+                self.last_error = str(e)
+                self.port_state = "reconnecting"
+                log.warning("%s: serial port %s failed (%s); reopening", self.name, self.params.port, e)
+                self._close()
+                continue
+            next_t += self.period_s
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                self.overruns += 1
+                if delay < -self.period_s:  # far behind (timeouts): do not burst
+                    next_t = time.monotonic()
+
+    def _round(self) -> None:
+        ser = self._ser
+        complete = True
+        t_last = -math.inf
+        for blk in self.blocks:
+            if self._stop.is_set():
+                return
+            dev = self.devices[blk.address]
+            waiting = ser.in_waiting
+            if waiting:
+                self.garbage_bytes += len(ser.read(waiting))
+            dev.requests += 1
+            ser.write(blk.request())
+            res, t = self._read_response(ser, blk, dev)
+            if res is None:
+                complete = False
+            else:
+                dev.last_result = "ok"
+                self._store(blk, res, t, dev)
+                t_last = max(t_last, t)
+            time.sleep(self.params.silence_s)
+        self.rounds += 1
+        if complete and self._mark is not None and math.isfinite(t_last):
+            self._mark(self._bit, t_last)
+
+    def _read_response(self, ser: Any, blk: ReadBlock, dev: _Device) -> tuple[tuple[int, ...] | None, float]:
+        """Read until a valid response, a CRC failure followed by silence, or the timeout."""
+        need = mb.response_length(blk.count)
+        buf = bytearray()
+        deadline = time.monotonic() + self.timeout_s
+        silence = max(self.params.silence_s, 2e-3)
+        while True:
+            sc = mb.scan_response(buf, blk.address, blk.function, blk.count)
+            if sc.kind == "data":
+                self.garbage_bytes += sc.start + (len(buf) - sc.end)
+                dev.responses += 1
+                return sc.value, self.ctx.clock()
+            if sc.kind == "exception":
+                self.garbage_bytes += sc.start + (len(buf) - sc.end)
+                dev.exceptions += 1
+                dev.last_exception = int(sc.value)
+                dev.last_result = "exception"
+                return None, 0.0
+            if sc.kind == "bad_crc":
+                ser.timeout = silence
+                more = ser.read(need)
+                if more:
+                    buf += more
+                    continue
+                dev.crc_errors += 1
+                dev.last_result = "crc"
+                self.garbage_bytes += len(buf) - (sc.end - sc.start)
+                return None, 0.0
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                dev.timeouts += 1
+                dev.last_result = "timeout"
+                if sc.kind == "incomplete":
+                    dev.partial += 1
+                    self.garbage_bytes += sc.start
+                else:
+                    self.garbage_bytes += len(buf)
+                return None, 0.0
+            have = len(buf) - sc.start if sc.kind == "incomplete" else 0
+            ser.timeout = remaining
+            chunk = ser.read(max(1, need - have))
+            if chunk:
+                buf += chunk
+
+    def _store(self, blk: ReadBlock, regs: tuple[int, ...], t: float, dev: _Device) -> None:
+        chans = self.params.channels
+        vals = []
+        for i, off in blk.channels:
+            ch = chans[i]
+            v = mb.decode_value(regs[off:off + ch.count], ch.format, ch.word_order)
+            ok = math.isfinite(v)
+            if not ok:
+                dev.invalid_values += 1
+            vals.append((i, v * self._k[i] + self._o[i] if ok else math.nan, ok))
+        with self._lock:
+            for i, p, ok in vals:
+                self._p[i] = p
+                self._stamp[i] = t
+                self._ok[i] = ok
+                self._seen[i] = True
+
+    # -- cycle -----------------------------------------------------------------------------
+    def update(self, blocks: list[Any], now: float) -> None:
+        (blk,) = blocks
+        with self._lock:
+            blk.field("p")[:] = self._p
+            blk.stamp[:] = self._stamp
+            blk.ok[:] = self._ok
+
+    # -- supervision -----------------------------------------------------------------------
+    def has_data(self) -> bool:
+        return bool(self._seen.all())
+
+    def health(self, now: float) -> dict[str, Any]:
+        with self._lock:
+            stamp = self._stamp.copy()
+            ok = self._ok.copy()
+        chans = self.params.channels
+        devices = {}
+        worst = "ok"
+        port_up = self.port_state == "up"
+        for a, dev in self.devices.items():
+            idx = [i for i, ch in enumerate(chans) if ch.address == a]
+            ages = [float(now - stamp[i]) for i in idx if math.isfinite(stamp[i])]
+            problems = []
+            if not port_up:
+                problems.append(f"port {self.port_state}" + (f": {self.last_error}" if self.last_error else ""))
+            if len(ages) < len(idx):
+                problems.append("no data")
+            elif max(ages) > self.max_age_s:
+                problems.append("stale")
+            if port_up and dev.last_result == "timeout":
+                problems.append("no response")
+            elif port_up and dev.last_result == "crc":
+                problems.append("CRC error")
+            elif port_up and dev.last_result == "exception":
+                problems.append(f"exception 0x{dev.last_exception:02X} "
+                                f"({mb.EXCEPTION_NAMES.get(dev.last_exception, 'unknown')})")
+            bad = [chans[i].name for i in idx if math.isfinite(stamp[i]) and not ok[i]]
+            if bad:
+                problems.append(f"invalid value: {', '.join(bad)}")
+            state = "error" if problems else "ok"
+            if state == "error":
+                worst = "error"
+            devices[f"slave{a}"] = {
+                "address": a, "state": state, "problems": problems,
+                "age_s": max(ages) if ages else None,
+                "requests": dev.requests, "responses": dev.responses, "timeouts": dev.timeouts,
+                "partial": dev.partial, "crc_errors": dev.crc_errors, "exceptions": dev.exceptions,
+                "last_exception": dev.last_exception, "invalid_values": dev.invalid_values,
+            }
+        if not port_up:
+            worst = "error"
+        d = self.devices.values()
+        counters = {
+            "frames": sum(x.responses for x in d),
+            "requests": sum(x.requests for x in d),
+            "timeouts": sum(x.timeouts for x in d),
+            "partial": sum(x.partial for x in d),
+            "crc_errors": sum(x.crc_errors for x in d),
+            "exceptions": sum(x.exceptions for x in d),
+            "invalid_values": sum(x.invalid_values for x in d),
+            "malformed": sum(x.crc_errors + x.partial for x in d),
+            "garbage_bytes": self.garbage_bytes,
+            "reconnects": self.reconnects,
+            "port_errors": self.port_errors,
+            "rounds": self.rounds,
+            "overruns": self.overruns,
+        }
+        return {"state": worst, "port": {"path": self.params.port, "state": self.port_state,
+                                         "last_error": self.last_error},
+                "devices": devices, "counters": counters}
