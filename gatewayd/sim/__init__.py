@@ -39,6 +39,15 @@ def _arm7(sim: Any) -> Any:
 PLANTS["arm7"] = _arm7
 
 
+def _soft_arm(sim: Any) -> Any:
+    from .soft_arm import make_plant as _make_soft_arm
+    return _make_soft_arm(sim)
+
+
+PLANTS["soft_arm"] = _soft_arm
+SCENARIOS["soft_arm"] = ("default", "free", "contacts")
+
+
 def make_plant(sim: Any) -> Any:
     """The plant of ``sim`` (SimSettings); ``sim.params`` go to the plant's parameters."""
     factory = PLANTS.get(sim.plant)
