@@ -31,7 +31,10 @@ Metric definitions (the first ``WARMUP_S`` of every run are left out):
   mean over the 100 ms before the onset, first reaches 90 % of the step height; steps whose
   estimate never gets there within the segment are counted as "not reached".
 * false contacts / min: rising edges of the contact decision (EstimatorOutput.contact.contact)
-  at samples where the true wrench is exactly zero, per minute of such samples.
+  at samples where the true wrench is exactly zero, per minute of such samples; also the share
+  of the settled zero-wrench time (≥ 0.25 s after the last non-zero wrench) with the decision
+  on, the wrench events with ‖F‖ ≥ 5 N during which it was ever on, and both figures for the
+  bare 3σ rule without min_force (replayed offline with the same ContactDetector).
 * NEES = mean_k e_kᵀ Σ_k⁻¹ e_k, e = ŵ − w (6-D), Σ the estimator's wrench covariance;
   consistent ≈ 6.  NIS = mean νᵀS⁻¹ν of the Kalman innovation; consistent ≈ N = 7.
 
@@ -43,14 +46,23 @@ Benchmarks print; they never assert.  Runs in about 4-5 min on the 2-core dev ma
 from __future__ import annotations
 
 import argparse
+import copy
+import json
 import math
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import yaml
+# single-threaded BLAS (before numpy loads it): the matrices are 7×7…26×26, and on a shared
+# 2-core machine a second BLAS thread waiting for a busy core stalls a call by milliseconds
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import numpy as np  # noqa: E402
+import yaml  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:      # pragma: no cover - run as a script from anywhere
@@ -58,6 +70,7 @@ if str(ROOT) not in sys.path:      # pragma: no cover - run as a script from any
 
 from gatewayd.estimators.base import SetupContext                      # noqa: E402
 from gatewayd.estimators.calibration import NoiseCalibration, calibrate  # noqa: E402
+from gatewayd.estimators.contact import ContactDetector, ContactParams  # noqa: E402
 from gatewayd.estimators.friction import FrictionModel                  # noqa: E402
 from gatewayd.estimators.friction import FrictionParams as EstFrictionParams  # noqa: E402
 from gatewayd.estimators.kalman import (ClosedFormDiscretization, KalmanWrenchEstimator,  # noqa: E402
@@ -92,6 +105,11 @@ TARGET_STEP_US = 40.0
 TARGET_DISC_RATIO = 10.0
 
 CONTACT = {"threshold": 0.9973}        # the estimators' contact decision (Pilch's 3σ default)
+MIN_FORCE_GRID = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0]   # N, contact min_force candidates
+FALSE_PER_MIN_GOAL = 1.0               # tuning: smallest min_force with ≤ this many false contacts/min …
+FALSE_ON_GOAL = 0.02                   # … and the decision on for ≤ this fraction of the settled free time
+SETTLE_S = 0.25                        # free samples this long after the last non-zero wrench are "settled"
+EVENT_MIN_FORCE = 5.0                  # N: wrench events with a force at least this large should be detected
 
 ESTIMATORS = {"kf": ("kalman", KalmanWrenchEstimator),
               "gmo": ("gmo", MomentumObserverEstimator),
@@ -156,19 +174,31 @@ def pooled_calibration(runs: list[dict], model, friction: EstFrictionParams,
 # --------------------------------------------------------------------------------------------
 # estimators
 # --------------------------------------------------------------------------------------------
+def rounded(x: Any, sig: int = 6) -> Any:
+    """Floats rounded to ``sig`` significant digits (recursively): the config is written with
+    these values and the tuning and evaluation run with exactly them."""
+    if isinstance(x, dict):
+        return {k: rounded(v, sig) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [rounded(v, sig) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(f"{float(x):.{sig}g}")
+    return x
+
+
 def base_params(cal: NoiseCalibration) -> dict[str, Any]:
     p = {"urdf": URDF_SPEC, "tcp_frame": "tcp", "armature": [float(a) for a in ARM7_ARMATURE]}
     p.update(cal.to_config())
     p["contact"] = dict(CONTACT)
-    return p
+    return rounded(p)
 
 
 def estimator_params(kind: str, base: dict[str, Any], knob: Any) -> dict[str, Any]:
-    p = dict(base)
+    p = copy.deepcopy(base)
     if kind == "kalman":
-        p["Q_f"] = [float(v) for v in knob]
+        p["Q_f"] = rounded([float(v) for v in knob], 4)
     else:
-        p["K_O"] = float(knob)
+        p["K_O"] = rounded(float(knob), 4)
     return p
 
 
@@ -263,13 +293,77 @@ def free_mask(data: dict) -> np.ndarray:
     return _keep(data) & np.all(data["f_true"] == 0.0, axis=1)
 
 
-def false_contacts(data: dict, res: dict) -> tuple[int, float]:
+def false_contacts(data: dict, contact: np.ndarray) -> tuple[int, float]:
     """(rising edges of the contact decision on zero-wrench samples, seconds of such samples)."""
-    c = res["contact"]
+    c = contact
     free = free_mask(data)
     rise = np.zeros_like(c)
     rise[1:] = c[1:] & ~c[:-1]
     return int(np.sum(rise & free)), float(free.sum() * DT)
+
+
+def settled_free_mask(data: dict) -> np.ndarray:
+    """Zero-wrench samples at least SETTLE_S after the last non-zero wrench."""
+    free = free_mask(data)
+    n = free.size
+    busy = ~np.all(data["f_true"] == 0.0, axis=1)
+    last = np.maximum.accumulate(np.where(busy, np.arange(n), -(10 ** 9)))
+    return free & (np.arange(n) - last >= int(round(SETTLE_S / DT)))
+
+
+def detected_events(data: dict, contact: np.ndarray) -> tuple[int, int]:
+    """(wrench events with ‖F‖ ≥ EVENT_MIN_FORCE, those during which the decision was ever true)."""
+    n = hit = 0
+    for sg in data["segments"]:
+        if sg.kind == "free" or np.linalg.norm(sg.wrench6[:3]) < EVENT_MIN_FORCE or sg.t0 < WARMUP_S:
+            continue
+        r0 = int(math.ceil(sg.t0 / DT - 1e-9))
+        r1 = min(int(math.ceil(sg.t1 / DT - 1e-9)), contact.size)
+        n += 1
+        hit += bool(contact[r0:r1].any())
+    return n, hit
+
+
+def replay_contact(res: dict, contact_params: dict) -> np.ndarray:
+    """The contact decision an estimator with ``contact_params`` would have output (it depends
+    only on the force mean and covariance sequence)."""
+    det = ContactDetector.from_params(ContactParams.model_validate(contact_params))
+    W, C = res["W"], res["C"]
+    out = np.empty(W.shape[0], bool)
+    update = det.update
+    for k in range(W.shape[0]):
+        out[k] = update(W[k, :3], C[k, :3, :3], True).contact
+    return out
+
+
+def contact_summary(runs: list[dict], contacts: list[np.ndarray]) -> dict[str, float]:
+    n_fc = t_free = n_ev = n_hit = n_on = n_settled = 0
+    for d, c in zip(runs, contacts):
+        a, b = false_contacts(d, c)
+        n_fc, t_free = n_fc + a, t_free + b
+        a, b = detected_events(d, c)
+        n_ev, n_hit = n_ev + a, n_hit + b
+        m = settled_free_mask(d)
+        n_on, n_settled = n_on + int(np.sum(c & m)), n_settled + int(m.sum())
+    return {"false_per_min": n_fc / (t_free / 60.0) if t_free > 0 else math.nan, "n_false": n_fc,
+            "free_s": t_free, "events": n_ev, "detected": n_hit,
+            "false_on": n_on / n_settled if n_settled else math.nan}
+
+
+def tune_contact(results: list[dict], runs: list[dict], log) -> dict[str, Any]:
+    """Smallest min_force (release at half of it) with ≤ FALSE_PER_MIN_GOAL false contacts/min and
+    the decision on for ≤ FALSE_ON_GOAL of the settled zero-wrench time, on the tuning runs; if
+    none gets there, the one with the smallest false_per_min + 100·false_on."""
+    table = []
+    for mf in MIN_FORCE_GRID:
+        cp = dict(CONTACT, min_force=mf, release_force=0.5 * mf)
+        s = contact_summary(runs, [replay_contact(r, cp) for r in results])
+        table.append((mf, cp, s))
+        log(f"    min_force {mf:4.1f} N: {s['false_per_min']:8.2f} false contacts/min, on for "
+            f"{s['false_on'] * 100:5.1f} % of settled free time, {s['detected']}/{s['events']} events detected")
+        if s["false_per_min"] <= FALSE_PER_MIN_GOAL and s["false_on"] <= FALSE_ON_GOAL:
+            return cp
+    return min(table, key=lambda x: x[2]["false_per_min"] + 100.0 * x[2]["false_on"])[1]
 
 
 def nees(data: dict, res: dict) -> np.ndarray:
@@ -284,15 +378,13 @@ def evaluate(data_runs: list[dict], results: list[dict]) -> dict[str, Any]:
     sums = [error_sums(d, r) for d, r in zip(data_runs, results)]
     m = rms_from_sums(sums)
     rt = {"force": [], "torque": []}
-    n_fc, t_free = 0, 0.0
     ne, ne_free, nis, nis_free = [], [], [], []
+    online = contact_summary(data_runs, [r["contact"] for r in results])
+    plain = contact_summary(data_runs, [replay_contact(r, CONTACT) for r in results])
     for d, r in zip(data_runs, results):
         x = rise_times(d, r)
         rt["force"] += x["force"]
         rt["torque"] += x["torque"]
-        a, b = false_contacts(d, r)
-        n_fc += a
-        t_free += b
         v = nees(d, r)
         ne.append(v)
         ne_free.append(v[free_mask(d)[_keep(d)]])
@@ -305,8 +397,7 @@ def evaluate(data_runs: list[dict], results: list[dict]) -> dict[str, Any]:
     nis_free = np.concatenate(nis_free)
     m.update({
         "rise_F": rt["force"], "rise_T": rt["torque"],
-        "false_per_min": n_fc / (t_free / 60.0) if t_free > 0 else math.nan,
-        "n_false": n_fc, "free_s": t_free,
+        "contact": online, "contact_3sigma": plain, "free_s": online["free_s"],
         "nees": float(ne.mean()), "nees_median": float(np.median(ne)),
         "nees_free": float(ne_free.mean()) if ne_free.size else math.nan,
         "nis": float(np.nanmean(nis)) if np.isfinite(nis).any() else math.nan,
@@ -439,19 +530,36 @@ def discretization_timing(model, reps: int = 20) -> dict[str, float]:
 # output
 # --------------------------------------------------------------------------------------------
 def write_config(path: Path, entries: list[dict], header: str) -> None:
-    text = yaml.safe_dump(entries, sort_keys=False, default_flow_style=None, width=100)
+    class NoAliases(yaml.SafeDumper):
+        def ignore_aliases(self, data):
+            return True
+
+    text = yaml.dump(entries, Dumper=NoAliases, sort_keys=False, default_flow_style=None, width=100,
+                     allow_unicode=True)
     path.write_text(header + text)
 
 
-def validate_config(path: Path, setup: SetupContext) -> list[str]:
-    """Load the written YAML back and build each estimator through its params_model."""
+def validate_config(path: Path, setup: SetupContext, expected: dict[str, dict]) -> list[str]:
+    """Load the written YAML back: build each estimator through its params_model, check that the
+    values are the evaluated ones, and load config/arm7.yaml with this list as its `estimators`
+    through the daemon's config loader (which validates every plugin's params)."""
     entries = yaml.safe_load(path.read_text())
     names = []
     for e in entries:
         kind = e["type"]
         raw = {k: v for k, v in e.items() if k not in ("name", "type")}
         make_estimator(e["name"], kind, raw, setup)      # params_model.model_validate + from_config
+        if raw != expected[e["name"]]:
+            raise RuntimeError(f"{path}: {e['name']} differs from the evaluated parameters")
         names.append(f"{e['name']} ({kind})")
+    full = yaml.safe_load(CONFIG.read_text())
+    full["estimators"] = entries
+    with tempfile.TemporaryDirectory() as tmp:
+        p = Path(tmp) / "arm7_with_estimators.yaml"
+        p.write_text(yaml.safe_dump(full, sort_keys=False))
+        s = load_settings(p)
+        if [e.name for e in s.estimators] != [e["name"] for e in entries]:
+            raise RuntimeError("estimators lost in the config loader")
     return names
 
 
@@ -472,6 +580,7 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"tuned estimator config (YAML); default {DEFAULT_OUT.relative_to(ROOT)} "
                          "(not written by default with the diagnostic options below)")
     ap.add_argument("--no-write", action="store_true", help="do not write the config")
+    ap.add_argument("--json", metavar="FILE", help="also write the results as JSON (bench/run_all.py)")
     diag = ap.add_argument_group("diagnostics (change the simulated robot; every phase alike)")
     diag.add_argument("--robot-seed", type=int, default=ROBOT_SEED, help="physical robot (default %(default)s)")
     diag.add_argument("--inertia-mismatch", type=float, default=None,
@@ -505,7 +614,8 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"arm7 Kalman vs momentum observer ({'quick' if args.quick else 'full'}), "
           f"{', '.join(f'{k} {v}' for k, v in SIM_KW.items())}, 1 kHz, daemon data path (config/arm7.yaml drives)")
-    print("command: " + " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:])))
+    print("command: " + " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:]))
+          + f"   (OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')})")
     for phase, (seeds, dur) in plan.items():
         print(f"  {phase:11s} seeds {seeds} × {dur:g} s")
 
@@ -532,7 +642,16 @@ def main(argv: list[str] | None = None) -> int:
     tuned = {"kf": estimator_params("kalman", base, Q_f),
              "gmo": estimator_params("gmo", base, K_O["gmo"]),
              "gmo_weighted": estimator_params("gmo_weighted", base, K_O["gmo_weighted"])}
-    log(f"tuned: kf Q_f = {Q_f}, gmo K_O = {K_O['gmo']:g} 1/s, gmo_weighted K_O = {K_O['gmo_weighted']:g} 1/s")
+    Q_f = tuned["kf"]["Q_f"]                             # the rounded values that are used and written
+    K_O = {n: tuned[n]["K_O"] for n in ("gmo", "gmo_weighted")}
+    for name, (kind, _) in ESTIMATORS.items():
+        log(f"  {name}: contact min_force (3σ rule and μ_C ≥ min_force; release below half of it)")
+        results = [run_estimator(make_estimator(name, kind, tuned[name], setup), d) for d in tune_runs]
+        tuned[name]["contact"] = tune_contact(results, tune_runs, log)
+        del results
+    log(f"tuned: kf Q_f = {[float(f'{v:.4g}') for v in Q_f]}, gmo K_O = {K_O['gmo']:.4g} 1/s, "
+        f"gmo_weighted K_O = {K_O['gmo_weighted']:.4g} 1/s, contact min_force "
+        + ", ".join(f"{n} {tuned[n]['contact']['min_force']:g} N" for n in ESTIMATORS))
     del tune_runs
 
     # 3. evaluation -----------------------------------------------------------------------------
@@ -578,7 +697,13 @@ def main(argv: list[str] | None = None) -> int:
         ("RMS torque error (N·m)", *(f"{m['rms_T']:.4f}" for m in (kf, gmo, gw))),
         ("90 % rise, force steps (median)", *(fmt_rise(m["rise_F"]) for m in (kf, gmo, gw))),
         ("90 % rise, torque steps (median)", *(fmt_rise(m["rise_T"]) for m in (kf, gmo, gw))),
-        ("false contacts / min (free)", *(f"{m['false_per_min']:.2f}" for m in (kf, gmo, gw))),
+        ("contact min_force (tuned)", *(f"{tuned[n]['contact']['min_force']:g} N" for n in ESTIMATORS)),
+        ("false contacts / min (free)", *(f"{m['contact']['false_per_min']:.2f}" for m in (kf, gmo, gw))),
+        (f"  events ≥ {EVENT_MIN_FORCE:g} N detected", *(f"{m['contact']['detected']}/{m['contact']['events']}"
+                                                         for m in (kf, gmo, gw))),
+        ("  on, % of settled free time", *(f"{m['contact']['false_on'] * 100:.1f} %" for m in (kf, gmo, gw))),
+        ("  bare 3σ rule: false/min, on %", *(f"{m['contact_3sigma']['false_per_min']:.1f}, "
+                                              f"{m['contact_3sigma']['false_on'] * 100:.0f} %" for m in (kf, gmo, gw))),
         ("NEES mean (6-D; ideal 6)", *(f"{m['nees']:.3g}" for m in (kf, gmo, gw))),
         ("NEES median (χ²₆ median 5.35)", *(f"{m['nees_median']:.3g}" for m in (kf, gmo, gw))),
         ("NEES mean, zero-wrench stretches", *(f"{m['nees_free']:.3g}" for m in (kf, gmo, gw))),
@@ -594,7 +719,8 @@ def main(argv: list[str] | None = None) -> int:
         (f"RMS torque error kf vs gmo: {imp_T * 100:+.1f} % lower (kf vs gmo_weighted {imp_Tw * 100:+.1f} %)",
          f"≥ {TARGET_TORQUE_IMPROVEMENT * 100:.0f} %", imp_T >= TARGET_TORQUE_IMPROVEMENT),
         (f"kf NEES mean {kf['nees']:.3g}", f"{nees_lo:.1f}–{nees_hi:.1f}", nees_lo <= kf["nees"] <= nees_hi),
-        (f"kf step: mean {kt.mean():.1f} µs, median {np.median(kt):.1f} µs (over {kt.size} evaluation steps)",
+        (f"kf step: mean {kt.mean():.1f} µs, median {np.median(kt):.1f} µs, 10th pct {np.percentile(kt, 10):.1f} µs "
+         f"(over {kt.size} evaluation steps)",
          f"≤ {TARGET_STEP_US:.0f} µs (median)", float(np.median(kt)) <= TARGET_STEP_US),
         (f"discretization: closed form {disc['closed_med']:.1f} µs vs expm/Van Loan {disc['expm_med']:.1f} µs "
          f"(medians; bests {disc['closed_best']:.1f} / {disc['expm_best']:.1f}): {disc['ratio_med']:.1f}× "
@@ -604,6 +730,43 @@ def main(argv: list[str] | None = None) -> int:
     for text, target, ok in checks:
         print(f"  {pf(ok)}  {text}  [target {target}]")
 
+    if args.json:
+        def row(metric, value, unit, target=None, met=None):
+            return {"metric": metric, "value": value, "unit": unit, "target": target, "met": met}
+
+        def med(v):
+            a = np.array(v, float)
+            a = a[np.isfinite(a)]
+            return float(np.median(a)) * 1e3 if a.size else None
+
+        summary = [
+            row("RMS force error kf / gmo", f"{kf['rms_F']:.3f} / {gmo['rms_F']:.3f}", "N"),
+            row("RMS force error, kf lower than gmo by", imp_F * 100, "%", f"≥ {TARGET_FORCE_IMPROVEMENT * 100:.0f} %",
+                bool(imp_F >= TARGET_FORCE_IMPROVEMENT)),
+            row("RMS torque error kf / gmo", f"{kf['rms_T']:.4f} / {gmo['rms_T']:.4f}", "N·m"),
+            row("RMS torque error, kf lower than gmo by", imp_T * 100, "%", f"≥ {TARGET_TORQUE_IMPROVEMENT * 100:.0f} %",
+                bool(imp_T >= TARGET_TORQUE_IMPROVEMENT)),
+            row("RMS force / torque error, kf lower than gmo_weighted by",
+                f"{imp_Fw * 100:.1f} / {imp_Tw * 100:.1f}", "%"),
+            row("kf NEES mean (6-D)", kf["nees"], "", f"{nees_lo:.1f}–{nees_hi:.1f}",
+                bool(nees_lo <= kf["nees"] <= nees_hi)),
+            row("kf NIS mean (7-D)", kf["nis"], ""),
+            row("90 % rise force steps, kf / gmo (median)", f"{med(kf['rise_F'])} / {med(gmo['rise_F'])}", "ms"),
+            row("false contacts kf / gmo / gmo_weighted",
+                " / ".join(f"{m['contact']['false_per_min']:.2f}" for m in (kf, gmo, gw)), "1/min"),
+            row("kf step, median over the evaluation", float(np.median(kt)), "µs", f"≤ {TARGET_STEP_US:.0f}",
+                bool(np.median(kt) <= TARGET_STEP_US)),
+            row("discretization expm/closed form, medians", disc["ratio_med"], "×", f"≥ {TARGET_DISC_RATIO:.0f}",
+                bool(disc["ratio_med"] >= TARGET_DISC_RATIO)),
+        ]
+        details = {n: {k: v for k, v in m.items()} for n, m in metrics.items()}
+        Path(args.json).write_text(json.dumps({
+            "summary": summary, "metrics": details, "plan": plan, "sim": SIM_KW,
+            "tuned": {"Q_f": Q_f, "K_O": K_O, "contact": {n: tuned[n]["contact"] for n in ESTIMATORS}},
+            "kf_step_us": {"mean": float(kt.mean()), "median": float(np.median(kt)),
+                           "p10": float(np.percentile(kt, 10))},
+            "discretization": disc}, indent=2, default=float))
+
     if not args.no_write:
         entries = [{"name": n, "type": ESTIMATORS[n][0], **tuned[n]} for n in ESTIMATORS]
         header = (f"# Generated by bench/kalman_vs_gmo.py{' --quick' if args.quick else ''}: arm7 estimators, "
@@ -611,8 +774,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{plan['calibration'][0]}), Q_f / K_O tuned on wrench runs (seeds {plan['tuning'][0]}).\n"
                   "# The `estimators:` list of a config (paste under `estimators:`). Do not edit by hand.\n")
         write_config(args.out, entries, header)
-        ok = validate_config(args.out, setup)
-        log(f"wrote {args.out} ({', '.join(ok)} validated through their params_model)")
+        ok = validate_config(args.out, setup, tuned)
+        log(f"wrote {args.out} ({', '.join(ok)} validated through their params_model and as the "
+            "`estimators:` of config/arm7.yaml)")
     log("done")
     return 0
 

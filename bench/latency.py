@@ -311,7 +311,11 @@ def main(argv: list[str] | None = None) -> int:
     from gatewayd.settings import load_settings
     from gatewayd.yamlconf import ConfigError
     src_cfg = Path(args.config).resolve()
-    load_settings(src_cfg)                               # validate the source config first
+    try:
+        load_settings(src_cfg)                           # validate the source config first
+    except (ConfigError, OSError) as e:
+        print(f"{args.config}: {e}", file=sys.stderr)
+        return 2
 
     tmpdir = tempfile.TemporaryDirectory(prefix="gatewayd-bench-")
     tmp = Path(tmpdir.name)
@@ -446,7 +450,8 @@ def main(argv: list[str] | None = None) -> int:
             if part is None:
                 return 100.0 * (sum(b) - sum(a)) / window
             return 100.0 * (b[part] - a[part]) / window
-        result = {"config": str(src_cfg), "added_estimators": args.add_estimator, "window_s": window, "interrupted": interrupted,
+        result = {"config": str(src_cfg), "added_estimators": args.add_estimator, "window_s": window,
+                  "nominal_rate_hz": base.cycle.rate_hz, "interrupted": interrupted,
                   "daemon_sched": _sched_of(daemon.pid), "sim_sched": _sched_of(sim.pid),
                   "bench_sched": _sched_of(os.getpid()), "daemon_log_warnings": _warnings(daemon),
                   "keys": per_key, "daemon_cpu_pct": pct("daemon"),
@@ -517,6 +522,13 @@ def _warnings(c: Child) -> list[str]:
         return []
 
 
+def _cpu_per_cycle_us(r: dict) -> float | None:
+    h, cpu = r.get("health"), r.get("daemon_cpu_pct")
+    if not h or not h.get("cycles") or cpu is None:
+        return None
+    return cpu / 100.0 * r["window_s"] / h["cycles"] * 1e6
+
+
 def _summary(r: dict) -> list[dict]:
     """Rows for bench/run_all.py: metric, value, unit, target, met."""
     def row(metric, value, unit, target=None, met=None):
@@ -535,8 +547,12 @@ def _summary(r: dict) -> list[dict]:
                  row(f"{k} latency max", lat["max_ms"], "ms"),
                  row(f"{k} rate / valid", v["rate_hz"], f"Hz, {100 * v['valid_fraction']:.1f} % valid")]
     cpu = r["daemon_cpu_pct"]
+    h = r.get("health") or {}
+    nominal = bool(h.get("cycles")) and h["cycles"] / r["window_s"] >= 0.95 * r["nominal_rate_hz"]
     rows.append(row("daemon CPU", cpu, "% of a core", "≤ 35 (whole daemon, all estimators)",
-                    None if cpu is None else cpu <= 35))
+                    None if cpu is None or not nominal else cpu <= 35))
+    per = _cpu_per_cycle_us(r)
+    rows.append(row("daemon CPU per cycle", per, f"µs ({h.get('cycles', 0) / r['window_s']:.0f} Hz run)"))
     g = r["daemon_rss_kb"]["growth"]
     rows.append(row(f"daemon RSS growth over {r['window_s']:.0f} s", None if g is None else g / 1024,
                     "MiB", "< 2 MB over 10 min"))
@@ -572,6 +588,12 @@ def _health_delta(buf: list, i0: int, i1: int) -> dict | None:
     ca, cb = a.get("cycle", {}), b.get("cycle", {})
     out = {k: cb.get(k, 0) - ca.get(k, 0) for k in ("cycles", "missed", "idle", "errors")}
     out["state_end"] = b.get("state")
+    ea, eb = a.get("estimators", {}) or {}, b.get("estimators", {}) or {}
+    out["estimators"] = {n: {"step_us": e.get("step_us"),
+                             "steps": e.get("steps", 0) - (ea.get(n, {}) or {}).get("steps", 0),
+                             "invalid": e.get("invalid", 0) - (ea.get(n, {}) or {}).get("invalid", 0),
+                             "errors": e.get("errors", 0) - (ea.get(n, {}) or {}).get("errors", 0)}
+                         for n, e in eb.items()}
     return out
 
 
@@ -628,9 +650,19 @@ def _report(r: dict, prefix: str) -> None:
         print(f"daemon RSS {rss['start'] / 1024:.1f} → {rss['end'] / 1024:.1f} MiB "
               f"(growth {rss['growth'] / 1024:+.2f} MiB over {r['window_s']:.0f} s; SPEC: < 2 MB over 10 min)")
     h = r["health"]
+    per = _cpu_per_cycle_us(r)
+    if per is not None:
+        rate = h["cycles"] / r["window_s"]
+        print(f"daemon CPU per cycle {per:.0f} µs → {per * r['nominal_rate_hz'] / 1e4:.1f} % of a core "
+              f"at the nominal {r['nominal_rate_hz']:g} Hz"
+              f"{'' if rate >= 0.95 * r['nominal_rate_hz'] else f'  (the simulator only reached {rate:.0f} Hz: the machine is overloaded)'}")
     if h:
         print(f"daemon cycles in window: {h['cycles']} ({h['cycles'] / r['window_s']:.1f} Hz), "
               f"missed {h['missed']}, idle {h['idle']}, errors {h['errors']}; state {h['state_end']}")
+        for n, e in h.get("estimators", {}).items():
+            su = e.get("step_us")
+            print(f"  estimator {n}: step {'n/a' if su is None else f'{su:.0f} µs'} (daemon's moving "
+                  f"average), {e['steps']} steps, {e['invalid']} invalid, {e['errors']} errors")
 
 
 if __name__ == "__main__":

@@ -13,12 +13,14 @@ Adding a benchmark (e.g. an estimator step benchmark): append a :class:`Bench` t
 
     .venv/bin/python bench/run_all.py [--only decode,latency] [--latency-duration 15]
                                       [--decode-reps 9] [--config CONFIG] [--out DIR]
+                                      [--latency-args '--add-estimator kalman:kf']
 """
 from __future__ import annotations
 
 import argparse
 import importlib
 import json
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -43,9 +45,12 @@ BENCHES: list[Bench] = [
     Bench("decode", "decode.py", lambda a: ["--reps", str(a.decode_reps)], timeout_s=300),
     Bench("latency", "latency.py",
           lambda a: ["--duration", str(a.latency_duration)]
-          + (["--config", a.config] if a.config else []),
+          + (["--config", a.config] if a.config else []) + shlex.split(a.latency_args or ""),
           timeout_s=300),
-    # estimator benchmarks go here, e.g.
+    # Kalman vs momentum observer on simulated arm7 data (SPEC §6 accuracy, step and
+    # discretization timing); --quick ≈ 1 min; --no-write keeps config/arm7_estimators.generated.yaml
+    Bench("kalman_vs_gmo", "kalman_vs_gmo.py", lambda a: ["--quick", "--no-write"], timeout_s=600),
+    # estimator benchmarks go here, e.g. (the script must take --json FILE, see the docstring)
     # Bench("estimators", "estimators.py", lambda a: ["--steps", "2000"]),
 ]
 
@@ -77,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--latency-duration", type=float, default=15.0, help="s (default 15)")
     ap.add_argument("--decode-reps", type=int, default=9, help="repetitions (default 9)")
     ap.add_argument("--config", help="daemon config for the latency benchmark (default arm7)")
+    ap.add_argument("--latency-args", metavar="ARGS",
+                    help="extra arguments for latency.py, e.g. '--add-estimator kalman:kf --rt-all 50'")
     ap.add_argument("--out", help="directory for each benchmark's JSON (default: a temp dir)")
     args = ap.parse_args(argv)
 
