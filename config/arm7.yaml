@@ -37,6 +37,39 @@ sources:
       - {name: joint6, node_id: 6, profile: elmo, counts_per_turn: 16384, gear_ratio: 100, torque_constant: 0.036, rated_current_ma: 2000}
       - {name: joint7, node_id: 7, profile: elmo, counts_per_turn: 16384, gear_ratio: 100, torque_constant: 0.036, rated_current_ma: 2000}
 
+# Contact-wrench estimators (docs/estimators.md). The wrench acts ON the robot at the TCP origin,
+# in base axes. The noise model comes from `gatewayd calibrate` on free-motion data (here: from
+# bench/kalman_vs_gmo.py's calibration runs of the simulated arm); Q_f and K_O are the tuning knobs.
+estimators:
+  - name: kf                    # Wahrburg et al.: Kalman filter on x = [p; f]
+    type: kalman
+    <<: &arm7_model
+      urdf: package:robots/arm7.urdf
+      tcp_frame: tcp
+      armature: [0.3, 0.3, 0.2, 0.2, 0.1, 0.1, 0.05]        # kg·m², reflected rotor inertia
+      friction:                                            # eq. 15, per joint
+        c_C: [2.0, 2.0, 1.3, 1.3, 0.7, 0.5, 0.35]          # N·m
+        c_S: [0.8, 0.8, 0.52, 0.52, 0.28, 0.2, 0.14]       # N·m
+        v_S: [0.02, 0.02, 0.025, 0.025, 0.03, 0.03, 0.03]  # rad/s
+        c_V: [3.0, 3.0, 2.0, 2.0, 1.0, 0.7, 0.5]           # N·m·s/rad
+      Q_qdot: [1.22563e-05, 1.18342e-05, 2.1849e-05, 2.11736e-05, 2.63574e-06, 2.561e-06, 2.79131e-06]
+      Q_p_standstill: [0.842416, 2.57319, 0.585337, 0.908404, 0.186643, 0.108701, 0.0447188]
+      Q_p_moving: [0.157815, 1.26372, 0.07414, 0.332471, 0.0147649, 0.0106858, 0.00651591]
+      beta: [0.0143811, 0.00479369, 0.0191748, 0.00639159, 0.00575243, 0.00575243, 0.00575243]
+      noise_sample_period_s: 0.001
+    Q_f: [3.162, 3.162, 3.162, 0.03162, 0.03162, 0.03162]  # N²/s, (N·m)²/s
+    contact: {threshold: 0.9973, min_force: 10.0, release_force: 5.0}
+  - name: gmo                   # baseline: momentum observer, f = (Jᵀ)⁺ r
+    type: gmo
+    <<: *arm7_model
+    K_O: 17.78                  # 1/s
+    contact: {threshold: 0.9973, min_force: 12.0, release_force: 6.0}
+  - name: gmo_weighted          # baseline: momentum observer, weighted pseudo-inverse (eq. 17)
+    type: gmo_weighted
+    <<: *arm7_model
+    K_O: 31.62
+    contact: {threshold: 0.9973, min_force: 12.0, release_force: 6.0}
+
 zenoh:
   mode: peer
   listen: ["tcp/127.0.0.1:7447"]   # loopback only; see config/zenoh-remote.json5 for TLS

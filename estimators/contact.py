@@ -89,16 +89,28 @@ def _quad(S: np.ndarray, d0: float, d1: float, d2: float) -> float:
             + d2 * (d0 * r2[0] + d1 * r2[1] + d2 * r2[2]))
 
 
+_new_projection = tuple.__new__       # Projection(...) without the namedtuple's Python-level __new__
+_sqrt, _isfinite, _erfc = math.sqrt, math.isfinite, math.erfc
+
+
 def p_contact_estimated(mu: np.ndarray, Sigma: np.ndarray) -> Projection:
     """P_C along the estimated direction û = μ/‖μ‖, eqs. (10)–(14)."""
+    # (the once-per-cycle path: _quad and _p_from_moments inlined, same arithmetic)
     m0, m1, m2 = mu.tolist() if isinstance(mu, np.ndarray) else map(float, mu)
-    norm = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)                                # μ_C, (12)
-    if norm == 0.0 or not math.isfinite(norm):
+    norm = _sqrt(m0 * m0 + m1 * m1 + m2 * m2)                                    # μ_C, (12)
+    if norm == 0.0 or not _isfinite(norm):
         return Projection(0.5, 0.0 if norm == 0.0 else norm, math.nan, None)
     d0, d1, d2 = m0 / norm, m1 / norm, m2 / norm                                 # (10)
-    var_C = _quad(Sigma, d0, d1, d2)                                             # (11)
-    p, sigma = _p_from_moments(norm, var_C)                                      # (13), (14)
-    return Projection(p, norm, sigma, np.array((d0, d1, d2)))
+    r0, r1, r2 = Sigma.tolist() if isinstance(Sigma, np.ndarray) else Sigma
+    var_C = (d0 * (d0 * r0[0] + d1 * r0[1] + d2 * r0[2])                         # (11)
+             + d1 * (d0 * r1[0] + d1 * r1[1] + d2 * r1[2])
+             + d2 * (d0 * r2[0] + d1 * r2[1] + d2 * r2[2]))
+    if var_C > 0.0 and _isfinite(var_C):                                         # (13), (14)
+        sigma = _sqrt(var_C)
+        p = 0.5 * _erfc(-(norm / sigma) * _SQRT1_2)
+    else:
+        p, sigma = _p_from_moments(norm, var_C)
+    return _new_projection(Projection, (p, norm, sigma, np.array((d0, d1, d2))))
 
 
 def p_contact_known(mu: np.ndarray, Sigma: np.ndarray, d: np.ndarray) -> Projection:

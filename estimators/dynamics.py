@@ -37,11 +37,19 @@ from scipy.linalg.lapack import dposv as _dposv
 
 from .base import ON_ROBOT, ContactEstimate, Estimator, EstimatorOutput, GaussianWrench, SetupContext
 from .contact import ContactDetector, ContactParams
-from .friction import (FrictionModel, FrictionParams, NonNegPerJoint, PosPerJoint, per_joint,
+from .friction import (FrictionModel, FrictionParams, NonNegPerJoint, PosPerJoint, per_joint,  # noqa: F401
                        speed_dependent_variance)
 from .model import frame_id, load_model
 
 T_CLAMP = (0.2, 5.0)   # the sample period is clamped to this multiple of the nominal period
+
+# pinocchio entry points of the hot path, bound once
+_crba = pin.crba
+_coriolis_matrix = pin.computeCoriolisMatrix
+_gravity = pin.computeGeneralizedGravity
+_get_frame_jacobian = pin.getFrameJacobian
+_LWA = pin.LOCAL_WORLD_ALIGNED
+_copyto = np.copyto
 
 
 def spd_solve(S: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -108,18 +116,30 @@ class MomentumTerms:
                 input_index = None
         self.input_index = input_index
         self._setup_configuration()
-        # workspace
+        # workspace (some vectors are rows of a stack so that one product combines them)
         self.q = np.zeros(N)
-        self.dq = np.zeros(N)
-        self.tau = np.zeros(N)
+        self._fric_in = np.zeros(3 * N)     # [q̇, sgn q̇, sgn q̇ · exp(−(q̇/v_S)²)] for the friction model
+        self.dq = self._fric_in[:N]
+        self._sgn, self._stribeck = self._fric_in[N:2 * N], self._fric_in[2 * N:]
+        self._u_terms = np.zeros((4, N))    # rows τ_joint, τ̂_fric, g, Cᵀq̇:  u = [1, −1, −1, 1] · rows
+        self.tau, self.tau_fric, self.g, self.CTdq = self._u_terms
+        self._u_coef = np.array([1.0, -1.0, -1.0, 1.0])
         self.M = np.zeros((N, N))
         self.p = np.zeros(N)
-        self.CTdq = np.zeros(N)
-        self.g = np.zeros(N)
         self.J = np.zeros((6, N))
         self.JT = self.J[:n_ext].T          # view: (N, n_ext)
-        self.tau_fric = np.zeros(N)
         self.u = np.zeros(N)
+        self._shape = (N,)
+        # pinocchio's Python crba fills the lower triangle from the upper one (M exactly
+        # symmetric, so symmetrizing would be a no-op); check once rather than assume it
+        qc = self.configuration()
+        M0 = pin.crba(model, self.data, qc)
+        self._crba_symmetric = bool(np.array_equal(M0, M0.T))
+        # what compute() touches, fetched with one attribute load (the arrays never move)
+        self._hot = (model, self.data, self.frame_id, self.M, self.M.dot, self.p, self.dq,
+                     self.dq.dot, self.CTdq, self.J, self.g, self.friction._stacked,
+                     self._fric_in, self._sgn, self._stribeck, self.tau_fric, self._u_coef.dot,
+                     self._u_terms, self.u)
 
     # -- configuration vector: revolute (nq = 1) and unbounded revolute (cos, sin) joints --------
     def _setup_configuration(self) -> None:
@@ -165,33 +185,40 @@ class MomentumTerms:
 
     def load_joints(self, joints: Any) -> None:
         """Copy ``joints.q``, ``.dq``, ``.tau`` (attributes or mapping keys) into the workspace."""
-        if type(joints) is dict or isinstance(joints, Mapping):
+        if isinstance(joints, dict) or isinstance(joints, Mapping):   # (dict first: no ABC check)
             q, dq, tau = joints["q"], joints["dq"], joints["tau"]
         else:
             q, dq, tau = joints.q, joints.dq, joints.tau
+        shape = self._shape
+        if (self.input_index is None and type(q) is np.ndarray and type(dq) is np.ndarray
+                and type(tau) is np.ndarray and q.shape == shape and dq.shape == shape
+                and tau.shape == shape):                 # the common case, without the checks below
+            np.copyto(self.q, q)
+            np.copyto(self.dq, dq)
+            np.copyto(self.tau, tau)
+            return
         self._load(self.q, q, "q")
         self._load(self.dq, dq, "dq")
         self._load(self.tau, tau, "tau")
 
     def compute(self) -> None:
         """All terms at the loaded (q, q̇, τ_joint)."""
-        model, data = self.model, self.data
-        qc = self.configuration()
-        dq = self.dq
-        Mraw = pin.crba(model, data, qc)
-        np.add(Mraw, Mraw.T, out=self.M)                    # symmetrize
-        self.M *= 0.5
-        np.dot(self.M, dq, out=self.p)                      # p = M(q) q̇
-        C = pin.computeCoriolisMatrix(model, data, qc, dq)
-        np.dot(C.T, dq, out=self.CTdq)                      # Cᵀ q̇
-        np.copyto(self.g, pin.computeGeneralizedGravity(model, data, qc))
-        np.copyto(self.J, pin.computeFrameJacobian(model, data, qc, self.frame_id,
-                                                   pin.LOCAL_WORLD_ALIGNED))
-        self.friction(dq, out=self.tau_fric)                # (15)
-        u = self.u                                          # u = τ_joint − τ̂_fric − g + Cᵀq̇  (4), (5)
-        np.subtract(self.tau, self.tau_fric, out=u)
-        u -= self.g
-        u += self.CTdq
+        (model, data, fid, M, M_dot, p, dq, dq_dot, CTdq, J, g, friction, fric_in, sgn, stribeck,
+         tau_fric, u_coef_dot, u_terms, u) = self._hot
+        qc = self.q if self._identity_config else self.configuration()
+        Mraw = _crba(model, data, qc)
+        if self._crba_symmetric:
+            _copyto(M, Mraw)
+        else:
+            np.add(Mraw, Mraw.T, M)                         # symmetrize
+            M *= 0.5
+        M_dot(dq, p)                                        # p = M(q) q̇
+        C = _coriolis_matrix(model, data, qc, dq)           # (also fills data.J, data.oMi)
+        dq_dot(C, CTdq)                                     # Cᵀ q̇ = (q̇ᵀ C)ᵀ
+        _copyto(J, _get_frame_jacobian(model, data, fid, _LWA))
+        _copyto(g, _gravity(model, data, qc))
+        friction(fric_in, dq, sgn, stribeck, tau_fric)      # (15)
+        u_coef_dot(u_terms, u)                              # u = τ_joint − τ̂_fric − g + Cᵀq̇  (4), (5)
 
 
 def input_index_for(model: pin.Model, joint_names: Sequence[str]) -> np.ndarray | None:
@@ -355,18 +382,22 @@ class MomentumEstimator(Estimator):
             self.n_repeated += 1
             return self._output(t, True, {"repeated": True})
         terms.compute()
-        speed_dependent_variance(terms.dq, self.beta, self.Q_p_standstill, self.Q_p_moving,
-                                 out=self.sigma2_p, work=self._mask)                     # (16)
+        sigma2, mask = self.sigma2_p, self._mask                # (16), as speed_dependent_variance
+        np.abs(terms.dq, sigma2)
+        np.less(sigma2, self.beta, mask)                        # |q̇_i| < β_i
+        np.copyto(sigma2, self.Q_p_moving)
+        np.putmask(sigma2, mask, self.Q_p_standstill)
         extra: dict[str, Any]
-        if self.initialised and t - self.t_prev >= self.reset_after_s:
-            self.reset()
-            self.n_resets += 1
+        if self.initialised:
+            dt = t - self.t_prev
+            if dt >= self.reset_after_s:
+                self.reset()
+                self.n_resets += 1
         if not self.initialised:
             self._initialise()
             self.initialised = True
             extra = {"initialised": True}
         else:
-            dt = t - self.t_prev
             T = min(max(dt, self.T_min), self.T_max)
             if dt > self.T_max:
                 self._reanchor(T)

@@ -120,6 +120,12 @@ class FrictionModel:
             raise ValueError("friction.v_S must be > 0")
         self._work = np.empty(n)
         self._neg_inv_vS2 = -1.0 / (self.v_S * self.v_S)
+        # τ̂_fric = [diag c_V | diag c_C | diag c_S] · [q̇; sgn q̇; sgn q̇ · exp(−(q̇/v_S)²)]: the
+        # per-joint weighted sum of (15) as one matrix–vector product (fewer numpy calls)
+        self._coef = np.hstack([np.diag(self.c_V), np.diag(self.c_C), np.diag(self.c_S)])
+        self._coef.setflags(write=False)
+        self._z = np.zeros(3 * n)
+        self._z_parts = (self._z[:n], self._z[n:2 * n], self._z[2 * n:])
 
     @classmethod
     def from_params(cls, params: FrictionParams | None, n: int) -> "FrictionModel":
@@ -132,19 +138,24 @@ class FrictionModel:
 
     def __call__(self, dq: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """τ̂_fric(q̇), eq. (15); ``out`` must not alias ``dq``."""
-        dq = np.asarray(dq, dtype=np.float64)
+        if type(dq) is not np.ndarray or dq.dtype != np.float64:
+            dq = np.asarray(dq, dtype=np.float64)
         if out is None or dq.shape != (self.n,):
             return friction_torque(dq, self.c_C, self.c_S, self.v_S, self.c_V, out=out)
-        work = self._work                    # hot path: same arithmetic, two calls fewer
-        np.multiply(dq, dq, out=out)
-        out *= self._neg_inv_vS2             # −(q̇/v_S)²
-        np.exp(out, out=out)
-        out *= self.c_S
-        out += self.c_C
-        np.sign(dq, out=work)
-        out *= work
-        np.multiply(dq, self.c_V, out=work)
-        out += work                                                                       # (15)
+        z = self._z                          # hot path: same terms, fewer calls
+        zq, zs, ze = self._z_parts
+        np.copyto(zq, dq)
+        return self._stacked(z, zq, zs, ze, out)
+
+    def _stacked(self, z: np.ndarray, zq: np.ndarray, zs: np.ndarray, ze: np.ndarray,
+                 out: np.ndarray) -> np.ndarray:
+        """τ̂_fric from z = [q̇; ·; ·] (3n, with its thirds zq, zs, ze as views): fills zs, ze."""
+        np.sign(zq, zs)                      # sgn q̇
+        np.multiply(zq, zq, ze)
+        ze *= self._neg_inv_vS2              # −(q̇/v_S)²
+        np.exp(ze, ze)
+        ze *= zs                             # sgn q̇ · exp(−(q̇/v_S)²)
+        self._coef.dot(z, out)               # c_V q̇ + (c_C + c_S exp(…)) sgn q̇                 (15)
         return out
 
     def to_params(self) -> FrictionParams:

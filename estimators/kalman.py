@@ -27,7 +27,8 @@ Baselines with the same interface: ``MomentumObserverEstimator`` (``gmo``: De Lu
 generalized momentum observer, f̂ = (Jᵀ)⁺ r) and ``WeightedMomentumObserverEstimator``
 (``gmo_weighted``: the weighted pseudo-inverse of eq. 17).
 
-Run ``python -m gatewayd.estimators.kalman`` for a micro-benchmark.
+Run ``python -m gatewayd.estimators.kalman`` for a micro-benchmark, ``bench/estimator_step.py``
+for the SPEC §6 figures (step times on simulated arm7 data, closed form vs expm).
 """
 from __future__ import annotations
 
@@ -37,9 +38,13 @@ import numpy as np
 import pinocchio as pin
 import scipy.linalg
 from pydantic import Field, PositiveFloat
+from scipy.linalg.lapack import dposv as _dposv
 
-from .dynamics import MomentumEstimator, MomentumParams, per_ext, spd_solve
+from .dynamics import MomentumEstimator, MomentumParams, per_ext, spd_solve  # noqa: F401 (re-export)
 from .friction import NonNegPerJoint, PosPerJoint, per_joint
+
+# numpy ufuncs of the hot paths, bound once (module globals are cheaper to load than np.<name>)
+_multiply, _add, _subtract, _copyto = np.multiply, np.add, np.subtract, np.copyto
 
 PosPerExt = Union[PositiveFloat, Annotated[list[PositiveFloat], Field(min_length=3, max_length=6)]]
 
@@ -82,35 +87,108 @@ def discretize_expm(A_c: np.ndarray, B_c: np.ndarray, Q_c: np.ndarray, T: float)
 class ClosedFormDiscretization:
     """A_k and Q_k of eq. (11) in closed form, written into preallocated arrays.
 
-    For diagonal Q_c,p (N,) and Q_c,f (n,). ``A`` keeps its identity blocks; only the s·T·Jᵀ
-    block is rewritten. The off-diagonal entries of the Q_f block stay zero.
+    For diagonal Q_c,p (N,) and Q_c,f (n,). Both come out of two small matrix products whose
+    operands are contiguous workspace arrays, so that a call is a handful of BLAS/ufunc calls
+    (the cost of this code is the Python/numpy call overhead, ≈ 0.3–0.6 µs a call, not flops):
+
+        L = [[I_N, Jᵀ, 0], [0, 0, I_n]]                                 (D × D', D' = N + 2n)
+        Ω = blkdiag(T·Q_c,p, [[T³/3, s·T²/2], [s·T²/2, T]] ⊗ Q_c,f)      (D' × D')
+        Γ = [[I_N, 0], [0, s·T·I_n], [0, I_n]]                           (D' × D)
+
+        A_k = L Γ = [[I, s·T·Jᵀ], [0, I]],    Q_k = L Ω Lᵀ                           (11)
+
+    (expanding L Ω Lᵀ gives exactly the blocks of the closed form in the module docstring).
+    The products: [Ω; Γᵀ] Lᵀ = [Ω Lᵀ; A_kᵀ] (one product, stacked rows), then Q_k = L (Ω Lᵀ);
+    ``A`` is the (Fortran-ordered) transpose of the A_kᵀ block. J enters only through L (one
+    copy of Jᵀ), T only through three scalars: Ω without its T·Q_c,p diagonal is one
+    vector–matrix product [T, T², T³]·[Ω₁; Ω₂; Ω₃] with Ω_i fixed by Q_c,f and s, and Γ needs
+    one ``fill``.
+
+    ``JT`` is the workspace view of Jᵀ inside L (kept as Lᵀ, so that every product has
+    contiguous operands): a caller that writes Jᵀ there (the Kalman filter stores the previous
+    sample's Jacobian in it) saves the copy.
     """
 
     def __init__(self, N: int, n: int):
-        D = N + n
-        self.A = np.eye(D)
-        self.Q = np.zeros((D, D))
-        self._A_pf = self.A[:N, N:]
-        self._Q_pp, self._Q_pf, self._Q_fp = self.Q[:N, :N], self.Q[:N, N:], self.Q[N:, :N]
-        diag = self.Q.reshape(-1)[:: D + 1]          # a view of the diagonal
-        self._Qdiag_pp, self._Qdiag_ff = diag[:N], diag[N:]
-        self._JtQf = np.zeros((N, n))
-        self._JQJ = np.zeros((N, N))
-        self._tN = np.zeros(N)
+        D, Dp = N + n, N + 2 * n
+        self.N, self.n, self.D = N, n, D
+        self._LT = LT = np.zeros((Dp, D))                # Lᵀ = [[I_N, 0], [J, 0], [0, I_n]]
+        LT[:N, :N] = np.eye(N)
+        LT[N + n:, N:] = np.eye(n)
+        self.JT = LT[N:N + n, :N].T                      # Jᵀ lives here (a view of Lᵀ)
+        self._WG = WG = np.zeros((Dp + D, Dp))           # [Ω; Γᵀ]
+        W, GT = WG[:Dp], WG[Dp:]
+        GT[:N, :N] = np.eye(N)
+        GT[N:, N + n:] = np.eye(n)
+        self._GT_sT = GT.reshape(-1)[N * (Dp + 1):N * (Dp + 1) + n * (Dp + 1):Dp + 1]
+        self._W_diag_p = W.reshape(-1)[:N * (Dp + 1):Dp + 1]  # T·Q_c,p entries of Ω
+        self._W_f = W[N:].reshape(-1)                    # rows of the Q_c,f entries (a view)
+        self._W_stack = np.zeros((3, n * 2 * Dp))        # Ω[N:] = T·Ω₁ + T²·Ω₂ + T³·Ω₃
+        self._tp = np.zeros(3)                           # [T, T², T³]
+        self._T = np.zeros(())                           # T, as a ufunc operand
+        self._Z = Z = np.zeros((Dp + 2 * D, D))          # [Ω Lᵀ; A_kᵀ; I]
+        Z[Dp:] = np.vstack([np.eye(D), np.eye(D)])
+        self._WLT = Z[:Dp]
+        self.A = Z[Dp:Dp + D].T                          # A_k (a view)
+        self.AI = Z[Dp:].T                               # [A_k | I] (a view), see ``Q``
+        self._QV = QV = np.zeros((2 * D, D))             # [X; Q_k]
+        self.Q = QV[D:]
+        self.X = QV[:D]                                  # scratch right above Q_k: [A_k | I] [X; Q_k]
+                                                         # = A_k X + Q_k is one product
+        self._qf: np.ndarray | None = None               # the Q_c,f array the stack was built for
+        self._qf_key: list | None = None                 # the values it was built with (and _s)
+        self._qf_vals = np.zeros(n)
+        self._s = 0.0
+        # what __call__ touches, fetched with one attribute load (the arrays never move)
+        self._hot = (self.JT, self._tp, self._tp.dot, self._W_stack, self._W_f, self._T,
+                     self._W_diag_p, self._GT_sT.fill, WG.dot, LT, Z[:Dp + D], LT.T.dot,
+                     self._WLT, self.A, self.Q)
+
+    def _set_qf(self, Qc_f: np.ndarray, s: float) -> None:
+        """Make Ω₁…Ω₃ those of Q_c,f and s (rebuilt only when the values change)."""
+        qf = np.array(Qc_f, dtype=np.float64).reshape(self.n)
+        key = qf.tolist()
+        if key != self._qf_key or s != self._s:
+            N, n = self.N, self.n
+            Dp = N + 2 * n
+            W1, W2, W3 = (w.reshape(2 * n, Dp) for w in self._W_stack)   # rows N: of Ω
+            i, j = np.arange(n), np.arange(n, 2 * n)
+            W1[j, j + N] = qf                            # T·Q_c,f
+            W2[i, j + N] = W2[j, i + N] = s * 0.5 * qf   # s·T²/2·Q_c,f
+            W3[i, i + N] = qf / 3.0                      # T³/3·Q_c,f
+            qf.setflags(write=False)
+            self._qf_vals, self._qf_key, self._s = qf, key, s
+        # a read-only caller array cannot change behind our back: next time identity suffices
+        read_only = isinstance(Qc_f, np.ndarray) and not Qc_f.flags.writeable
+        self._qf = Qc_f if read_only else None
+
+    @property
+    def _JQJ(self) -> np.ndarray:
+        """Jᵀ Q_c,f J for the Jᵀ in the workspace (inspection/tests; not used by the filter)."""
+        JT = self.JT
+        return (JT * self._qf_vals) @ JT.T
 
     def __call__(self, JT: np.ndarray, Qc_p: np.ndarray, Qc_f: np.ndarray, T: float,
                  s: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-        np.multiply(JT, s * T, out=self._A_pf)           # A_k = [[I, s·T·Jᵀ], [0, I]]
-        JtQf = self._JtQf
-        np.multiply(JT, Qc_f, out=JtQf)                  # Jᵀ Q_c,f
-        np.dot(JtQf, JT.T, out=self._JQJ)                # Jᵀ Q_c,f J
-        np.multiply(self._JQJ, T * T * T / 3.0, out=self._Q_pp)
-        np.multiply(Qc_p, T, out=self._tN)
-        self._Qdiag_pp += self._tN                       # Q_pp = T·Q_c,p + (T³/3)·Jᵀ Q_c,f J
-        np.multiply(JtQf, s * T * T / 2.0, out=self._Q_pf)   # Q_pf = s·(T²/2)·Jᵀ Q_c,f
-        np.copyto(self._Q_fp, self._Q_pf.T)
-        np.multiply(Qc_f, T, out=self._Qdiag_ff)        # Q_ff = T·Q_c,f
-        return self.A, self.Q
+        (JT_ws, tp, tp_dot, W_stack, W_f, Ta, W_diag_p, GT_sT_fill, WG_dot, LT, Z, L_dot, WLT, A,
+         Q) = self._hot
+        if JT is not JT_ws:
+            _copyto(JT_ws, JT)
+        if Qc_f is not self._qf or s != self._s:
+            if (s != self._s or type(Qc_f) is not np.ndarray or not Qc_f.flags.writeable
+                    or Qc_f.tolist() != self._qf_key):   # (a writeable array: compare values)
+                self._set_qf(Qc_f, s)
+        T2 = T * T
+        tp[0] = T
+        tp[1] = T2
+        tp[2] = T2 * T
+        tp_dot(W_stack, W_f)                             # Ω without its Q_c,p block
+        Ta[()] = T
+        _multiply(Qc_p, Ta, W_diag_p)                    # … and with it
+        GT_sT_fill(s * T)                                # Γ
+        WG_dot(LT, Z)                                    # [Ω Lᵀ; Γᵀ Lᵀ] = [Ω Lᵀ; A_kᵀ]
+        L_dot(WLT, Q)                                    # Q_k = L Ω Lᵀ
+        return A, Q
 
 
 def discretize_closed_form(JT: np.ndarray, Qc_p: np.ndarray, Qc_f: np.ndarray, T: float,
@@ -150,7 +228,20 @@ class KalmanParams(MomentumParams):
 
 
 class KalmanWrenchEstimator(MomentumEstimator):
-    """Kalman filter on x = [p; f] (Wahrburg et al.); entry-point name ``kalman``."""
+    """Kalman filter on x = [p; f] (Wahrburg et al.); entry-point name ``kalman``.
+
+    The step is written for the interpreter: at N = 7 every numpy/LAPACK call costs
+    ≈ 0.3–0.6 µs whatever it computes, so the workspace is laid out for few calls on contiguous
+    operands (views, 0-d operands and bound methods made once, in ``_hot``):
+
+    * predict: A_k, Q_k from ``ClosedFormDiscretization`` (the previous Jᵀ is stored straight
+      into its workspace: ``JT_prev``); x⁻ = [A_k | I]·[x̂; T·u; 0] and
+      P⁻ = [A_k | I]·[P A_kᵀ; Q_k], one product each (x̂ and P A_kᵀ are kept right above T·u
+      and Q_k in memory for that);
+    * correct: S = P⁻_pp + R_k and [Kᵀ | S⁻¹ν] = S⁻¹[C P⁻ | ν] in one LAPACK ``dposv`` on
+      Fortran-ordered views of preallocated arrays (in place, no copies, no checks); K is then
+      a C-contiguous view of the solution, so K C P⁻ and K ν are plain products.
+    """
 
     params_model: ClassVar[type[Any] | None] = KalmanParams
 
@@ -163,20 +254,44 @@ class KalmanWrenchEstimator(MomentumEstimator):
         self.Qc_f = per_ext(params.Q_f, n, "Q_f")
         self.P0_f = per_ext(params.P0_f, n, "P0_f")
         # workspace
-        self.x = np.zeros(D)                  # x̂ = [p̂; f̂]
+        self._xw = np.zeros(2 * D)            # [x̂; T·u; 0]: x⁻ = [A_k | I] · this
+        self.x = self._xw[:D]                 # x̂ = [p̂; f̂]
         self.P = np.zeros((D, D))
         self.discretize = ClosedFormDiscretization(N, n)   # holds A_k, Q_k
+        self.JT_prev = self.discretize.JT     # the previous Jᵀ is kept in the discretization's workspace
         self.R = np.zeros((N, N))             # R_k
-        self.S = np.zeros((N, N))             # innovation covariance
-        self.rhs = np.zeros((N, D + 1))       # [C P⁻ | ν]
-        self.nu = self.rhs[:, D]              # innovation ν (view)
+        self.S = np.zeros((N, N))             # innovation covariance (overwritten by its Cholesky factor)
+        self._rhsT = np.zeros((D + 1, N))     # [C P⁻ | ν]ᵀ, then [Kᵀ | S⁻¹ν]ᵀ
+        self.rhs = self._rhsT.T               # [C P⁻ | ν] (Fortran-ordered view, solved in place)
+        self.nu = np.zeros(N)                 # innovation ν
         self.qc_p = np.zeros(N)               # diagonal of Q_c,p
         self._t1 = np.zeros((D, D))
-        self._t2 = np.zeros((D, D))
         self._MQ = np.zeros((N, N))
+        self._QqN = np.ascontiguousarray(np.broadcast_to(self.Q_qdot, (N, N)))   # M Q_q̇ = M ∘ this
+        self._Qq_scalar = float(self.Q_qdot[0]) if np.all(self.Q_qdot == self.Q_qdot[0]) else None
+        self._T0 = np.array(self.T0)          # 0-d arrays: cheaper ufunc operands than Python floats
+        self._Ta = np.zeros(())               # T of the current step
+        self._R_scale = np.zeros(())          # T₀/T
+        self._half = np.array(0.5)
+        self._xm = np.zeros(D)                # x⁻
         self._dx = np.zeros(D)
-        self._dp = np.zeros(N)
         self.nis = float("nan")               # νᵀ S⁻¹ ν of the last update
+        # views (made once: slicing costs as much as a small numpy call)
+        P, rhsT = self.P, self._rhsT
+        self._P_pp, self._P_top, self._P_topT, self._PT = P[:N, :N], P[:N], P[:N].T, P.T
+        self._P_f, self._f = P[N:, N:], self.x[N:]
+        self._xm_p = self._xm[:N]
+        self._Tu = self._xw[D:D + N]
+        self._K, self._Sinv_nu, self._S_F = rhsT[:D], rhsT[D], self.S.T
+        self._AT = self.discretize.A.T
+        disc = self.discretize
+        # everything _advance touches, fetched with one attribute load (the arrays never move)
+        self._hot = (self.x, P, self._t1, self._xw, self._Tu, self._xm, self._xm_p, self._Ta,
+                     self._dx, self.sigma2_p_prev, self.qc_p, self._T0, self.u_prev, self.JT_prev,
+                     self.Qc_f, disc, disc.AI.dot, P.dot, self._AT, disc.X, disc._QV,
+                     self.terms.p, self.R, self.S, self.nu, self.nu.dot, self._P_pp, self._P_top,
+                     self._P_topT, self._PT, self._K, self._K.dot, self._Sinv_nu, self._S_F,
+                     self.rhs, self._half)
         self._reset_state()
 
     def _reset_state(self) -> None:
@@ -189,9 +304,16 @@ class KalmanWrenchEstimator(MomentumEstimator):
     def _measurement_cov(self, T: float, out: np.ndarray) -> np.ndarray:
         """R_k = R_c/T with R_c = T₀·M Q_q̇ Mᵀ (13), (11b)."""
         M = self.terms.M
-        np.multiply(M, self.Q_qdot, out=self._MQ)         # M Q_q̇ (Q_q̇ diagonal)
-        np.dot(self._MQ, M, out=out)                      # M Q_q̇ Mᵀ (M symmetric)
-        out *= self.T0 / T
+        scale = self._R_scale
+        if self._Qq_scalar is None:
+            MQ = self._MQ
+            _multiply(M, self._QqN, MQ)                     # M Q_q̇ (Q_q̇ diagonal)
+            MQ.dot(M, out)                                  # M Q_q̇ Mᵀ (M symmetric)
+            scale[()] = self.T0 / T
+        else:                                               # Q_q̇ = q·I: q·M Mᵀ, one call fewer
+            M.dot(M, out)
+            scale[()] = self._Qq_scalar * self.T0 / T
+        out *= scale
         return out
 
     def _initialise(self) -> None:
@@ -209,44 +331,51 @@ class KalmanWrenchEstimator(MomentumEstimator):
         self.P[N:, N:].flat[:: self.n_ext + 1] += T * self.Qc_f
 
     def _advance(self, T: float) -> dict[str, Any]:
-        N, D = self.N, self.D
-        x, P = self.x, self.P
-        p_hat, f_hat = x[:N], x[N:]
-        terms = self.terms
+        (x, P, t1, xw, Tu, xm, xm_p, Ta, dx, sigma2_prev, qc_p, T0, u_prev, JT_prev, Qc_f,
+         disc, AI_dot, P_dot, AT, PAT, XQ, p_meas, R, S, nu, nu_dot, P_pp, P_top, P_topT, PT, K,
+         K_dot, Sinv_nu, S_F, rhs, half) = self._hot
+        Tf = float(T)                          # (a numpy scalar T would make the scalar arithmetic slower)
 
         # -- predict over [t_{k-1}, t_k] with u, J, Q_c,p of sample k−1 (zero-order hold) ------------
-        np.multiply(self.sigma2_p_prev, self.T0, out=self.qc_p)     # Q_c,p = T₀·diag(σ_i²)  (16)
-        A, Q = self.discretize(self.JT_prev, self.qc_p, self.Qc_f, T)   # A_k, Q_k closed form (11)
-        dp = self._dp
-        np.dot(self.JT_prev, f_hat, out=dp)                         # x⁻ = A_k x + B_k u    (10a)
-        dp += self.u_prev
-        dp *= T
-        p_hat += dp                                                 # p̂ += T·(u + Jᵀ f̂); f̂ unchanged
-        np.dot(A, P, out=self._t1)
-        np.dot(self._t1, A.T, out=self._t2)
-        np.add(self._t2, Q, out=P)                                  # P⁻ = A_k P Aᵀ_k + Q_k
+        _multiply(sigma2_prev, T0, qc_p)                            # Q_c,p = T₀·diag(σ_i²)  (16)
+        disc(JT_prev, qc_p, Qc_f, Tf)                               # A_k, Q_k closed form (11)
+        Ta[()] = Tf
+        _multiply(u_prev, Ta, Tu)                                   # B_k u = [T·u; 0]
+        AI_dot(xw, xm)                                              # x⁻ = A_k x + B_k u    (10a)
+        P_dot(AT, PAT)                                              # P Aᵀ_k, right above Q_k
+        AI_dot(XQ, P)                                               # P⁻ = A_k (P Aᵀ_k) + Q_k
 
         # -- correct with y = p_meas = M(q_k) q̇_k -----------------------------------------------------
-        R = self._measurement_cov(T, self.R)                        # R_k = R_c/T   (11b), (13)
-        np.add(P[:N, :N], R, out=self.S)                            # S = C P⁻ Cᵀ + R_k
-        rhs = self.rhs
-        nu = self.nu                                                # a view: rhs[:, D]
-        np.subtract(terms.p, p_hat, out=nu)                         # ν = y − C x⁻
-        rhs[:, :D] = P[:N, :]                                       # C P⁻
-        sol = spd_solve(self.S, rhs)                                # [S⁻¹ C P⁻ | S⁻¹ ν] = [Kᵀ | S⁻¹ν]
-        Kt = sol[:, :D]
-        np.dot(Kt.T, nu, out=self._dx)
-        x += self._dx                                               # x̂ = x⁻ + K ν
-        np.dot(Kt.T, rhs[:, :D], out=self._t1)
-        P -= self._t1                                               # P = P⁻ − K C P⁻
-        np.add(P, P.T, out=self._t1)
-        np.multiply(self._t1, 0.5, out=P)                           # symmetrize
-        self.nis = float(nu @ sol[:, D])                            # νᵀ S⁻¹ ν ~ χ²_N
-        return {"dt": T, "nis": self.nis}
+        self._measurement_cov(Tf, R)                                # R_k = R_c/T   (11b), (13)
+        _copyto(S, P_pp)
+        S += R                                                      # S = C P⁻ Cᵀ + R_k
+        _subtract(p_meas, xm_p, nu)                                 # ν = y − C x⁻
+        _copyto(K, P_topT)                                          # rhs = [C P⁻ | ν]
+        _copyto(Sinv_nu, nu)
+        # [S⁻¹ C P⁻ | S⁻¹ ν] = [Kᵀ | S⁻¹ν] in place (upper triangle of S, as spd_solve reads it);
+        # K (D × N) is then a C-contiguous view of the solution
+        if _dposv(S_F, rhs, 1, 1, 1)[2] != 0:
+            self._solve_fallback(R)
+        K_dot(nu, dx)
+        _add(xm, dx, x)                                             # x̂ = x⁻ + K ν
+        K_dot(P_top, t1)
+        P -= t1                                                     # P = P⁻ − K C P⁻
+        _copyto(t1, PT)                                             # (a transposed copy is cheaper
+        _add(P, t1, t1)                                             #  than a transposed operand)
+        _multiply(t1, half, P)                                      # symmetrize: (P + Pᵀ)/2
+        self.nis = nis = float(nu_dot(Sinv_nu))                     # νᵀ S⁻¹ ν ~ χ²_N
+        return {"dt": T, "nis": nis}
+
+    def _solve_fallback(self, R: np.ndarray) -> None:
+        """S not numerically positive definite: LU solve (``spd_solve``'s fallback)."""
+        S = self.S
+        np.add(self._P_pp, R, S)                                    # dposv overwrote S
+        np.copyto(self._K, self._P_topT)
+        np.copyto(self._Sinv_nu, self.nu)
+        np.copyto(self.rhs, np.linalg.solve(S, self.rhs))
 
     def _estimate(self) -> tuple[np.ndarray, np.ndarray]:
-        N = self.N
-        return self.x[N:], self.P[N:, N:]                           # (12)
+        return self._f, self._P_f                                   # (12)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -270,10 +399,11 @@ def weighted_pinv_T(JT: np.ndarray, w: np.ndarray | None = None, rcond: float = 
     """
     JW = JT.T if w is None else (JT * w[:, None]).T            # J W  (n×N)
     G = JW @ JT                                                 # J W Jᵀ
-    c, X, info = scipy.linalg.lapack.dposv(G, JW)
+    c, X, info = _dposv(G, JW)
     if info == 0:
-        d = np.abs(np.diag(c))
-        if d.min() > rcond * d.max():                          # cond(G) ≈ (max/min)²
+        d = [abs(v) for v in c.diagonal().tolist()]            # (plain floats: cheaper for n ≤ 6)
+        threshold = rcond * max(d)
+        if all(v > threshold for v in d):                      # min > rcond·max; cond(G) ≈ (max/min)²
             return X
     if w is None:
         return np.linalg.pinv(JT, rcond=rcond)
@@ -324,7 +454,10 @@ class MomentumObserverEstimator(MomentumEstimator):
         self.f = np.zeros(n)
         self.P_f = np.zeros((n, n))
         self.Sigma_r = np.zeros((N, N))
+        self._Sigma_r_diag = self.Sigma_r.reshape(-1)[:: N + 1]
         self._MQ = np.zeros((N, N))
+        self._QqN = np.ascontiguousarray(np.broadcast_to(self.Q_qdot, (N, N)))   # M Q_q̇ = M ∘ this
+        self._sF = np.zeros(N)
         self._dp = np.zeros(N)
         self._w = np.zeros(N)
         self._reset_state()
@@ -359,10 +492,11 @@ class MomentumObserverEstimator(MomentumEstimator):
         if self._residual_var is not None:
             return self._residual_var
         M = self.terms.M
-        np.multiply(M, self.Q_qdot, out=self._MQ)
-        np.dot(self._MQ, M, out=self.Sigma_r)     # M Q_q̇ Mᵀ
+        np.multiply(M, self._QqN, self._MQ)
+        self._MQ.dot(M, self.Sigma_r)             # M Q_q̇ Mᵀ
         self.Sigma_r *= self._KKF                 # (K M Q_q̇ Mᵀ K) ∘ (1 + F)
-        self.Sigma_r.flat[:: self.N + 1] += self.sigma2_p * self._F_diag
+        np.multiply(self.sigma2_p, self._F_diag, self._sF)
+        self._Sigma_r_diag += self._sF            # + diag(σ²) ∘ F
         return self.Sigma_r
 
     def _wrench(self) -> None:
@@ -452,17 +586,20 @@ def _benchmark(n_steps: int = 20000, batch: int = 500) -> None:  # pragma: no co
         us = run(cls("bench", model, params, T))
         print(f"{name:36s} step: median {np.median(us):6.1f} µs, best {us.min():6.1f} µs")
 
-    # discretization: closed form (in place, as in the filter) vs expm + Van Loan (11a, 11c–e)
+    # discretization: closed form (in place, as in the filter: the previous Jᵀ already in its
+    # workspace, a read-only Q_c,f) vs expm + Van Loan (11a, 11c–e)
     disc = ClosedFormDiscretization(N, 6)
     JT = rng.normal(size=(N, 6))
+    np.copyto(disc.JT, JT)
     qcp = rng.uniform(1e-4, 1e-2, N)
     qcf = np.array([100.0, 100, 100, 1, 1, 1])
+    qcf.setflags(write=False)
     A_c, B_c, Q_c = continuous_model(JT, qcp, qcf)
     closed, van_loan = [], []
     for _ in range(20):
         t0 = clock()
         for _ in range(200):
-            disc(JT, qcp, qcf, T)
+            disc(disc.JT, qcp, qcf, T)
         closed.append((clock() - t0) / 200)
         t0 = clock()
         for _ in range(20):
