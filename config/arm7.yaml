@@ -58,17 +58,17 @@ estimators:
       beta: [0.0143811, 0.00479369, 0.0191748, 0.00639159, 0.00575243, 0.00575243, 0.00575243]
       noise_sample_period_s: 0.001
     Q_f: [3.162, 3.162, 3.162, 0.03162, 0.03162, 0.03162]  # N²/s, (N·m)²/s
-    contact: {threshold: 0.9973, min_force: 10.0, release_force: 5.0}
+    contact: {threshold: 0.9973, force_level: 5.0, min_force: 10.0, release_force: 5.0}  # P_C = P(F_C > 5 N)
   - name: gmo                   # baseline: momentum observer, f = (Jᵀ)⁺ r
     type: gmo
     <<: *arm7_model
     K_O: 17.78                  # 1/s
-    contact: {threshold: 0.9973, min_force: 12.0, release_force: 6.0}
+    contact: {threshold: 0.9973, force_level: 6.0, min_force: 12.0, release_force: 6.0}
   - name: gmo_weighted          # baseline: momentum observer, weighted pseudo-inverse (eq. 17)
     type: gmo_weighted
     <<: *arm7_model
     K_O: 31.62
-    contact: {threshold: 0.9973, min_force: 12.0, release_force: 6.0}
+    contact: {threshold: 0.9973, force_level: 6.0, min_force: 12.0, release_force: 6.0}
 
 zenoh:
   mode: peer

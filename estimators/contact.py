@@ -36,6 +36,12 @@ probability that a Monte-Carlo test can check (tests/unit/test_contact.py). Cons
   = 2P_C − 1, which equals 0.9973 exactly at the paper's "±3σ"; that reading corresponds to a
   threshold of (1 + 0.9973)/2 = 0.99865 here.)
 
+A contact force level F₀ ≥ 0 (``force_level``) generalises the event to "the force along d
+exceeds F₀": P_C = Φ((μ_C − F₀)/σ_C); F₀ = 0 is the paper's construction. Along the estimated
+direction μ_C = ‖μ‖ ≥ 0, so with F₀ = 0 a pure-noise estimate already gives P_C ≈ Φ(1.6) ≈ 0.9 on
+average (‖μ‖/σ_C of a 3-D noise vector); a level of a few σ_C makes P_C low in free motion and
+keeps it → 1 in contact, which is what a consumer of a contact probability expects.
+
 d is treated as fixed: for the estimated direction P_C is the probability of a positive force
 along the estimated direction, conditional on that direction.
 
@@ -93,8 +99,9 @@ _new_projection = tuple.__new__       # Projection(...) without the namedtuple's
 _sqrt, _isfinite, _erfc = math.sqrt, math.isfinite, math.erfc
 
 
-def p_contact_estimated(mu: np.ndarray, Sigma: np.ndarray) -> Projection:
-    """P_C along the estimated direction û = μ/‖μ‖, eqs. (10)–(14)."""
+def p_contact_estimated(mu: np.ndarray, Sigma: np.ndarray, level: float = 0.0) -> Projection:
+    """P_C along the estimated direction û = μ/‖μ‖, eqs. (10)–(14); ``level`` F₀ ≥ 0 gives
+    P(F_C > F₀) (see the module docstring)."""
     # (the once-per-cycle path: _quad and _p_from_moments inlined, same arithmetic)
     m0, m1, m2 = mu.tolist() if isinstance(mu, np.ndarray) else map(float, mu)
     norm = _sqrt(m0 * m0 + m1 * m1 + m2 * m2)                                    # μ_C, (12)
@@ -107,14 +114,14 @@ def p_contact_estimated(mu: np.ndarray, Sigma: np.ndarray) -> Projection:
              + d2 * (d0 * r2[0] + d1 * r2[1] + d2 * r2[2]))
     if var_C > 0.0 and _isfinite(var_C):                                         # (13), (14)
         sigma = _sqrt(var_C)
-        p = 0.5 * _erfc(-(norm / sigma) * _SQRT1_2)
+        p = 0.5 * _erfc(-((norm - level) / sigma) * _SQRT1_2)
     else:
-        p, sigma = _p_from_moments(norm, var_C)
+        p, sigma = _p_from_moments(norm - level, var_C)
     return _new_projection(Projection, (p, norm, sigma, np.array((d0, d1, d2))))
 
 
-def p_contact_known(mu: np.ndarray, Sigma: np.ndarray, d: np.ndarray) -> Projection:
-    """P_C,ctrl = P(dᵀF > 0) along a known direction d, eqs. (16)–(18)."""
+def p_contact_known(mu: np.ndarray, Sigma: np.ndarray, d: np.ndarray, level: float = 0.0) -> Projection:
+    """P_C,ctrl = P(dᵀF > F₀) along a known direction d, eqs. (16)–(18) (F₀ = ``level``, 0 in the paper)."""
     d0, d1, d2 = (float(v) for v in d)
     norm = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
     if norm == 0.0:
@@ -124,7 +131,7 @@ def p_contact_known(mu: np.ndarray, Sigma: np.ndarray, d: np.ndarray) -> Project
     m0, m1, m2 = mu.tolist() if isinstance(mu, np.ndarray) else map(float, mu)
     mu_C = d0 * m0 + d1 * m1 + d2 * m2                                           # (17)
     var_C = _quad(Sigma, d0, d1, d2)                                             # (17)
-    p, sigma = _p_from_moments(mu_C, var_C)                                      # (18)
+    p, sigma = _p_from_moments(mu_C - level, var_C)                              # (18)
     return Projection(p, mu_C, sigma, np.array((d0, d1, d2)))
 
 
@@ -140,6 +147,7 @@ class ContactParams(BaseModel):
 
     threshold: float = Field(DEFAULT_THRESHOLD, gt=0.5, lt=1.0)  # enter contact at P_C ≥ this
     release: float | None = Field(None, gt=0.0, lt=1.0)   # leave at P_C < this; None: min(0.95, threshold)
+    force_level: float = Field(0.0, ge=0.0)               # N; F₀: P_C = P(F_C > F₀); 0 = the paper's
     min_force: float = Field(0.0, ge=0.0)                 # N; entering also needs μ_C ≥ this
     release_force: float | None = Field(None, ge=0.0)     # N; leave at μ_C < this; None: min_force
     direction: list[float] | None = None                  # known direction (base axes) → P_C,ctrl (16–18)
@@ -170,7 +178,9 @@ class ContactDetector:
         min_force: float = 0.0,
         release_force: float | None = None,
         direction: np.ndarray | list[float] | None = None,
+        force_level: float = 0.0,
     ):
+        self.force_level = float(force_level)
         self.threshold = float(threshold)
         self.release = float(min(DEFAULT_RELEASE, threshold) if release is None else release)
         self.min_force = float(min_force)
@@ -191,7 +201,7 @@ class ContactDetector:
     def from_params(cls, params: ContactParams | None) -> "ContactDetector":
         params = params or ContactParams()
         return cls(params.threshold, params.release, params.min_force, params.release_force,
-                   params.direction)
+                   params.direction, params.force_level)
 
     def reset(self) -> None:
         self.in_contact = False
@@ -203,9 +213,9 @@ class ContactDetector:
             return ContactEstimate(self.last.p, self.in_contact, self.threshold,
                                    self.last.direction, valid=False)
         if self.direction is None:
-            proj = p_contact_estimated(mu, Sigma)
+            proj = p_contact_estimated(mu, Sigma, self.force_level)
         else:
-            proj = p_contact_known(mu, Sigma, self.direction)
+            proj = p_contact_known(mu, Sigma, self.direction, self.force_level)
         self.last = proj
         if self.in_contact:
             if proj.p < self.release or proj.mu_C < self.release_force:

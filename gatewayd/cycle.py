@@ -19,17 +19,19 @@ from typing import Callable
 
 class CycleTrigger:
     def __init__(self, n_inputs: int, run: Callable[[float, bool], None], *, period_s: float,
-                 deadline_s: float, idle_rate_hz: float):
+                 deadline_s: float, idle_rate_hz: float, clock: Callable[[], float] | None = None):
         if n_inputs > 63:
             raise ValueError("at most 63 cycle inputs")
         self.full = (1 << n_inputs) - 1
         self.mask = 0
         self._run = run                     # run(t_newest_input, complete)
+        # the deadline counts from when the opening frame was PROCESSED (clock), not from its
+        # receive timestamp: a receive thread that is behind must not see its backlog as late
+        self._clock = clock
         self.period_s = period_s
         self.deadline_s = deadline_s
         self.idle_period_s = 1.0 / idle_rate_hz
         self._lock = threading.Lock()
-        self.wake = threading.Event()       # set when a cycle opens: the timer re-plans its wait
         self.opened_at: float | None = None  # time the open cycle started (SYNC or first input)
         self.last_input_t = float("-inf")
         self.last_fire_t = float("-inf")     # clock time of the last fire
@@ -37,7 +39,7 @@ class CycleTrigger:
         self.cycles = 0
         self.missed = 0
         self.idle = 0
-        self.late_syncs = 0                  # SYNC arrived while the previous cycle was incomplete
+        self.late_syncs = 0                  # SYNC / repeated input while the cycle was incomplete
 
     # -- called from receive threads -------------------------------------------------------
     def sync(self, t: float) -> None:
@@ -46,22 +48,24 @@ class CycleTrigger:
             # previous cycle incomplete when the next SYNC came: fire it as missed
             self.late_syncs += 1
             self._fire(self.last_input_t, False, t)
-        self.opened_at = t
-        self.wake.set()
+        self.opened_at = self._clock() if self._clock else t
 
     def mark(self, bit: int, t: float) -> None:
+        b = 1 << bit
+        if self.mask & b and self.mask != self.full:
+            # this input again before the cycle completed: the next round has begun (a source
+            # without SYNC, or a SYNC we do not see) — the open cycle is missed
+            self.late_syncs += 1
+            self._fire(self.last_input_t, False, t)
         with self._lock:                 # the deadline thread clears the mask under this lock
-            opening = self.mask == 0
-            if opening and self.opened_at is None:
-                self.opened_at = t
-            self.mask |= 1 << bit
+            if self.mask == 0 and self.opened_at is None:
+                self.opened_at = self._clock() if self._clock else t
+            self.mask |= b
             if t > self.last_input_t:
                 self.last_input_t = t
             complete = self.mask == self.full
         if complete:
             self._fire(t, True, t)
-        elif opening:
-            self.wake.set()
 
     # -- called from a timer (live) or the log feeder (replay) -----------------------------
     def poll(self, now: float) -> None:
@@ -123,7 +127,7 @@ class TimerThread:
             trig.poll(now)
             self.tick()
             wait = trig.next_deadline(self.clock()) - self.clock()
-            # never sleep longer than 50 ms so that the heartbeat keeps ticking; wake early when
-            # a cycle opens (its deadline may be sooner than planned)
-            if trig.wake.wait(min(max(wait, 2e-4), 0.05)):
-                trig.wake.clear()
+            # never sleep longer than 50 ms so that the heartbeat keeps ticking. The receive path
+            # itself ends an incomplete cycle at the next SYNC or repeated input, so this thread
+            # does not wake per cycle (a wake-up per cycle costs the receive thread the GIL)
+            self._stop.wait(min(max(wait, 2e-4), 0.05))

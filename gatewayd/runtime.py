@@ -119,7 +119,7 @@ class Runtime:
         n_inputs = sum(len(i) for _, i in inputs)
         self.trigger = CycleTrigger(max(n_inputs, 1) if n_inputs else 1, self._run_cycle,
                                     period_s=s.cycle.period_s, deadline_s=s.cycle.deadline_s,
-                                    idle_rate_hz=s.cycle.idle_rate_hz)
+                                    idle_rate_hz=s.cycle.idle_rate_hz, clock=clock)
         bit = 0
         for d, names in inputs:
             d.bind(self.trigger.mark, bit)

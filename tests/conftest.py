@@ -111,7 +111,7 @@ def procs():
 class Collector:
     """A Zenoh subscriber in the test process; callbacks only append (never call Zenoh)."""
 
-    def __init__(self, port: int, keyexpr: str):
+    def __init__(self, port: int, keyexpr: str | list[str]):
         import zenoh
         from gatewayd.settings import ZenohSettings
         from gatewayd.zenohio import build_config
@@ -119,7 +119,10 @@ class Collector:
                                                role="client"))
         self.samples: list[tuple[float, str, dict]] = []
         self._lock = threading.Lock()
-        self.sub = self.session.declare_subscriber(keyexpr, self._on)
+        # subscribe to what the test needs only: decoding every 1 kHz stream in Python would load
+        # the 2-core machine the daemon under test runs on
+        self.subs = [self.session.declare_subscriber(k, self._on)
+                     for k in ([keyexpr] if isinstance(keyexpr, str) else keyexpr)]
 
     def _on(self, sample) -> None:
         from gatewayd import codec
@@ -151,10 +154,11 @@ class Collector:
 
     def close(self) -> None:
         from gatewayd.zenohio import close_session
-        try:
-            self.sub.undeclare()
-        except Exception:
-            pass
+        for sub in self.subs:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
         close_session(self.session)
 
 
@@ -162,7 +166,7 @@ class Collector:
 def collector():
     made: list[Collector] = []
 
-    def make(port: int, keyexpr: str) -> Collector:
+    def make(port: int, keyexpr: str | list[str]) -> Collector:
         c = Collector(port, keyexpr)
         made.append(c)
         return c

@@ -45,6 +45,15 @@ def _soft_arm(sim: Any) -> Any:
 
 
 PLANTS["soft_arm"] = _soft_arm
+
+
+def _fbg_tendon(sim: Any) -> Any:
+    from .fbg_tendon import make_plant as _make_fbg_tendon
+    return _make_fbg_tendon(sim)
+
+
+PLANTS["fbg_tendon"] = _fbg_tendon
+SCENARIOS["fbg_tendon"] = ("default", "free")
 SCENARIOS["soft_arm"] = ("default", "free", "contacts")
 
 

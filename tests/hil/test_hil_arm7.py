@@ -40,11 +40,15 @@ def _quanta():
     return dq_pos, dq_tau
 
 
+def _no_estimators(data):
+    data["estimators"] = []      # this test is about the drive path; test_hil_kalman runs kf
+
+
 @pytest.mark.parametrize("transport", TRANSPORTS)
 def test_sim_and_run_over_virtual_can(tmp_path, mcast, zport, procs, collector, transport):
-    cfg = derived_config(tmp_path, bus=_bus(transport, mcast), zenoh_port=zport)
+    cfg = derived_config(tmp_path, bus=_bus(transport, mcast), zenoh_port=zport, patch=_no_estimators)
     run = procs("run", "-c", str(cfg))
-    col = collector(zport, "gatewayd/arm7/**")
+    col = collector(zport, ["gatewayd/arm7/joints", "gatewayd/arm7/health", "gatewayd/arm7/sim/truth/joints"])
     sim = procs("sim", "-c", str(cfg))
 
     # the daemon publishes valid joints once the emulator runs

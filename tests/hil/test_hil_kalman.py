@@ -15,12 +15,16 @@ pytestmark = pytest.mark.hil
 
 def _step(data):
     data["sim"]["scenario"] = "step"
+    # the Kalman filter only: the baselines are compared in bench/ and run in the demo; three
+    # estimators plus emulator plus subscriber oversubscribe a 2-core test machine
+    data["estimators"] = [e for e in data["estimators"] if e["name"] == "kf"]
 
 
 def test_kalman_converges_to_applied_wrench(tmp_path, mcast, zport, procs, collector):
     cfg = derived_config(tmp_path, bus=udp_bus(mcast), zenoh_port=zport, patch=_step)
     procs("run", "-c", str(cfg))
-    col = collector(zport, "gatewayd/arm7/**")
+    col = collector(zport, ["gatewayd/arm7/wrench/kf", "gatewayd/arm7/sim/truth/wrench",
+                            "gatewayd/arm7/health"])
     procs("sim", "-c", str(cfg))
     # wait for the step in the truth stream (4 s of free motion first)
     col.wait_for(lambda: [w for w in col.of("/sim/truth/wrench") if w["contact"]], 30, "applied wrench")
@@ -48,5 +52,3 @@ def test_kalman_converges_to_applied_wrench(tmp_path, mcast, zport, procs, colle
     assert m_err < 0.25 * np.linalg.norm(m_true) + 0.2
     assert np.mean([w["contact"] for w in held]) > 0.95
     assert np.median([w["p_contact"] for w in held]) > 0.99
-    # the baseline observers run on the same data
-    assert col.of("/wrench/gmo") and col.of("/wrench/gmo_weighted")

@@ -138,3 +138,18 @@ def test_params_validation():
         ContactParams(unknown=1)
     p = ContactParams(threshold=0.9)
     assert ContactDetector.from_params(p).release == 0.9      # default min(0.95, threshold)
+
+
+def test_force_level_is_the_probability_of_exceeding_it():
+    """P_C with F0: P(dᵀF > F0), by Monte-Carlo sampling of the Gaussian."""
+    from gatewayd.estimators.contact import p_contact_estimated, p_contact_known
+    rng = np.random.default_rng(5)
+    mu = np.array([3.0, -2.0, 4.0])
+    A = rng.normal(size=(3, 3))
+    Sigma = A @ A.T + 0.5 * np.eye(3)
+    F = rng.multivariate_normal(mu, Sigma, size=400_000)
+    for level in (0.0, 2.0, 5.0):
+        proj = p_contact_estimated(mu, Sigma, level)
+        assert abs(np.mean(F @ proj.direction > level) - proj.p) < 3e-3
+        d = np.array([0.0, 0.0, 1.0])
+        assert abs(np.mean(F @ d > level) - p_contact_known(mu, Sigma, d, level).p) < 3e-3
