@@ -24,6 +24,7 @@ _chan = itertools.count()
 @pytest.fixture
 def rig():
     s = load_settings(CONFIG / "arm7.yaml")
+    s.estimators = []            # drive faults only (estimators are covered elsewhere)
     channel = f"faults-{time.time_ns()}-{next(_chan)}"
     virtual = lambda name, cfg: can.Bus(interface="virtual", channel=channel)  # noqa: E731
     samples: list[dict] = []
@@ -133,6 +134,7 @@ def test_adapter_gone_is_recreated(rig):
 def test_daemon_as_sync_producer_with_following_drives():
     """cycle.sync_producer: gatewayd sends SYNC (python-can periodic send); drives follow it."""
     s = load_settings(CONFIG / "arm7.yaml")
+    s.estimators = []
     s.cycle.sync_producer = True
     s.sim.sync = "follow"
     channel = f"syncprod-{time.time_ns()}"

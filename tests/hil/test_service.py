@@ -48,11 +48,13 @@ class FakeSystemd:
 
 
 def test_notify_reload_and_stop(tmp_path, mcast, zport, procs, collector):
-    cfg = derived_config(tmp_path, bus=udp_bus(mcast), zenoh_port=zport)
+    # the service protocol, not the estimators: none, so that a loaded machine keeps up
+    cfg = derived_config(tmp_path, bus=udp_bus(mcast), zenoh_port=zport,
+                         patch=lambda d: d.update(estimators=[]))
     sd = FakeSystemd(tmp_path / "notify.sock")
     env = {"NOTIFY_SOCKET": sd.path, "WATCHDOG_USEC": "1000000"}
     run = procs("run", "-c", str(cfg), env=env)
-    col = collector(zport, "gatewayd/r/**".replace("r", "arm7"))
+    col = collector(zport, "gatewayd/arm7/joints")
 
     # READY=1 only once every source delivered data: not before the drives exist
     sd.pump(2.0)
@@ -74,7 +76,7 @@ def test_notify_reload_and_stop(tmp_path, mcast, zport, procs, collector):
     sd.wait_for("RELOADING=1", 5, since=t_hup)
     sd.wait_for("READY=1", 5, since=t_hup)
     time.sleep(0.5)
-    assert any("reload refused" in m for t, m in sd.messages if t >= t_hup)
+    assert any("reload refused" in m for t, m in sd.messages if t >= t_hup), [m for t, m in sd.messages if t >= t_hup][:6]
     assert "reload refused" in run.output and "unknown key 'not_a_key'" in run.output
     fresh = [j for j in col.of("/joints", since=time.time() - 0.3) if j["valid"]]
     assert fresh and "names" not in fresh[-1]          # still the binary encoding
@@ -82,6 +84,7 @@ def test_notify_reload_and_stop(tmp_path, mcast, zport, procs, collector):
     # SIGHUP with a good new config: applied atomically (joints switch to JSON)
     data = yaml.safe_load(good)
     data["publish"]["encoding"] = "json"
+    assert data["estimators"] == []
     cfg.write_text(yaml.safe_dump(data, sort_keys=False))
     t_hup = time.time()
     run.p.send_signal(1)
