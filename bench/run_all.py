@@ -50,6 +50,7 @@ BENCHES: list[Bench] = [
     # Kalman vs momentum observer on simulated arm7 data (SPEC §6 accuracy, step and
     # discretization timing); --quick ≈ 1 min; --no-write keeps config/arm7_estimators.generated.yaml
     Bench("kalman_vs_gmo", "kalman_vs_gmo.py", lambda a: ["--quick", "--no-write"], timeout_s=600),
+    Bench("fbg", "fbg.py", lambda a: ["--quick"], timeout_s=600),   # FBG tip force + shape (≈ 30 s)
     # estimator benchmarks go here, e.g. (the script must take --json FILE, see the docstring)
     # Bench("estimators", "estimators.py", lambda a: ["--steps", "2000"]),
 ]

@@ -57,18 +57,26 @@ rows are **stacked at the sensor sites s_k**, where u(s_k) is measured directly 
 interpolation), and solved together (the paper's pseudo-inverse of the stack).
 
 Least squares (both models). Rows A F = b (2 per joint / site) are weighted with W = diag of the
-rows' wavelength-noise variance (precomputed), and a weak prior N(0, σ_F²) (``force_prior_std_N``,
-default 1 N) regularises the direction the shape does not observe (F along a straight rod):
+rows' inverse wavelength-noise variance (precomputed), with a prior precision
 
-      F = P b,   P = (Aᵀ W A + σ_F⁻² I)⁻¹ Aᵀ W                                             (14), (20)
+      Λ = σ_F⁻² I + (σ_ax⁻² − σ_F⁻²) t tᵀ,   F = P b,   P = (Aᵀ W A + Λ)⁻¹ Aᵀ W           (14), (20)
 
-Covariance by linearisation, Σ_F = G Σ_κ Gᵀ + G_T Σ_T G_Tᵀ + σ_K² (P K q)(P K q)ᵀ, where
-Σ_κ (per site, 2×2) is wavelength noise (constant) + radius calibration (Table I σ_r, at the
-current bending), Σ_T the tension noise (``tendons.tension_std_N``), σ_K the relative stiffness
-uncertainty. G = ∂F/∂κ(s_k) = P (∂b/∂κ − ∂(A F)/∂κ) is the full first-order derivative through
-the shape: a curvature change at s rotates everything distal of s, which moves the lever arms
-and rotates the frames the rows are resolved in (``covariance: full``, the default); with
-``covariance: direct`` only ∂b/∂κ is kept (cheaper; the geometric part is O(F L²/EI) of it).
+(t: tip tangent). σ_F (``force_prior_std_N``, 1 N) only regularises; σ_ax
+(``axial_force_std_N``, 5 mN) is the paper's "no axial force" assumption: a force along the rod
+bends it only through the rod's own curvature and is nearly unobservable (tens of mN of noise
+per sample on a straight rod), so its component along t is shrunk towards 0. Implemented as four
+extra rows of A (√Λ) so that one product gives N = AᵀWA + Λ.
+
+Covariance by linearisation, Σ_F = H diag(d) Hᵀ with H = P [∂b/∂ε | ∂b/∂T | I_prior]: d holds
+the fibre-strain variances (wavelength noise σ_λ, plus the radius calibration σ_r of Table I at
+the current bending: δε_* = b_* δr_*, b_* = κx sin α_* − κy cos α_*), the tension variances
+(``tendons.tension_std_N``) and 1 for the prior rows (that block is N⁻¹ΛN⁻¹, the prior's bias
+for F ~ N(0, Λ⁻¹), ≈ σ_ax² t tᵀ where the data do not observe F); ``stiffness_rel_std`` adds
+σ_K² (P K q)(P K q)ᵀ. With ``covariance: full`` (Cosserat default) ∂b/∂ε is replaced by the full
+first-order derivative of b − A F through the shape: a curvature change at s rotates everything
+distal of s, which moves the lever arms and rotates the frames the rows are resolved in; with
+``covariance: direct`` (rigid-link default, to stay within 100 µs) only ∂b/∂ε is kept — the
+geometric part is O(F L²/EI) of it (< 0.5 % of σ in the fbg_tendon regime).
 
 Output: a force-only :class:`GaussianWrench` in frame ``tip`` (origin at the tip, base axes,
 ``on_robot``), a :class:`ContactEstimate` from :mod:`.contact` (P_C along the estimated
@@ -86,9 +94,9 @@ from typing import Any, ClassVar, Literal, Mapping, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .base import ON_ROBOT, ContactEstimate, Estimator, EstimatorOutput, GaussianWrench, SetupContext
+from .base import ON_ROBOT, Estimator, EstimatorOutput, GaussianWrench, SetupContext
 from .contact import ContactDetector, ContactParams
-from .fbg_shape import FbgShape, Layout, ShapeParams, exp_so3_xy, per_site, _prefix_product
+from .fbg_shape import ExpWorkspace, FbgShape, Layout, ShapeParams, exp_so3_xy, per_site, _prefix_product
 
 __all__ = ["EI_DEFAULT", "TendonParams", "FbgForceParams", "RigidLinkParams", "CosseratParams",
            "RigidLinkForceEstimator", "CosseratForceEstimator", "tendon_moment_matrix",
@@ -141,7 +149,8 @@ class FbgForceParams(ShapeParams):
     frame: str = TIP_FRAME
     calibration_cov: bool = True                            # include σ_r (Table I) in Σ_F
     force_prior_std_N: float = Field(1.0, gt=0.0)           # σ_F of the weak prior, eq. (14)
-    covariance: Literal["full", "direct"] = "full"
+    axial_force_std_N: float = Field(0.005, gt=0.0)         # σ_ax: prior along the tip tangent
+    covariance: Literal["full", "direct"] = "full"         # rigid-link default: direct
     shape_stream: str | None = None                         # e.g. "fbg/shape": publish the shape
     shape_every: int = Field(1, ge=1)                       # publish every n-th step
     contact: ContactParams = Field(default_factory=ContactParams)
@@ -160,6 +169,7 @@ class FbgForceParams(ShapeParams):
 class RigidLinkParams(FbgForceParams):
     n_links: int = Field(8, ge=2, le=64)                    # joints at the centres of n cells
     K_theta: list[float] | None = None                      # N·m/rad per joint; None: EI/ℓ_i
+    covariance: Literal["full", "direct"] = "direct"
 
     @model_validator(mode="after")
     def _check_k(self):
@@ -175,6 +185,11 @@ class CosseratParams(FbgForceParams):
 # ------------------------------------------------------------------------------------------------
 # Small fast helpers
 # ------------------------------------------------------------------------------------------------
+EPS3 = np.zeros((3, 3, 3))                     # Levi-Civita: (a × b)_i = ε_ikl a_k b_l
+EPS3[0, 1, 2] = EPS3[1, 2, 0] = EPS3[2, 0, 1] = 1.0
+EPS3[0, 2, 1] = EPS3[2, 1, 0] = EPS3[1, 0, 2] = -1.0
+
+
 def _skew_into(v: np.ndarray, out: np.ndarray) -> np.ndarray:
     """out[j] = v̂_j (v: n×3) — out must be zero off the six skew entries."""
     out[:, 0, 1] = -v[:, 2]
@@ -187,7 +202,7 @@ def _skew_into(v: np.ndarray, out: np.ndarray) -> np.ndarray:
 
 
 def _skew3(v) -> np.ndarray:
-    x, y, z = v
+    x, y, z = v.tolist()
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
@@ -207,20 +222,19 @@ def _inv3_sym(N: np.ndarray) -> np.ndarray:
 def rigid_chain(theta: np.ndarray, c: np.ndarray, L: float):
     """Forward kinematics of the rigid-link chain (eq. 3): joints at arc lengths c (n,), joint
     rotation vectors θ (n × 2, local). Returns (R_mid (n,3,3), R_after (n,3,3), p_joints (n,3),
-    p_tip (3,)). Reference (allocating) version of the estimator's workspace code."""
+    p_tip (3,)). Reference (allocating, sequential) version of the estimator's workspace code."""
     n = len(c)
     H = exp_so3_xy(0.5 * np.asarray(theta, float))
-    S = np.repeat(H, 2, axis=0)
-    P = np.empty((2 * n, 3, 3))
-    R = P.copy()
-    for k in range(2 * n):
-        P[k] = S[k] if k == 0 else P[k - 1] @ S[k]
-    Rmid, Raft = P[0::2], P[1::2]
+    Rmid = np.empty((n, 3, 3))
+    Raft = np.empty((n, 3, 3))
+    R = np.eye(3)
+    for i in range(n):
+        Rmid[i] = R @ H[i]
+        R = Raft[i] = Rmid[i] @ H[i]
     ell = np.diff(np.concatenate((c, [L])))
     p = np.zeros((n + 1, 3))
     p[0] = [0.0, 0.0, c[0]]
     p[1:] = p[0] + np.cumsum(ell[:, None] * Raft[:, :, 2], axis=0)
-    del R
     return Rmid, Raft, p[:n], p[n]
 
 
@@ -264,21 +278,30 @@ class _FbgForceEstimator(Estimator):
             self._inv_rp = 0.0
             self.inputs = ("gratings",)
         self.tension = np.zeros(self.n_tendons)
+        self._T = np.zeros(self.n_tendons)
         self.m_ac = np.zeros(2)
-        self._tidx: np.ndarray | None | bool = False      # False: not resolved yet
-        self._gidx: np.ndarray | None | bool = False
+        self._tidx: Any = False           # False: not resolved yet
+        self._gidx: Any = False
         self._lam = np.zeros(sh.n_gratings)
         self._t_last = math.nan
+        # noise model in the fibre basis (site-major: site k, fibre i)
+        self._sig_eps2 = ((sh.sigma_lambda_nm * sh._scale) ** 2).reshape(3, sh.n_sites).T.copy()
+        self._sig_r2 = sh.radii_std.T ** 2 if p.calibration_cov else np.zeros((sh.n_sites, 3))
+        self._SC = np.vstack([np.sin(sh.alpha), -np.cos(sh.alpha)])        # b = κ SC
         # outputs
         self.F = np.zeros(3)
         self.cov = np.eye(3) * p.force_prior_std_N ** 2
         self.detector = ContactDetector.from_params(p.contact)
         self._prior = 1.0 / p.force_prior_std_N ** 2
+        self._prior_ax = 1.0 / p.axial_force_std_N ** 2
+        self._sq_ax = math.sqrt(self._prior_ax - self._prior) if self._prior_ax > self._prior else 0.0
+        self._Ninv = np.eye(3)
         self._full = p.covariance == "full"
         self._shape_every = p.shape_every
         self._n_steps = 0
         self.shape_stream = p.shape_stream
-        self._last_ok = False
+        self._shape_done = False
+        self.t_tip = np.array([0.0, 0.0, 1.0])
 
     # -- plugin interface -------------------------------------------------------------------
     @classmethod
@@ -340,46 +363,82 @@ class _FbgForceEstimator(Estimator):
             if j is not None:
                 if self._tidx is False:
                     self._resolve_tendons(getattr(j, "names", None))
-                T = np.take(j["tau"], self._tidx) * self._inv_rp          # T_i = τ_i / r_p
+                T = self._T
+                np.take(j["tau"], self._tidx, out=T)
+                T *= self._inv_rp                                             # T_i = τ_i / r_p
                 tau_f = self.params.tendons.filter_s
-                if tau_f > 0.0 and t - self._t_last < 10 * tau_f:
-                    a = min(1.0, (t - self._t_last) / tau_f) if t > self._t_last else 0.0
-                    self.tension += a * (T - self.tension)
+                if tau_f > 0.0 and 0.0 <= t - self._t_last < 10 * tau_f:
+                    self.tension += min(1.0, (t - self._t_last) / tau_f) * (T - self.tension)
+                    np.dot(self.M_T, self.tension, out=self.m_ac)             # m_ac, (5)–(7)
                 else:
-                    self.tension[:] = T
-                np.dot(self.M_T, self.tension, out=self.m_ac)              # m_ac, (5)–(7)
+                    np.dot(self.M_T, T, out=self.m_ac)                        # m_ac, (5)–(7)
+                    self.tension, self._T = T, self.tension
         self._t_last = t
         return lam
 
-    # -- least squares and covariance ---------------------------------------------------------
-    def _lsq(self, A: np.ndarray, b: np.ndarray, w: np.ndarray) -> None:
-        """F = P b with P = (AᵀWA + σ_F⁻²I)⁻¹AᵀW (rows flattened), eq. (14)/(20)."""
-        AW = self._AW
-        np.multiply(A, w[:, None], out=AW)
-        N = AW.T @ A
-        N[0, 0] += self._prior
-        N[1, 1] += self._prior
-        N[2, 2] += self._prior
-        np.dot(_inv3_sym(N), AW.T, out=self._P)
-        np.dot(self._P, b, out=self.F)
+    # -- per-layout data shared by both models ------------------------------------------------
+    def _ls_buffers(self, lay: Layout, dbdk: np.ndarray, nrow: int, w_rows: np.ndarray) -> dict:
+        """Workspace of the stacked least squares of one layout: rows A (nrow + 4 × 3) with four
+        prior rows appended (√σ_F⁻² I and √(σ_ax⁻² − σ_F⁻²) tᵀ, so Λ = A_prᵀ A_pr), b (zeros in
+        the prior rows), weights, P; and for the covariance Bbig = [∂b/∂ε | ∂b/∂T | I_pr]
+        (∂κ/∂ε = A_k⁻¹ per site) with the variances ``dvar`` = [fibre strains | σ_T² | 1]."""
+        sh = self.shape
+        nv = lay.n
+        na = nrow + 4
+        A = np.zeros((na, 3))
+        A[nrow:nrow + 3] = math.sqrt(self._prior) * np.eye(3)
+        w = np.ones((na, 1))
+        w[:nrow, 0] = w_rows
+        Ablk = np.zeros((2 * nv, 3 * nv))
+        for j, k in enumerate(lay.idx):
+            Ablk[2 * j:2 * j + 2, 3 * j:3 * j + 3] = sh.A_inv[k, :2, :]
+        nT = self.n_tendons
+        ne = 3 * nv
+        Bbig = np.zeros((na, ne + nT + 4))
+        Bbig[:nrow, :ne] = dbdk @ Ablk
+        if nT:
+            Bbig[:nrow, ne:ne + nT] = -np.tile(self.M_T, (nrow // 2, 1))   # ∂b/∂T = −M_T
+        Bbig[nrow:, ne + nT:] = np.eye(4)
+        dvar = np.ones(ne + nT + 4)
+        dvar[ne:ne + nT] = self.tension_std ** 2
+        return {"A_aug": A, "A_rows": A[:nrow], "t_row": A[nrow + 3], "w": w,
+                "b_aug": np.zeros(na), "AW": np.zeros((na, 3)),
+                "P": np.zeros((3, na)), "nrow": nrow, "Ablk": Ablk, "Bbig": Bbig, "dvar": dvar,
+                "dvar_s": dvar[:ne].reshape(nv, 3), "sig_eps2": self._sig_eps2[lay.idx].copy(),
+                "sig_r2": self._sig_r2[lay.idx].copy(), "H": np.zeros((3, ne + nT + 4)),
+                "bb": np.zeros((nv, 3)), "ne": ne}
 
-    def _covariance(self, G: np.ndarray, nv: int, Kq: np.ndarray) -> np.ndarray:
-        """Σ_F from G = ∂F/∂κ_sites (3 × 2nv, site-major), tensions and stiffness."""
-        p = self.params
-        kc = self.shape.kappa_cov(calibration=p.calibration_cov)
-        lay = self.shape.current
-        Gk = G.reshape(3, nv, 2)
-        Sk = kc[lay.idx] if nv < self.shape.n_sites else kc
-        cov = np.einsum("akb,kbc,dkc->ad", Gk, Sk, Gk)
-        if self.n_tendons:
-            # ∂b/∂T = −M_T in every row block → ∂F/∂T = −(Σ_blocks P_block) M_T
-            Ps = self._P.reshape(3, -1, 2).sum(1)
-            GT = Ps @ self.M_T
-            cov += (GT * self.tension_std ** 2) @ GT.T
-        if p.stiffness_rel_std > 0.0:
-            fK = self._P @ Kq
-            cov += (p.stiffness_rel_std ** 2) * np.outer(fK, fK)
-        return cov
+    # -- least squares and covariance ---------------------------------------------------------
+    def _lsq(self, nd: dict, t_tip: np.ndarray) -> None:
+        """F = P b with P = (AᵀWA + Λ)⁻¹AᵀW (rows stacked, prior rows appended), eqs. (14)/(20);
+        Λ = σ_F⁻² I + (σ_ax⁻² − σ_F⁻²) t tᵀ (t: tip tangent; the paper's "no axial force")."""
+        np.multiply(t_tip, self._sq_ax, out=nd["t_row"])
+        A, AW = nd["A_aug"], nd["AW"]
+        np.multiply(A, nd["w"], out=AW)
+        self._Ninv = Ninv = _inv3_sym(AW.T @ A)
+        P = self._P = nd["P"]
+        np.dot(Ninv, AW.T, out=P)
+        np.dot(P, nd["b_aug"], out=self.F)
+
+    def _covariance(self, nd: dict, kv: np.ndarray, Bbig: np.ndarray | None = None,
+                    Kq: np.ndarray | None = None) -> None:
+        """Σ_F = H diag(d) Hᵀ, H = P [∂b/∂ε | ∂b/∂T | I_pr]; d = fibre strain variances
+        (wavelength noise + radius calibration at the current bending), σ_T², and 1 for the
+        prior rows: that block is N⁻¹ΛN⁻¹, the prior's bias −N⁻¹ΛF for F ~ N(0, Λ⁻¹)
+        (≈ σ_ax² t tᵀ where the shape does not observe F)."""
+        H = nd["H"]
+        np.dot(self._P, nd["Bbig"] if Bbig is None else Bbig, out=H)
+        bb = nd["bb"]
+        np.dot(kv, self._SC, out=bb)                                       # b_* = κx sin α − κy cos α
+        np.multiply(bb, bb, out=bb)
+        bb *= nd["sig_r2"]
+        np.add(bb, nd["sig_eps2"], out=nd["dvar_s"])
+        cov = (H * nd["dvar"]) @ H.T
+        sk = self.params.stiffness_rel_std
+        if sk > 0.0 and Kq is not None:
+            fK = self._P[:, :nd["nrow"]] @ Kq
+            cov += (sk * sk) * np.outer(fK, fK)
+        self.cov = cov
 
     def _solve(self, lay: Layout) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -389,27 +448,35 @@ class _FbgForceEstimator(Estimator):
         lam = self._read(t, inputs)
         lay = self.shape.sites(lam)                                        # (1)–(2)
         ok = lay.ok
-        publish = bool(self.shape_stream) and (self._n_steps % self._shape_every == 0)
+        publish = self.shape_stream is not None and (self._n_steps % self._shape_every == 0)
         self._n_steps += 1
         if ok:
             self._solve(lay)
-            self._last_ok = True
             if publish and not self._shape_done:
                 self.shape.integrate(lay)
                 self._shape_done = True
         ok_all = ok and valid
         F = self.F.copy()
         cov = self.cov.copy()
-        w = GaussianWrench(t, self.frame, ON_ROBOT, F, None, cov, ok_all)
         c = self.detector.update(F, cov, ok_all)
         extra: dict[str, Any] = {"kappa": self.shape.kappa_sites, "eps0": self.shape.eps0,
-                                 "tip": self.shape.r[-1] if self._shape_done else None,
                                  "sites_valid": self.shape.valid_sites}
+        if self._shape_done:
+            extra["tip"] = self.shape.r[-1]
         if publish:
             extra["streams"] = {self.shape_stream: {
                 "t": t, "s": self.shape.s_nodes, "points": self.shape.r,
-                "kappa": self.shape.kappa_at_nodes(lay), "valid": ok_all}}
-        return EstimatorOutput(wrench=w, contact=c, extra=extra)
+                "kappa": self.shape.kappa_at_nodes(lay) if ok else self.shape.kappa_nodes,
+                "valid": ok_all}}                                          # (not ok: the last shape)
+        return EstimatorOutput(GaussianWrench(t, self.frame, ON_ROBOT, F, None, cov, ok_all), c, extra)
+
+    @property
+    def tip_position(self) -> np.ndarray:
+        """Tip position of the last reconstructed shape (integrates it if not done)."""
+        if not self._shape_done:
+            self.shape.integrate()
+            self._shape_done = True
+        return self.shape.r[-1]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -436,28 +503,43 @@ class RigidLinkForceEstimator(_FbgForceEstimator):
             EI_j = np.interp(self.c, self.shape.s_sites, self.EI_sites)
             self.K_theta = EI_j / ell_cell                                # K_θ,i = EI/ℓ_i, (4)
         self.ell = np.diff(np.concatenate((self.c, [L])))                 # link i: joint i → i+1 / tip
+        self._ell_col = self.ell[:, None].copy()
         self.ell0 = float(self.c[0])                                      # base link
+        self._K_col = self.K_theta[:, None].copy()
         # workspace
         self.theta = np.zeros((n, 2))
         self._half = np.zeros((n, 2))
-        self._S = np.zeros((2 * n, 3, 3))
-        self._Pa = np.zeros((2 * n, 3, 3))
-        self._Pb = np.zeros((2 * n, 3, 3))
+        self._ex = ExpWorkspace(n)
+        self._Pa = np.zeros((n, 3, 3))
+        self._Pb = np.zeros((n, 3, 3))
+        self._t3 = np.zeros((n, 3, 1))
         self.p = np.zeros((n + 1, 3))                                     # joints 1..n, tip
         self.p[0, 2] = self.ell0
         self._d = np.zeros((n, 3))
         self._dp = np.zeros((n, 3))
-        self._A = np.zeros((n, 2, 3))
-        self._A2 = self._A.reshape(2 * n, 3)
-        self._b = np.zeros((n, 2))
-        self._b1 = self._b.reshape(2 * n)
-        self._AW = np.zeros((2 * n, 3))
-        self._P = np.zeros((3, 2 * n))
         self._sk_c = np.zeros((n, 3, 3))
         self._sk_d = np.zeros((n, 3, 3))
-        self._shape_done = False
-        self.q_theta = np.zeros(n)
-        self.q_phi = np.zeros(n)
+        self.Rmid = self._Pa
+
+    @property
+    def q_theta(self) -> np.ndarray:
+        """Paper's joint angles: q_θ,i = ‖θ_i‖ (bending)."""
+        return np.hypot(self.theta[:, 0], self.theta[:, 1])
+
+    @property
+    def q_phi(self) -> np.ndarray:
+        """q_φ,i = φ(s_i) = atan2(−θx, θy) (bending direction)."""
+        return np.arctan2(-self.theta[:, 0], self.theta[:, 1])
+
+    @property
+    def tip_chain(self) -> np.ndarray:
+        return self.p[self.n]
+
+    def moment_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A (n × 2 × 3), q (n × 2), columns (n,)) of the last step: K_j q_j − m_ac = A_j F per
+        joint j (eqs. 12–13, q = θ), for the stiffness calibration."""
+        d = self._layout_data(self.shape.current)
+        return d["A3"].copy(), self.theta.copy(), np.arange(self.n)
 
     def _layout_data(self, lay: Layout) -> dict:
         d = lay.cache.get(self)
@@ -470,79 +552,81 @@ class RigidLinkForceEstimator(_FbgForceEstimator):
             Cx[:, 1, :, 1] = C
             Cx = Cx.reshape(n, 2, 2 * nv)
             KCx = self.K_theta[:, None, None] * Cx                         # ∂τ/∂κ, (4)
+            KC2 = KCx.reshape(2 * n, 2 * nv)
             # row weights: inverse wavelength-noise variance of τ_i (diagonal of K C Σ Cᵀ K)
             Sk = sh.kappa_cov_noise[lay.idx]
             S = np.zeros((2 * nv, 2 * nv))
             for j in range(nv):
                 S[2 * j:2 * j + 2, 2 * j:2 * j + 2] = Sk[j]
-            KC2 = KCx.reshape(2 * n, 2 * nv)
             var = np.einsum("ij,jk,ik->i", KC2, S, KC2)
             w = 1.0 / np.maximum(var, 1e-30 + 1e-12 * var.max())
-            d = lay.cache[self] = {"C": C, "Cx": Cx, "KCx": KCx, "w": w}
+            d = lay.cache[self] = {"C": C, "Cx": Cx, "KCx": KCx, "KC2": KC2,
+                                   **self._ls_buffers(lay, KC2, 2 * n, w)}
+            d["A3"] = d["A_rows"].reshape(n, 2, 3)
+            d["b2"] = d["b_aug"][:2 * n].reshape(n, 2)
         return d
 
     def _solve(self, lay: Layout) -> None:
         sh = self.shape
         d = self._layout_data(lay)
         n = self.n
-        kv = sh.kappa_sites[lay.idx] if lay.n < sh.n_sites else sh.kappa_sites
+        kv = sh.kappa_sites if lay.n == sh.n_sites else sh.kappa_sites[lay.idx]
         theta = self.theta
         np.dot(d["C"], kv, out=theta)                                      # (9)–(11)
-        # (3): R_i^{i−1} = exp(θ̂_i) = exp(θ̂_i/2)²; the scan gives mid frames and link frames
+        # (3): R_i^{i−1} = exp(θ̂_i) = H_i², H_i = exp(θ̂_i/2). Mid frames R_mid,i = R_{i−1} H_i
+        # = R_mid,i−1 H_{i−1} H_i: one prefix product over G_1 = H_1, G_i = H_{i−1} H_i
         np.multiply(theta, 0.5, out=self._half)
-        H = exp_so3_xy(self._half)
-        S = self._S
-        S[0::2] = H
-        S[1::2] = H
-        P = _prefix_product(S, self._Pa, self._Pb)
-        Rmid, Raft = P[0::2], P[1::2]
+        H = self._ex(self._half)
+        G = self._Pa
+        G[0] = H[0]
+        np.matmul(H[:-1], H[1:], out=G[1:])
+        Rmid = self.Rmid = _prefix_product(G, G, self._Pb)
+        t3 = self._t3
+        np.matmul(Rmid, H[:, :, 2:3], out=t3)                              # R_i e3 = R_mid,i H_i e3
         dvec = self._d
-        np.multiply(Raft[:, :, 2], self.ell[:, None], out=dvec)            # link vectors
-        np.cumsum(dvec, axis=0, out=self.p[1:])
-        self.p[1:] += self.p[0]
-        tip = self.p[n]
+        np.multiply(t3[:, :, 0], self._ell_col, out=dvec)                  # link vectors
+        p = self.p
+        np.cumsum(dvec, axis=0, out=p[1:])
+        p[1:, 2] += self.ell0                                              # p_1 = ℓ0 e3 (fixed)
         dp = self._dp
-        np.subtract(tip, self.p[:n], out=dp)                               # r_F(s_i) = p_tip − p_i
-        # (13): (J_cpᵀ F)_i,c = (R_mid,i e_c × Δp_i) · F
-        RmT2 = Rmid.transpose(0, 2, 1)[:, :2, :]                           # (n, 2, 3): axes x, y
-        A = self._A
-        a0, a1, a2 = RmT2[:, :, 0], RmT2[:, :, 1], RmT2[:, :, 2]
-        d0, d1, d2 = dp[:, 0:1], dp[:, 1:2], dp[:, 2:3]
-        np.subtract(a1 * d2, a2 * d1, out=A[:, :, 0])
-        np.subtract(a2 * d0, a0 * d2, out=A[:, :, 1])
-        np.subtract(a0 * d1, a1 * d0, out=A[:, :, 2])
+        np.subtract(p[n], p[:n], out=dp)                                   # r_F(s_i) = p_tip − p_i
+        # (13): (J_cpᵀ F)_i,c = (R_mid,i e_c × Δp_i) · F, c = x, y (bending axes)
+        np.einsum("ikl,jkc,jl->jci", EPS3, Rmid[:, :, :2], dp, out=d["A3"])
         # (12): τ_ext = K_θ θ − τ_ac
-        b = self._b
-        np.multiply(theta, self.K_theta[:, None], out=b)
+        b = d["b2"]
+        np.multiply(theta, self._K_col, out=b)
         b -= self.m_ac
-        self._lsq(self._A2, self._b1, d["w"])                              # (14)
-        F = self.F
+        self.t_tip = t3[n - 1, :, 0]
+        self._lsq(d, self.t_tip)                                           # (14)
+        Bbig = None
         if self._full:
-            # ∂(A F)/∂κ through the chain: world rotation w_j = R_mid,j δθ_j of joint j moves
-            # everything distal (module docstring)
-            Cx = d["Cx"]
-            wj = np.matmul(Rmid[:, :, :2], Cx)                             # (n, 3, X)
-            Om = np.cumsum(wj, axis=0)                                     # frames after joint j
-            Omid = Om - 0.5 * wj
-            inc = np.matmul(_skew_into(dvec, self._sk_d), Om)              # −δ(link j) = d̂ Ω
-            dps = np.cumsum(inc, axis=0)                                   # −δp of joints 2.., tip
-            ddp = np.empty_like(dps)                                       # −δΔp_j
-            ddp[0] = dps[-1]
-            np.subtract(dps[-1], dps[:-1], out=ddp[1:])
-            cvec = np.cross(dp, F)                                         # Δp × F
-            T = np.matmul(_skew_into(cvec, self._sk_c), Omid)              # c × Ω_mid
-            T += np.matmul(_skew3(F), ddp)                                 # δΔp × F = F̂ (−δΔp)
-            D = np.matmul(RmT2, T)                                         # (n, 2, X)
-            Gm = (d["KCx"] - D).reshape(2 * n, -1)
-        else:
-            Gm = d["KCx"].reshape(2 * n, -1)
-        G = self._P @ Gm
-        self.cov = self._covariance(G, lay.n, self._b1 + np.tile(self.m_ac, n))
-        # paper's joint angles (diagnostics): q_θ = ‖θ_i‖, q_φ = atan2(−θx, θy)
-        np.hypot(theta[:, 0], theta[:, 1], out=self.q_theta)
-        np.arctan2(-theta[:, 0], theta[:, 1], out=self.q_phi)
-        self.tip_chain = tip
+            Bbig = self._full_jacobian(d, Rmid, dvec, dp)
+        self._covariance(d, kv, Bbig, None if self.params.stiffness_rel_std == 0 else
+                         (d["b_aug"][:2 * n] + np.tile(self.m_ac, n)))
         self._shape_done = False
+
+    def _full_jacobian(self, d: dict, Rmid, dvec, dp) -> np.ndarray:
+        """[∂(b − A F)/∂ε | ∂b/∂T] with the geometric terms: the world rotation w_j = R_mid,j δθ_j
+        of joint j moves and turns everything distal (module docstring)."""
+        n = self.n
+        F = self.F
+        Cx = d["Cx"]
+        wj = np.matmul(Rmid[:, :, :2], Cx)                                 # (n, 3, X)
+        Om = np.cumsum(wj, axis=0)                                         # frames after joint j
+        Omid = Om - 0.5 * wj
+        inc = np.matmul(_skew_into(dvec, self._sk_d), Om)                  # −δ(link j) = d̂ Ω
+        dps = np.cumsum(inc, axis=0)                                       # −δp of joints 2.., tip
+        ddp = np.empty_like(dps)                                           # −δΔp_j
+        ddp[0] = dps[-1]
+        np.subtract(dps[-1], dps[:-1], out=ddp[1:])
+        cvec = np.einsum("ikl,jk,l->ji", EPS3, dp, F)                      # Δp × F
+        T = np.matmul(_skew_into(cvec, self._sk_c), Omid)                  # c × Ω_mid
+        T += np.matmul(_skew3(F), ddp)                                     # δΔp × F = F̂ (−δΔp)
+        D = np.einsum("jkc,jkx->jcx", Rmid[:, :, :2], T)                   # (n, 2, X)
+        Gm = (d["KCx"] - D).reshape(2 * n, -1)
+        out = d["Bbig"].copy()
+        out[:2 * n, :d["ne"]] = Gm @ d["Ablk"]
+        return out
 
 
 # ------------------------------------------------------------------------------------------------
@@ -558,16 +642,8 @@ class CosseratForceEstimator(_FbgForceEstimator):
                  joint_names: Sequence[str] | None = None):
         super().__init__(name, params, joint_names)
         sh = self.shape
-        n = sh.n_sites
-        M = sh.M
-        self._A = np.zeros((n, 2, 3))
-        self._b = np.zeros((n, 2))
-        self._AW = np.zeros((2 * n, 3))
-        self._P = np.zeros((3, 2 * n))
-        self._dr_site = np.zeros((n, 3))
-        self._sk_r = np.zeros((M, 3, 3))
-        self._sk_c = np.zeros((n, 3, 3))
-        self._shape_done = True
+        self._sk_r = np.zeros((sh.M, 3, 3))
+        self._sk_c = np.zeros((sh.n_sites, 3, 3))
         self.u_star = self.m_ac / self.EI_sites.mean()
 
     def _layout_data(self, lay: Layout) -> dict:
@@ -584,14 +660,15 @@ class CosseratForceEstimator(_FbgForceEstimator):
             dB = np.zeros((nv, 2, nv, 2))                                  # ∂b/∂κ = EI_k I
             for j in range(nv):
                 dB[j, :, j, :] = EI[j] * np.eye(2)
+            dB = dB.reshape(nv, 2, X)
             Sk = sh.kappa_cov_noise[lay.idx]
             var = (EI[:, None] ** 2) * np.stack([Sk[:, 0, 0], Sk[:, 1, 1]], 1)
             w = 1.0 / np.maximum(var.reshape(-1), 1e-30)
-            d = lay.cache[self] = {"Wx": Wx, "dB": dB.reshape(nv, 2, X), "EI": EI,
-                                   "nodes": sh.site_nodes[lay.idx], "w": w,
-                                   "A": np.zeros((nv, 2, 3)), "b": np.zeros((nv, 2)),
-                                   "AW": np.zeros((2 * nv, 3)), "P": np.zeros((3, 2 * nv)),
-                                   "dr": np.zeros((nv, 3))}
+            d = lay.cache[self] = {"Wx": Wx, "dB": dB, "EI": EI, "EI_col": EI[:, None].copy(),
+                                   "nodes": sh.site_nodes[lay.idx], "dr": np.zeros((nv, 3)),
+                                   **self._ls_buffers(lay, dB.reshape(2 * nv, X), 2 * nv, w)}
+            d["A3"] = d["A_rows"].reshape(nv, 2, 3)
+            d["b2"] = d["b_aug"][:2 * nv].reshape(nv, 2)
         return d
 
     def _solve(self, lay: Layout) -> None:
@@ -600,47 +677,51 @@ class CosseratForceEstimator(_FbgForceEstimator):
         sh.integrate(lay)                                                  # (15)–(16)
         R, r = sh.R, sh.r
         nodes = d["nodes"]
-        kv = sh.kappa_sites[lay.idx] if lay.n < sh.n_sites else sh.kappa_sites
+        kv = sh.kappa_sites if lay.n == sh.n_sites else sh.kappa_sites[lay.idx]
         Rk = R[nodes]
         dr = d["dr"]
         np.subtract(r[-1], r[nodes], out=dr)                               # Δr(s_k), (21)
-        RkT2 = Rk.transpose(0, 2, 1)[:, :2, :]
-        A = d["A"]
-        a0, a1, a2 = RkT2[:, :, 0], RkT2[:, :, 1], RkT2[:, :, 2]
-        d0, d1, d2 = dr[:, 0:1], dr[:, 1:2], dr[:, 2:3]
-        np.subtract(a1 * d2, a2 * d1, out=A[:, :, 0])                      # E Rᵀ Δr̂ … as rows
-        np.subtract(a2 * d0, a0 * d2, out=A[:, :, 1])
-        np.subtract(a0 * d1, a1 * d0, out=A[:, :, 2])
-        b = d["b"]
-        np.multiply(kv, d["EI"][:, None], out=b)                           # E K u(s_k), (17)
+        np.einsum("ikl,jkc,jl->jci", EPS3, Rk[:, :, :2], dr, out=d["A3"])  # rows of E Rᵀ Δr̂, (20)
+        b = d["b2"]
+        np.multiply(kv, d["EI_col"], out=b)                                # E K u(s_k), (17)
         b -= self.m_ac                                                     # − E K u* = − m_ac
-        self._AW, self._P = d["AW"], d["P"]
         nrow = 2 * lay.n
-        self._lsq(A.reshape(nrow, 3), b.reshape(nrow), d["w"])             # (20), stacked
-        F = self.F
-        if self._full:
-            Wx = d["Wx"]
-            Rbar = R[:-1, :, :2] + R[1:, :, :2]
-            wj = np.matmul(Rbar, Wx)
-            wj *= 0.5                                                      # world δ-rotation, step j
-            Om = np.zeros((sh.M + 1,) + wj.shape[1:])
-            np.cumsum(wj, axis=0, out=Om[1:])                              # Ω at the nodes
-            Ostep = Om[:-1] + 0.5 * wj
-            dsteps = np.matmul(_skew_into(sh._dr, self._sk_r), Ostep)      # −δ(Δr_j)
-            dr_n = np.zeros_like(Om)
-            np.cumsum(dsteps, axis=0, out=dr_n[1:])                        # −δr at the nodes
-            ddr = dr_n[-1] - dr_n[nodes]                                   # −δΔr_k
-            cvec = np.cross(dr, F)
-            T = np.matmul(_skew_into(cvec, self._sk_c[:lay.n]), Om[nodes])  # c × Ω_k
-            T += np.matmul(_skew3(F), ddr)                                 # δΔr × F
-            D = np.matmul(RkT2, T)
-            Gm = (d["dB"] - D).reshape(nrow, -1)
-        else:
-            Gm = d["dB"].reshape(nrow, -1)
-        G = self._P @ Gm
-        self.cov = self._covariance(G, lay.n, b.reshape(nrow) + np.tile(self.m_ac, lay.n))
+        self.t_tip = R[-1, :, 2]
+        self._lsq(d, self.t_tip)                                           # (20), stacked
+        Bbig = self._full_jacobian(d, R, Rk, dr, nodes) if self._full else None
+        self._covariance(d, kv, Bbig, None if self.params.stiffness_rel_std == 0 else
+                         (d["b_aug"][:nrow] + np.tile(self.m_ac, lay.n)))
         self.u_star = self.m_ac / d["EI"].mean()
         self._shape_done = True
+
+    def moment_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A (nv × 2 × 3), q (nv × 2), site indices (nv,)) of the last step: EI_k q_k − m_ac =
+        A_k F per valid site k (eqs. 17–20, q = u(s_k)), for the stiffness calibration."""
+        lay = self.shape.current
+        d = self._layout_data(lay)
+        return d["A3"].copy(), self.shape.kappa_sites[lay.idx].copy(), lay.idx.copy()
+
+    def _full_jacobian(self, d: dict, R, Rk, dr, nodes) -> np.ndarray:
+        sh = self.shape
+        F = self.F
+        nv = len(nodes)
+        wj = np.matmul(R[:-1, :, :2] + R[1:, :, :2], d["Wx"])
+        wj *= 0.5                                                          # world δ-rotation, step j
+        Om = np.zeros((sh.M + 1,) + wj.shape[1:])
+        np.cumsum(wj, axis=0, out=Om[1:])                                  # Ω at the nodes
+        Ostep = Om[:-1] + 0.5 * wj
+        dsteps = np.matmul(_skew_into(sh._dr, self._sk_r), Ostep)          # −δ(Δr_j)
+        dr_n = np.zeros_like(Om)
+        np.cumsum(dsteps, axis=0, out=dr_n[1:])                            # −δr at the nodes
+        ddr = dr_n[-1] - dr_n[nodes]                                       # −δΔr_k
+        cvec = np.einsum("ikl,jk,l->ji", EPS3, dr, F)                      # Δr × F
+        T = np.matmul(_skew_into(cvec, self._sk_c[:nv]), Om[nodes])        # c × Ω_k
+        T += np.matmul(_skew3(F), ddr)                                     # δΔr × F
+        D = np.einsum("jkc,jkx->jcx", Rk[:, :, :2], T)
+        Gm = (d["dB"] - D).reshape(2 * nv, -1)
+        out = d["Bbig"].copy()
+        out[:2 * nv, :3 * nv] = Gm @ d["Ablk"]
+        return out
 
 
 # ------------------------------------------------------------------------------------------------

@@ -53,7 +53,6 @@ b_* the bending strain per unit radius (state-dependent, cheap). σ_r from Table
 """
 from __future__ import annotations
 
-import math
 from typing import Any, Sequence
 
 import numpy as np
@@ -62,7 +61,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 __all__ = [
     "TABLE_I_RADII_UM", "TABLE_I_STD_UM", "LENGTH_M", "N_FIBRES", "N_SITES", "P_E", "K_T",
     "default_sites", "default_grating_names", "default_nominal_nm", "ShapeParams", "FbgShape",
-    "Layout", "exp_so3_xy", "integrate_curvature", "strain_from_wavelength",
+    "Layout", "ExpWorkspace", "exp_so3_xy", "integrate_curvature", "strain_from_wavelength",
     "wavelength_from_strain", "curvature_polar",
 ]
 
@@ -182,12 +181,71 @@ def exp_so3_xy(omega: np.ndarray) -> np.ndarray:
     return (co @ _EXP_BASIS).reshape(shp + (3, 3))
 
 
+class ExpWorkspace:
+    """exp(ω̂) (and the coefficients a, b, c) of n in-plane rotation vectors, in place.
+
+    ``__call__(w)`` fills and returns ``E`` (n × 3 × 3); ``a``, ``b`` (and ``c`` with ``with_c``)
+    and ``th2`` hold the coefficients. Below θ = 0.1 the series to θ⁴ are used (relative error
+    < 3e-10), otherwise the closed forms. exp(ω̂) = I + a ω̂ + b ω̂² is one product of the
+    monomials [ωx, ωy, ωx², ωx ωy, ωy²] × [a, a, b, b, b] with a constant 5 × 9 basis."""
+
+    _C = np.array([[1.0, 1.0, 0.5, 0.5, 0.5, 1.0 / 6.0],                 # θ⁰ coefficients of a, a, b, b, b, c
+                   [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 24.0, -1.0 / 24.0, -1.0 / 24.0, -1.0 / 120.0],
+                   [1.0 / 120.0, 1.0 / 120.0, 1.0 / 720.0, 1.0 / 720.0, 1.0 / 720.0, 1.0 / 5040.0]])
+
+    def __init__(self, n: int, with_c: bool = False, E: np.ndarray | None = None):
+        self.n = n
+        self.E = np.zeros((n, 3, 3)) if E is None else E
+        self._E9 = self.E.reshape(n, 9)
+        self._I9 = np.eye(3).reshape(9)
+        nc = 6 if with_c else 5
+        self._mono = np.zeros((n, 5))
+        self._m = np.zeros((n, 2, 2))
+        self._m4 = self._m.reshape(n, 4)
+        self.th2 = np.zeros(n)
+        self._th2c = np.zeros((n, 1))
+        self._ab = np.zeros((n, nc))
+        self._c0, self._c1, self._c2 = (self._C[i, :nc].copy() for i in range(3))
+        self.a, self.b = self._ab[:, 0], self._ab[:, 2]
+        self.c = self._ab[:, 5] if with_c else None
+        self._with_c = with_c
+
+    def __call__(self, w: np.ndarray) -> np.ndarray:
+        m, mono, ab, t2 = self._m, self._mono, self._ab, self._th2c
+        np.multiply(w[:, :, None], w[:, None, :], out=m)               # ω ωᵀ
+        np.add(m[:, 0, 0], m[:, 1, 1], out=t2[:, 0])
+        if float(t2.max(initial=0.0)) < 0.01:
+            np.multiply(t2, self._c2, out=ab)                            # Horner in θ²
+            ab += self._c1
+            ab *= t2
+            ab += self._c0
+        else:
+            a, b, c = np.empty(self.n), np.empty(self.n), np.empty(self.n)
+            _coeffs(t2[:, 0].copy(), a, b, c)
+            ab[:, 0:2] = a[:, None]
+            ab[:, 2:5] = b[:, None]
+            if self._with_c:
+                ab[:, 5] = c
+        self.th2[:] = t2[:, 0]
+        mono[:, 0:2] = w
+        np.take(self._m4, _Q_IDX, axis=1, out=mono[:, 2:5])              # ωx², ωx ωy, ωy²
+        mono *= ab[:, :5]
+        np.dot(mono, _EXP_BASIS5, out=self._E9)
+        self._E9 += self._I9
+        return self.E
+
+
+_Q_IDX = np.array([0, 1, 3])
+_EXP_BASIS5 = _EXP_BASIS[1:].copy()
+
+
 def _prefix_product(E: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> np.ndarray:
     """out[k] = E[0] E[1] … E[k] (Hillis–Steele scan: ⌈log₂ n⌉ batched products). Returns the
-    buffer holding the result (out or tmp)."""
+    buffer holding the result (out or tmp); E may be ``out`` itself."""
     n = len(E)
     a, b = out, tmp
-    a[...] = E
+    if E is not out:
+        a[...] = E
     d = 1
     while d < n:
         np.matmul(a[:n - d], a[d:], out=b[d:])
@@ -361,18 +419,16 @@ class FbgShape:
         self.kappa_mid = np.zeros((M_, 2))
         self.kappa_nodes = np.zeros((M_ + 1, 2))
         self._w = np.zeros((M_, 2))
-        self._th2 = np.zeros(M_)
-        self._a, self._b, self._c = np.zeros(M_), np.zeros(M_), np.zeros(M_)
-        self._co = np.zeros((M_, 6))
-        self._co[:, 0] = 1.0
         self._E = np.zeros((M_ + 1, 3, 3))
         self._E[0] = np.eye(3)
-        self._E9 = self._E[1:].reshape(M_, 9)
+        self._ex = ExpWorkspace(M_, with_c=True, E=self._E[1:])
         self._Pa = np.zeros((M_ + 1, 3, 3))
         self._Pb = np.zeros((M_ + 1, 3, 3))
         self.R = self._Pa
         self.r = np.zeros((M_ + 1, 3))
         self._dr_loc = np.zeros((M_, 3))
+        self._h_sign = np.array([0.0, 0.0, 1.0])
+        self._h_neg = self.h[:, None] * np.array([-1.0, 1.0, 1.0])
         self._dr = np.zeros((M_, 3))
         self._kcov = np.zeros((n, 2, 2))
         self._bcal = np.zeros((n, 3))
@@ -450,27 +506,18 @@ class FbgShape:
     def integrate(self, layout: Layout | None = None) -> None:
         """Interpolate κ (step 3) and integrate the shape (15)–(16) into ``R``, ``r``."""
         lay = layout or self.current
-        km, w, th2 = self.kappa_mid, self._w, self._th2
+        km, w = self.kappa_mid, self._w
         np.dot(lay.W_mid, self.kappa_sites[lay.idx] if lay.n < self.n_sites else self.kappa_sites, out=km)
         np.multiply(km, self.h[:, None], out=w)                              # ω_j = h_j u_j
-        np.einsum("ij,ij->i", w, w, out=th2)
-        a, b, c, co = self._a, self._b, self._c, self._co
-        _coeffs(th2, a, b, c)
-        np.multiply(a[:, None], w, out=co[:, 1:3])
-        np.multiply(b, w[:, 0], out=co[:, 3])
-        np.multiply(co[:, 3], w[:, 1], out=co[:, 4])
-        co[:, 3] *= w[:, 0]
-        np.multiply(b, w[:, 1], out=co[:, 5])
-        co[:, 5] *= w[:, 1]
-        np.dot(co, _EXP_BASIS, out=self._E9)                                 # exp(h û), (16)
+        ex = self._ex
+        ex(w)                                                                # exp(h û), (16)
+        a, b, c, th2 = ex.a, ex.b, ex.c, ex.th2
         self.R = _prefix_product(self._E, self._Pa, self._Pb)               # R_j = Π exp
         dl = self._dr_loc                                                    # V(ω) e3 h, (15)
-        np.multiply(b, w[:, 1], out=dl[:, 0])
-        np.multiply(b, w[:, 0], out=dl[:, 1])
-        np.negative(dl[:, 1], out=dl[:, 1])
+        np.multiply(w[:, ::-1], b[:, None], out=dl[:, :2])                # (b ωy, b ωx, ·)
         np.multiply(c, th2, out=dl[:, 2])
-        np.subtract(1.0, dl[:, 2], out=dl[:, 2])
-        dl *= self.h[:, None]
+        np.subtract(self._h_sign, dl, out=dl)                                # (−b ωy, −b ωx, 1 − cθ²)
+        dl *= self._h_neg                                                    # · h (b ωy, −b ωx, 1 − cθ²)
         np.einsum("jab,jb->ja", self.R[:-1], dl, out=self._dr)
         np.cumsum(self._dr, axis=0, out=self.r[1:])
 
@@ -531,5 +578,3 @@ def per_site(v: float | Sequence[float], n: int, name: str = "value") -> np.ndar
     """A scalar or an n-list as an n-array."""
     return _as_list(v, n, name)
 
-
-_ = math  # (kept for doc examples)

@@ -252,8 +252,6 @@ class FbgTendonSimParams:
             self.rod = RodParams(**self.rod)
         if self.scenario not in SCENARIOS:
             raise ValueError(f"fbg_tendon has no scenario {self.scenario!r} ({', '.join(SCENARIOS)})")
-        if self.force_range_N[1] > F_MAX_N * 1.5:
-            pass
 
 
 @dataclass
@@ -334,8 +332,23 @@ class FbgTendonPlant:
         self.cycle_s = self.segments[-1].t0 + self.segments[-1].dur
         self._amp_nodes = _lobatto(p.n_amp)
         self._bw = _bary_weights(p.n_amp)
+        self._fmax = self._fmax_family()
         self.cache_hit = False
         self._Y = self._precompute()
+        ne = 3 * len(self.s_sites)
+        self._Y_eps = [np.ascontiguousarray(y[:, :ne + 2]) for y in self._Y]      # strains, U
+        self._Y_pts = [np.ascontiguousarray(y[:, ne + 2:]) for y in self._Y]      # shape points
+        # free (F = 0) strains are linear in m_ac: ε = G_free m_ac − ΣT/EA, eq. (1') with u = m_ac/EI
+        G = np.zeros((3, len(self.s_sites), 2))
+        for f in range(3):
+            G[f, :, 0] = self.radii[f] * self._fib[f, 1] / self.EI_sites
+            G[f, :, 1] = -self.radii[f] * self._fib[f, 0] / self.EI_sites
+        self._G_free = G.reshape(-1, 2)
+        self._lam_scale = self.nominal_nm * (1.0 - p.p_e)
+        self._lam_kT = self.nominal_nm * p.k_T
+        self._site_of_grating = np.tile(np.arange(len(self.s_sites)), 3)
+        self._s_rel = self.s_sites / self.L - 0.5
+        self._interp_state: tuple[int, float] | None = None
         # state
         n_t = 4
         self.tension = np.array(self.segments[0].T_from, float)
@@ -350,11 +363,9 @@ class FbgTendonPlant:
         self.eps_true = np.zeros(3 * ns)
         self.wavelengths_nm = self.nominal_nm.copy()
         self._seg_i = 0
-        self._shape_pts: np.ndarray | None = None
         self._U = np.zeros(2)
         self._temp_phase = self.rng.uniform(0, 2 * np.pi, 2)
         self._q_prev: np.ndarray | None = None
-        self.tip_true = np.array([0.0, 0.0, self.L])
         self._update(0.0)
 
     # -- scenario ------------------------------------------------------------------------------
@@ -469,11 +480,12 @@ class FbgTendonPlant:
             m_ac = self.M_T @ T
             dirv = np.array([math.cos(math.radians(d)), math.sin(math.radians(d)), 0.0])
             rows = []
-            guess = None
+            prev = None                                   # continuation: m0 ≈ ∝ amplitude
             for a in self._amp_nodes:
+                guess = None if prev is None else prev[1] * (a / prev[0])
                 sol = solve_rod(dirv * (a * fmax), m_ac, p.rod, self._s_eval, m0_guess=guess)
                 if a > 0:
-                    guess = sol.m0 * (1.0 if a == 0 else 1.0)
+                    prev = (a, sol.m0)
                 rows.append(self._case_vector(sol, T))
             out.append(np.array(rows))
         if path is not None:
@@ -488,23 +500,27 @@ class FbgTendonPlant:
         return out
 
     # -- evaluation ---------------------------------------------------------------------------
-    def _interp(self, fam: int, a: float) -> np.ndarray:
-        x = self._amp_nodes
-        diff = a - x
+    def _weights(self, a: float) -> np.ndarray:
+        """Barycentric interpolation weights of the amplitude nodes at a."""
+        diff = a - self._amp_nodes
         hit = np.flatnonzero(np.abs(diff) < 1e-14)
         if hit.size:
-            return self._Y[fam][hit[0]]
+            w = np.zeros(len(diff))
+            w[hit[0]] = 1.0
+            return w
         w = self._bw / diff
-        return (w / w.sum()) @ self._Y[fam]
+        return w / w.sum()
+
+    def _interp(self, fam: int, a: float) -> np.ndarray:
+        """All per-case quantities of family ``fam`` at amplitude a (tests)."""
+        return self._weights(a) @ self._Y[fam]
 
     def _free_vector(self, T: np.ndarray):
         """Closed form without tip force: u = K⁻¹ m_ac (local, constant direction)."""
         m_ac = self.M_T @ T
-        u = m_ac[None, :] / self.EI_sites[:, None]                         # (8, 2)
-        eps_ax = -float(np.sum(T)) / self.params.rod.EA
-        e = self.radii * (np.outer(self._fib[:, 1], u[:, 0]) - np.outer(self._fib[:, 0], u[:, 1]))
-        U = m_ac * self._g_fine[-1]
-        return (e + eps_ax).ravel(), U, m_ac
+        eps = self._G_free @ m_ac
+        eps -= float(T.sum()) / self.params.rod.EA
+        return eps, m_ac * self._g_fine[-1], m_ac
 
     def _free_shape(self, m_ac: np.ndarray) -> np.ndarray:
         mag = float(np.hypot(*m_ac))
@@ -550,17 +566,17 @@ class FbgTendonPlant:
     def _update(self, t: float) -> None:
         p = self.params
         seg, x = self._segment(t)
-        ns = len(self.s_sites)
         if seg.kind == "load":
             T = seg.T_to
-            a = self._amplitude(seg, x) * seg.f_max / self._fmax_family()
-            y = self._interp(seg.family, a)
-            nE = 3 * ns
-            eps = y[:nE]
-            self._U = y[nE:nE + 2]
-            self._shape_pts = y[nE + 2:].reshape(-1, 3)
+            a = self._amplitude(seg, x) * seg.f_max / self._fmax
+            w = self._weights(a)
+            y = w @ self._Y_eps[seg.family]
+            ne = len(y) - 2
+            eps = y[:ne]
+            self._U = y[ne:]
+            self._interp_state = (seg.family, w)
             d = math.radians(seg.direction_deg)
-            f = a * self._fmax_family()
+            f = a * self._fmax
             self.f_true = np.array([f * math.cos(d), f * math.sin(d), 0.0])
             self.loaded = f > 0.0
             self.direction_deg = seg.direction_deg
@@ -569,7 +585,7 @@ class FbgTendonPlant:
         else:
             T = seg.T_from + _smooth(x / seg.dur) * (seg.T_to - seg.T_from)
             eps, self._U, m_ac = self._free_vector(T)
-            self._shape_pts = None
+            self._interp_state = None
             self._m_ac_free = m_ac
             self.f_true = np.zeros(3)
             self.loaded = False
@@ -581,23 +597,25 @@ class FbgTendonPlant:
         w1 = 2 * math.pi / p.temp_period_s
         base = p.temp_drift_K * math.sin(w1 * t + self._temp_phase[0])
         grad = p.temp_gradient_K * math.sin(0.37 * w1 * t + self._temp_phase[1])
-        self.temperature_K = base + grad * (self.s_sites / self.L - 0.5)
-        dT = np.tile(self.temperature_K, 3)
-        lam = self.nominal_nm * (1.0 + (1.0 - p.p_e) * eps + p.k_T * dT)
+        self.temperature_K = base + grad * self._s_rel
+        # λ = λ0 (1 + (1 − p_e) ε + K_T ΔT) + noise
+        lam = self._lam_scale * eps
+        lam += self._lam_kT * self.temperature_K[self._site_of_grating]
+        lam += self.nominal_nm
         if p.wavelength_noise_pm > 0:
-            lam = lam + self.rng.normal(0.0, p.wavelength_noise_pm * 1e-3, lam.shape)
+            lam += self.rng.normal(0.0, p.wavelength_noise_pm * 1e-3, lam.shape)
         self.wavelengths_nm = lam                                          # new array: atomic swap
         # motors: pulled-in tendon length / r_p; torque after the gear τ = T r_p (+ noise)
-        dl = self._tp[:, 1] * self._U[0] - self._tp[:, 0] * self._U[1]     # path length change
+        U = self._U
+        dl = self._tp[:, 1] * U[0] - self._tp[:, 0] * U[1]                 # path length change
         q = (-dl + (self.tension - p.pretension_N) / p.tendon_stiffness_N_per_m) / p.pulley_radius_m
         if self._q_prev is not None:
             self.dq_meas[:] = (q - self._q_prev) / self.dt
         self._q_prev = q
         self.q_meas[:] = q
-        self.tau_joint_meas[:] = self.tension * p.pulley_radius_m
+        np.multiply(self.tension, p.pulley_radius_m, out=self.tau_joint_meas)
         if p.tau_noise_Nm > 0:
             self.tau_joint_meas += self.rng.normal(0.0, p.tau_noise_Nm, 4)
-        self._tip_cache = None
 
     # -- contract ------------------------------------------------------------------------------
     def step(self) -> None:
@@ -610,17 +628,15 @@ class FbgTendonPlant:
 
     def true_shape(self) -> tuple[np.ndarray, np.ndarray]:
         """(s (43,), points (43 × 3)) of the true centre line (base frame)."""
-        if self._shape_pts is None:
+        if self._interp_state is None:
             return self.s_shape, self._free_shape(self._m_ac_free)
-        return self.s_shape, self._shape_pts.copy()
+        fam, w = self._interp_state
+        return self.s_shape, (w @ self._Y_pts[fam]).reshape(-1, 3)
 
     @property
     def tip_true(self) -> np.ndarray:
+        """True tip position r(L) (base frame)."""
         return self.true_shape()[1][-1]
-
-    @tip_true.setter
-    def tip_true(self, v) -> None:   # (set once at construction; derived afterwards)
-        pass
 
     def family_solution(self, fam: int, amplitude: float, s_eval=None) -> RodSolution:
         """Direct rod solve of a family's case (tests: check the interpolation)."""

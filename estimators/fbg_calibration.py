@@ -1,0 +1,273 @@
+r"""Calibration of the FBG shape/force estimators (the paper's Sec. V-B).
+
+**Fibre radii** (Table I). The rod is placed in circular slots of known curvature κ_j (laser-cut
+acrylic plate), each time with one fibre f aligned with the bending plane. With the bending
+direction φ pointing away from fibre f (fibre on the outer, stretched side: ``side="outer"``),
+eq. (1) gives ε_f(s_k) = κ_j r_f(s_k) + ε0, so per slot
+
+    r_f,k = s · (ε_f,k − ε_f,k^ref) / κ_j,     s = +1 outer, −1 inner,
+
+with ε^ref the straight rod (same temperature; default: the nominal wavelengths, i.e. ε^ref = 0).
+The calibrated distance is the mean over the slots and Table I's bracket its standard
+deviation (``method="ratio"``, the paper). ``method="slope"`` instead fits ε = s κ r + c over the
+slots of each fibre (needs ≥ 2 curvatures): it does not need the reference, so a common offset
+(temperature drift since the reference) does not bias r; its std is the slope's standard error.
+
+**Stiffness.** From load experiments with known tip force F (force sensor) and tendon tensions T,
+both models are linear in their stiffness parameters (eqs. 12–13 and 17–20):
+
+    rigid link:  K_θ,j q_θ,j − m_ac = (J_cpᵀ F)_j         (2 rows per joint and sample)
+    Cosserat:    EI_k u(s_k) − m_ac = E R_kᵀ (Δr_k × F)    (2 rows per site and sample)
+
+where the geometry (q, J_cp, R, Δr) comes from the FBG shape alone. The parameters are found by
+bounded linear least squares (``scipy.optimize.lsq_linear``, the paper's MATLAB ``lsqlin``):
+per joint / per site (default) or one shared value. Standard errors from the residual variance.
+
+``calibrate_radii(...)`` → :class:`RadiiCalibration`, ``calibrate_stiffness(...)`` →
+:class:`StiffnessCalibration`; both have ``to_config()`` (the estimator params to merge into the
+config) and ``report()`` (a text table).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal, Mapping, Sequence
+
+import numpy as np
+
+from .fbg_shape import P_E, ShapeParams, default_nominal_nm, strain_from_wavelength
+
+__all__ = ["RadiiCalibration", "calibrate_radii", "StiffnessCalibration", "calibrate_stiffness"]
+
+
+# ------------------------------------------------------------------------------------------------
+# Radii
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class RadiiCalibration:
+    radii_um: np.ndarray          # (3, n_sites) calibrated r_* (Table I)
+    std_um: np.ndarray            # (3, n_sites) std over slots (ratio) or standard error (slope)
+    n_slots: np.ndarray           # (3,) placements used per fibre
+    per_slot_um: list             # per fibre: (n_slots_f, n_sites) single-slot estimates
+    method: str
+
+    def to_config(self) -> dict[str, Any]:
+        return {"radii_um": np.round(self.radii_um, 2).tolist(),
+                "radii_std_um": np.round(self.std_um, 2).tolist()}
+
+    def report(self) -> str:
+        n = self.radii_um.shape[1]
+        lines = [f"Calibrated fibre distances (µm), mean (std) over slots [{self.method}]",
+                 "sensor #  " + "".join(f"{k + 1:>15d}" for k in range(n))]
+        for f, name in enumerate("abc"[: self.radii_um.shape[0]]):
+            lines.append(f"r_{name} ({self.n_slots[f]:d})  " + "".join(
+                f"{self.radii_um[f, k]:.1f} ({self.std_um[f, k]:.1f})".rjust(15) for k in range(n)))
+        return "\n".join(lines)
+
+
+def calibrate_radii(curvature_1pm: Sequence[float], aligned_fibre: Sequence[int], *,
+                    wavelengths_nm: np.ndarray | None = None, strains: np.ndarray | None = None,
+                    nominal_nm: Sequence[float] | None = None, reference_nm: np.ndarray | None = None,
+                    p_e: float = P_E, side: Literal["outer", "inner"] = "outer",
+                    method: Literal["ratio", "slope"] = "ratio", n_fibres: int = 3) -> RadiiCalibration:
+    """Fibre radii from placements in slots of known curvature.
+
+    ``curvature_1pm`` (N,): slot curvature κ_j (1/m, > 0); ``aligned_fibre`` (N,): index 0–2 of the
+    fibre aligned with the bending plane in placement j; measurements as ``wavelengths_nm``
+    (N × 24, grating order f1_s1 … f3_s8) with ``nominal_nm`` (λ0) and optionally
+    ``reference_nm`` (straight rod: 24 or M × 24, averaged), or directly as ``strains`` (N × 24).
+    """
+    kap = np.asarray(curvature_1pm, float).ravel()
+    fib = np.asarray(aligned_fibre, int).ravel()
+    if kap.shape != fib.shape:
+        raise ValueError("curvature_1pm and aligned_fibre: one value per placement")
+    if np.any(kap <= 0):
+        raise ValueError("curvature_1pm: slot curvatures must be > 0")
+    if strains is None:
+        if wavelengths_nm is None:
+            raise ValueError("give wavelengths_nm or strains")
+        lam = np.atleast_2d(np.asarray(wavelengths_nm, float))
+        lam0 = np.asarray(nominal_nm if nominal_nm is not None else default_nominal_nm(), float)
+        eps = strain_from_wavelength(lam, lam0, p_e)
+        if reference_nm is not None:
+            ref = np.atleast_2d(np.asarray(reference_nm, float)).mean(0)
+            eps = eps - strain_from_wavelength(ref, lam0, p_e)
+    else:
+        eps = np.atleast_2d(np.asarray(strains, float))
+    if eps.shape[0] != kap.size or eps.shape[1] % n_fibres:
+        raise ValueError(f"measurements: {kap.size} rows of {n_fibres} × n_sites values")
+    n_sites = eps.shape[1] // n_fibres
+    sgn = 1.0 if side == "outer" else -1.0
+    radii = np.full((n_fibres, n_sites), np.nan)
+    std = np.full((n_fibres, n_sites), np.nan)
+    counts = np.zeros(n_fibres, int)
+    per_slot: list = []
+    for f in range(n_fibres):
+        sel = fib == f
+        counts[f] = int(sel.sum())
+        e_f = eps[sel][:, f * n_sites:(f + 1) * n_sites]                 # (n_f, n_sites)
+        k_f = kap[sel]
+        single = sgn * e_f / k_f[:, None]
+        per_slot.append(single * 1e6)
+        if counts[f] == 0:
+            continue
+        if method == "ratio":
+            radii[f] = single.mean(0)
+            std[f] = single.std(0, ddof=1) if counts[f] > 1 else 0.0
+        else:
+            if np.unique(k_f).size < 2:
+                raise ValueError(f"method='slope': fibre {f + 1} needs at least 2 distinct curvatures")
+            X = np.column_stack([sgn * k_f, np.ones_like(k_f)])
+            coef, *_ = np.linalg.lstsq(X, e_f, rcond=None)
+            radii[f] = coef[0]
+            res = e_f - X @ coef
+            dof = max(counts[f] - 2, 1)
+            s2 = (res ** 2).sum(0) / dof
+            std[f] = np.sqrt(s2 * np.linalg.inv(X.T @ X)[0, 0])
+    return RadiiCalibration(radii * 1e6, std * 1e6, counts, per_slot, method)
+
+
+# ------------------------------------------------------------------------------------------------
+# Stiffness
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class _Fit:
+    value: np.ndarray
+    std: np.ndarray
+    rms: float
+    n_rows: int
+    status: str
+
+
+@dataclass
+class StiffnessCalibration:
+    K_theta: np.ndarray | None          # N·m/rad per joint (rigid link)
+    K_theta_std: np.ndarray | None
+    EI: np.ndarray | None               # N·m² per site (Cosserat)
+    EI_std: np.ndarray | None
+    n_samples: int
+    rms: dict = field(default_factory=dict)        # residual RMS (N·m) per model
+    status: dict = field(default_factory=dict)
+
+    def to_config(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        if self.K_theta is not None:
+            out["rigid"] = {"K_theta": np.round(self.K_theta, 8).tolist()}
+        if self.EI is not None:
+            out["cosserat"] = {"EI": np.round(self.EI, 8).tolist()}
+        return out
+
+    def report(self) -> str:
+        lines = [f"Stiffness calibration from {self.n_samples} samples (bounded least squares)"]
+        if self.K_theta is not None:
+            lines.append("rigid link K_θ (N·m/rad): " + ", ".join(
+                f"{v:.4g} ± {s:.2g}" for v, s in zip(self.K_theta, self.K_theta_std))
+                + f"; residual RMS {self.rms.get('rigid', float('nan')):.3g} N·m")
+        if self.EI is not None:
+            lines.append("Cosserat EI (N·m²): " + ", ".join(
+                f"{v:.4g} ± {s:.2g}" for v, s in zip(self.EI, self.EI_std))
+                + f"; residual RMS {self.rms.get('cosserat', float('nan')):.3g} N·m")
+        return "\n".join(lines)
+
+
+def _fit(q: np.ndarray, cols: np.ndarray, rhs: np.ndarray, n_par: int, shared: bool,
+         bounds: tuple[float, float]) -> _Fit:
+    """Solve Σ rows q·K_col = rhs for K ≥ 0 with bounds (lsq_linear)."""
+    from scipy.optimize import lsq_linear
+    from scipy.sparse import csr_matrix
+    m = q.size
+    rows = np.arange(m)
+    c = np.zeros_like(cols) if shared else cols
+    npar = 1 if shared else n_par
+    D = csr_matrix((q.ravel(), (rows, c.ravel())), shape=(m, npar))
+    lo, hi = bounds
+    res = lsq_linear(D, rhs.ravel(), bounds=(np.full(npar, lo), np.full(npar, hi)),
+                     method="trf", tol=1e-14, lsmr_tol="auto", max_iter=2000)
+    x = res.x
+    r = D @ x - rhs.ravel()
+    dof = max(m - npar, 1)
+    s2 = float(r @ r) / dof
+    DtD = (D.T @ D).toarray()
+    try:
+        std = np.sqrt(np.maximum(np.diag(np.linalg.inv(DtD)) * s2, 0.0))
+    except np.linalg.LinAlgError:
+        std = np.full(npar, np.nan)
+    if shared:
+        x = np.full(n_par, x[0])
+        std = np.full(n_par, std[0])
+    return _Fit(x, std, float(np.sqrt(np.mean(r * r))), m, str(res.message))
+
+
+def calibrate_stiffness(wavelengths_nm: np.ndarray, tensions_N: np.ndarray | None, forces_N: np.ndarray,
+                        *, params: Mapping[str, Any] | None = None,
+                        models: Sequence[str] = ("rigid", "cosserat"), shared: bool = False,
+                        EI_bounds: tuple[float, float] = (1e-4, 10.0)) -> StiffnessCalibration:
+    """Stiffness parameters from recorded load experiments.
+
+    ``wavelengths_nm`` (N × 24, grating order), ``tensions_N`` (N × n_tendons, or None without
+    actuation), ``forces_N`` (N × 3, the known tip force ON the robot, base axes). ``params``:
+    estimator params (shape geometry, radii, tendons, ``n_links``; stiffness values are ignored).
+    Returns K_θ per joint (rigid) and EI per site (Cosserat), bounded by ``EI_bounds`` (K_θ by
+    EI_bounds / ℓ); ``shared`` fits a single value per model.
+    """
+    from .fbg_force import CosseratForceEstimator, CosseratParams, RigidLinkForceEstimator, RigidLinkParams
+
+    lam = np.atleast_2d(np.asarray(wavelengths_nm, float))
+    Fm = np.atleast_2d(np.asarray(forces_N, float))
+    N = lam.shape[0]
+    if Fm.shape != (N, 3):
+        raise ValueError("forces_N: N × 3")
+    p = dict(params or {})
+    for k in ("EI", "K_theta", "shape_stream", "covariance"):
+        p.pop(k, None)
+    shape_keys = set(ShapeParams.model_fields) | {"tendons"}
+    out = StiffnessCalibration(None, None, None, None, N)
+    if tensions_N is None:
+        p["tendons"] = None
+        Tm = np.zeros((N, 0))
+    else:
+        Tm = np.atleast_2d(np.asarray(tensions_N, float))
+        if Tm.shape[0] != N:
+            raise ValueError("tensions_N: one row per sample")
+    for model in models:
+        if model == "rigid":
+            keys = shape_keys | {"n_links"}
+            est = RigidLinkForceEstimator("cal", RigidLinkParams.model_validate(
+                {k: v for k, v in p.items() if k in keys} | {"covariance": "direct"}))
+        elif model == "cosserat":
+            est = CosseratForceEstimator("cal", CosseratParams.model_validate(
+                {k: v for k, v in p.items() if k in shape_keys} | {"covariance": "direct", "shape_stream": None}))
+        else:
+            raise ValueError(f"unknown model {model!r} (rigid, cosserat)")
+        rp = est.params.tendons.pulley_radius_m if est.params.tendons is not None else 1.0
+        qs, cs, rh = [], [], []
+        g = {"wavelength": lam[0]}
+        j = {"tau": np.zeros(max(Tm.shape[1], 1))}
+        inputs = {"gratings": g, "joints": j}
+        for i in range(N):
+            g["wavelength"] = lam[i]
+            if Tm.shape[1]:
+                j["tau"] = Tm[i] * rp
+            est.step(float(i), inputs, True)
+            if not est.shape.current.ok:
+                continue
+            A, q, cols = est.moment_rows()
+            rhs = A @ Fm[i] + est.m_ac                                     # K q = A F + m_ac
+            qs.append(q)
+            cs.append(np.repeat(cols[:, None], 2, 1))
+            rh.append(rhs)
+        if not qs:
+            raise ValueError("no sample with a valid shape")
+        q = np.concatenate(qs)
+        cols = np.concatenate(cs)
+        rhs = np.concatenate(rh)
+        if model == "rigid":
+            ell = np.diff(est.bounds)
+            lo, hi = EI_bounds[0] / ell.max(), EI_bounds[1] / ell.min()
+            fit = _fit(q, cols, rhs, est.n, shared, (lo, hi))
+            out.K_theta, out.K_theta_std = fit.value, fit.std
+        else:
+            fit = _fit(q, cols, rhs, est.shape.n_sites, shared, EI_bounds)
+            out.EI, out.EI_std = fit.value, fit.std
+        out.rms[model] = fit.rms
+        out.status[model] = fit.status
+    return out
