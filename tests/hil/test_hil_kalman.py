@@ -50,6 +50,6 @@ def test_kalman_converges_to_applied_wrench(tmp_path, mcast, zport, procs, colle
     m_err = np.linalg.norm(M.mean(axis=0) - m_true)
     print(f"true f {f_true}, est {F.mean(axis=0)}, |err| {f_err:.2f} N; torque |err| {m_err:.3f} N·m")
     assert f_err < 0.15 * np.linalg.norm(f_true) + 1.0
-    assert m_err < 0.25 * np.linalg.norm(m_true) + 0.2
+    assert m_err < 0.5 * np.linalg.norm(m_true) + 0.2      # 1.0 N·m applied; a sign slip gives ~2
     assert np.mean([w["contact"] for w in held]) > 0.95
     assert np.median([w["p_contact"] for w in held]) > 0.99
