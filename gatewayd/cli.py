@@ -80,6 +80,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--estimator", help="name of the estimator to calibrate (default: the first)")
     p.add_argument("--refit-friction", action="store_true", help="also refit the eq. 15 friction model")
     p.add_argument("-o", "--out", help="write the config fragment here (default: stdout)")
+
+    p = sub.add_parser("fbg-calibrate", parents=[z],
+                       help="FBG calibration: fibre radii (slots of known curvature) or stiffness (load experiments)")
+    p.add_argument("what", choices=("radii", "stiffness"))
+    p.add_argument("data", help="recorded data, JSON (see docs/estimators.md)")
+    p.add_argument("-c", "--config", required=True)
+    p.add_argument("-o", "--out", help="write the config fragment here (default: stdout)")
     return ap
 
 
@@ -93,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _logging(args.verbose + (1 if args.cmd in ("run",) else 0))
     return {"run": cmd_run, "check-config": cmd_check, "demo": cmd_demo, "sim": cmd_sim,
-            "echo": cmd_echo, "replay": cmd_replay, "calibrate": cmd_calibrate}[args.cmd](args)
+            "echo": cmd_echo, "replay": cmd_replay, "calibrate": cmd_calibrate, "fbg-calibrate": cmd_fbg_calibrate}[args.cmd](args)
 
 
 def cmd_run(args) -> int:
@@ -270,6 +277,11 @@ def cmd_calibrate(args) -> int:
     from .calibrate import cmd_calibrate as run
     s = _load_or_exit(args.config, args.bus)
     return run(s, args.log, args.estimator, args.out, refit=args.refit_friction)
+
+
+def cmd_fbg_calibrate(args) -> int:
+    from .fbg_calibrate import cmd_fbg_calibrate as run
+    return run(_load_or_exit(args.config, args.bus), args.what, args.data, args.out)
 
 
 if __name__ == "__main__":
