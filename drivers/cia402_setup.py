@@ -67,7 +67,7 @@ class PortBus:
         self.port.send(msg)
 
     def send_periodic(self, *args: Any, **kwargs: Any) -> Any:
-        raise NotImplementedError("no periodic transmission over a gatewayd BusPort")
+        raise can.CanOperationError("no periodic transmission over a gatewayd BusPort")
 
 
 # -- motor data -----------------------------------------------------------------------------------

@@ -290,7 +290,7 @@ class FbgDriver(Driver):
 
     def _session(self) -> None:
         """Connect, query, receive until the link fails (raise) or ``_stop`` is set (return)."""
-        raise NotImplementedError
+        raise TypeError(f"{type(self).__name__} must implement _session (one per protocol)")
 
     def _open(self, port: int) -> socket.socket:
         """A TCP connection to host:port with the driver's timeout, registered for stop()."""

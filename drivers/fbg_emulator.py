@@ -281,7 +281,7 @@ class _FbgEmulator:
         self._deliver(self.serial, t, peaks)
 
     def _deliver(self, serial: int, t: float, peaks: list[list[float]]) -> None:
-        raise NotImplementedError
+        raise TypeError(f"{type(self).__name__} must implement _deliver (one per protocol)")
 
     def _scan_loop(self) -> None:
         next_t = time.perf_counter()

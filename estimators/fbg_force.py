@@ -441,7 +441,7 @@ class _FbgForceEstimator(Estimator):
         self.cov = cov
 
     def _solve(self, lay: Layout) -> None:  # pragma: no cover - abstract
-        raise NotImplementedError
+        raise TypeError(f"{type(self).__name__} must implement _solve (one per model)")
 
     # -- step -------------------------------------------------------------------------------
     def step(self, t: float, inputs: Mapping[str, Any], valid: bool) -> EstimatorOutput:

@@ -61,10 +61,10 @@ class DriveArrays:
             objs = [lookup_object(nd.profile, o) for t in nd.effective_tpdos() for o in t.objects]
             quantities = {o.quantity for o in objs}
             if "velocity" in quantities:
-                raise NotImplementedError(f"{nd.name}: a mapped velocity object is not modelled "
+                raise ValueError(f"{nd.name}: a mapped velocity object is not modelled "
                                           "(the arm7 drives map none; the driver then differentiates)")
             if "current" not in quantities:
-                raise NotImplementedError(f"{nd.name}: only drives that map the current are modelled")
+                raise ValueError(f"{nd.name}: only drives that map the current are modelled")
             for o in objs:
                 lo, hi = _LIMITS[o.fmt]
                 if o.quantity == "position":
