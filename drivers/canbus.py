@@ -17,7 +17,6 @@ import logging
 import os
 import socket
 import threading
-import time
 from typing import Any, Callable
 
 import can

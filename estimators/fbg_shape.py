@@ -511,7 +511,7 @@ class FbgShape:
         np.multiply(km, self.h[:, None], out=w)                              # ω_j = h_j u_j
         ex = self._ex
         ex(w)                                                                # exp(h û), (16)
-        a, b, c, th2 = ex.a, ex.b, ex.c, ex.th2
+        b, c, th2 = ex.b, ex.c, ex.th2
         self.R = _prefix_product(self._E, self._Pa, self._Pb)               # R_j = Π exp
         dl = self._dr_loc                                                    # V(ω) e3 h, (15)
         np.multiply(w[:, ::-1], b[:, None], out=dl[:, :2])                # (b ωy, b ωx, ·)

@@ -13,7 +13,6 @@ time, replay calls it with log time.
 from __future__ import annotations
 
 import threading
-import time
 from typing import Callable
 
 

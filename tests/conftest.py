@@ -1,7 +1,6 @@
 """Shared fixtures: free ports, private multicast groups, derived configs, processes, Zenoh."""
 from __future__ import annotations
 
-import json
 import os
 import random
 import signal

@@ -280,11 +280,23 @@ class TrajectorySpec:
 
     The phase variable s(t) advances with rate r(t) in [0, 1], cycling through
     [standstill_s (r = 0)] [transition_s (raised-cosine up)] [move_s (r = 1)]
-    [transition_s (down)], starting with the standstill.  Hence qd_d = r q'(s) and
-    qdd_d = r^2 q''(s) + rdot q'(s), C1-smooth, and both standstill (qd = 0 at arbitrary
-    poses) and moving regimes occur.  ``standstill_s = transition_s = 0`` gives a pure
-    multi-sine.  ``frequencies_hz`` / ``phases`` of None are drawn from the run seed:
-    f ~ U(freq_range_hz), phi ~ U(0, 2 pi), shape (7, n_harmonics).
+    [transition_s (down)].  Hence qd_d = r q'(s) and qdd_d = r^2 q''(s) + rdot q'(s); r is
+    C1 (raised cosine), so q_d is C2, and both standstill (qd = 0 at arbitrary poses) and
+    moving regimes occur.  Amplitudes and the bounds on qd_d / qdd_d do not depend on the
+    warp (|q_d - q0| <= amplitude, r <= 1, |rdot| <= pi / (2 transition_s)).
+    ``standstill_s = transition_s = 0`` gives a pure multi-sine.  ``frequencies_hz`` /
+    ``phases`` of None are drawn from the run seed: f ~ U(freq_range_hz), phi ~ U(0, 2 pi),
+    shape (7, n_harmonics).
+
+    ``stagger`` (default True): every joint has its own warp s_j(t), so the joints' standstill
+    windows are staggered instead of stopping the whole arm at once.  All joints start at rest
+    at t = 0 with the transition up, then joint j's first move is longer by
+    ``stagger_offsets_s[j]`` (default j * cycle / n, cycle = standstill_s + 2 transition_s +
+    move_s), after which it repeats the cycle [transition down][standstill][transition up]
+    [move]; with the defaults (cycle 6.5 s, 1.5 s standstill, 7 joints) at most two joints are
+    at standstill at any time, and none during the first ~5 s.  ``stagger=False`` is the
+    synchronous warp: one s(t) for all joints, starting with the standstill (the behaviour
+    before staggering; bit-identical trajectories).
     """
 
     q0: np.ndarray = field(default_factory=lambda: DEFAULT_Q0.copy())
@@ -296,6 +308,13 @@ class TrajectorySpec:
     move_s: float = 4.0
     transition_s: float = 0.5
     standstill_s: float = 1.5
+    stagger: bool = True
+    stagger_offsets_s: Sequence[float] | None = None
+
+    @classmethod
+    def synchronous(cls, **kw) -> "TrajectorySpec":
+        """The synchronous warp: all joints stop together (``stagger=False``)."""
+        return cls(stagger=False, **kw)
 
     @classmethod
     def hold(cls, q0: Sequence[float] | None = None) -> "TrajectorySpec":
@@ -333,6 +352,21 @@ class Trajectory:
         self.Tm = float(spec.move_s)
         self.Tc = self.Ts + 2.0 * self.Tt + self.Tm
         self.cycling = self.Ts > 0.0 or self.Tt > 0.0
+        self.staggered = bool(spec.stagger) and self.cycling
+        if self.staggered:
+            off = (np.arange(n) * (self.Tc / n) if spec.stagger_offsets_s is None
+                   else np.broadcast_to(np.asarray(spec.stagger_offsets_s, dtype=float), (n,)))
+            if np.any(off < 0.0) or not np.all(np.isfinite(off)):
+                raise ValueError("stagger_offsets_s must be finite and >= 0")
+            self.offsets = np.array(off, dtype=float)
+            # joint j: local time x = t + Ts on the synchronous cycle (t = 0 starts the first
+            # transition up), the first move extended by offsets[j] at its middle
+            self._x_mid = self.Ts + self.Tt + 0.5 * self.Tm
+            self._s_mid = self.phase(self._x_mid)[0]
+            self._s = np.empty(n)
+            self._r = np.empty(n)
+            self._rd = np.empty(n)
+            self._s_rep = np.empty(nk)
         self.q = np.empty(n)
         self.dq = np.empty(n)
         self.ddq = np.empty(n)
@@ -363,8 +397,33 @@ class Trajectory:
         return (s0 + 0.5 * Tt + Tm + 0.5 * (u + Tt / math.pi * math.sin(x)),
                 0.5 * (1.0 + math.cos(x)), -0.5 * math.pi / Tt * math.sin(x))
 
+    def joint_phase(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-joint (s_j, r_j, rdot_j) at time t (arrays of n; views of internal buffers
+        when staggered).  Joint j is at standstill where r_j = 0."""
+        if not self.staggered:
+            s, r, rd = self.phase(t)
+            return np.full(self.n, s), np.full(self.n, r), np.full(self.n, rd)
+        x = t + self.Ts
+        for j in range(self.n):
+            d = self.offsets[j]
+            if x < self._x_mid:
+                sj, rj, rdj = self.phase(x)
+            elif x < self._x_mid + d:
+                sj, rj, rdj = self._s_mid + (x - self._x_mid), 1.0, 0.0
+            else:
+                sj, rj, rdj = self.phase(x - d)
+                sj += d
+            self._s[j], self._r[j], self._rd[j] = sj, rj, rdj
+        return self._s, self._r, self._rd
+
+    def standstill_mask(self, t: float) -> np.ndarray:
+        """Joints whose reference is at standstill (r_j = 0) at time t."""
+        return self.joint_phase(t)[1] == 0.0
+
     def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Fill and return (q_d, qd_d, qdd_d) at time t (views of internal buffers)."""
+        if self.staggered:
+            return self._evaluate_staggered(t)
         s, r, rd = self.phase(t)
         n, nk = self.n, self._w.size
         arg, sc, res = self._arg, self._sc, self._res
@@ -379,6 +438,24 @@ class Trajectory:
         if rd != 0.0:
             np.multiply(res[n:2 * n], rd, out=self._tmp)
             self.ddq += self._tmp
+        return self.q, self.dq, self.ddq
+
+    def _evaluate_staggered(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        s, r, rd = self.joint_phase(t)
+        n, nk = self.n, self._w.size
+        arg, sc, res = self._arg, self._sc, self._res
+        self._s_rep.reshape(n, self.k)[:] = s[:, None]
+        np.multiply(self._w, self._s_rep, out=arg)
+        arg += self._phi
+        np.sin(arg, out=sc[:nk])
+        np.cos(arg, out=sc[nk:])
+        np.dot(self._B, sc, out=res)
+        np.add(res[:n], self.q0, out=self.q)
+        np.multiply(res[n:2 * n], r, out=self.dq)
+        np.multiply(r, r, out=self._tmp)
+        np.multiply(res[2 * n:], self._tmp, out=self.ddq)
+        np.multiply(res[n:2 * n], rd, out=self._tmp)
+        self.ddq += self._tmp
         return self.q, self.dq, self.ddq
 
 

@@ -127,7 +127,7 @@ def test_emcy_and_drive_fault_in_health(rig):
 def test_adapter_gone_is_recreated(rig):
     runner = rig.rt.buses["can0"]
     runner.bus.shutdown()          # like an unplugged USB adapter: the bus object is dead
-    h = rig.wait(lambda h: h["sources"]["drives"]["counters"]["reconnects"] >= 1, 3, "reconnect")
+    rig.wait(lambda h: h["sources"]["drives"]["counters"]["reconnects"] >= 1, 3, "reconnect")
     rig.wait(lambda h: h["state"] == "ok", 3, "data after reconnect")
 
 

@@ -3,7 +3,6 @@
 stays low. Truth comes from `<prefix>/sim/truth/wrench` in the same frame and convention."""
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
