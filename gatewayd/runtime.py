@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
 import threading
 import time
 from typing import Any, Callable
@@ -183,6 +184,8 @@ class Runtime:
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
         from .zenohio import MetaServer, Streams
+        if self.live:
+            sys.setswitchinterval(self.settings.runtime.gil_switch_interval_ms * 1e-3)
         if self.session is not None:
             self.streams = Streams(self.session, self.prefix, express=self.settings.publish.express)
             for name, enc in self.encodings.items():

@@ -91,6 +91,9 @@ class CycleSettings(_Strict):
 
 class RuntimeSettings(_Strict):
     gc_freeze: bool = True
+    gil_switch_interval_ms: float = Field(0.5, gt=0, le=10, description="Python's GIL switch interval "
+                                          "(default 5 ms): a waiting receive or cycle thread gets the "
+                                          "GIL after at most this long")
     realtime_priority: int | None = Field(None, ge=1, le=99, description="SCHED_FIFO for the receive/cycle threads")
     cpu_affinity: list[int] | None = None
     lock_memory: bool = False
