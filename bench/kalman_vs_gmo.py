@@ -5,7 +5,12 @@ Mirrors the experimental comparison of Wahrburg et al. (Sec. III-D) on the arm7 
 (gatewayd.sim.arm7: ±5 % inertia mismatch, joint- and speed-dependent friction-model error,
 current noise), seen through the daemon's data path (gatewayd.sim.measure.drive_measurements:
 encoder increments, velocity differentiated over SYNC periods, current in drive units).
-All runs use one physical robot (``ROBOT_SEED``); runs differ by their ``seed``.
+All runs use one physical robot (``ROBOT_SEED``); runs differ by their ``seed``.  The joint
+reference is the simulator's default TrajectorySpec with staggered standstill windows (at most
+two joints stopped at a time, as in a manipulation task that keeps moving during contact);
+``--synchronous-standstill`` restores the old warp that stops all seven joints together for
+1.5 s of every 6.5 s (there every joint sits in its stiction band and the friction is
+unobservable from the currents).
 
 1. Calibration (paper III-B): free-motion runs (``free_motion_scenario``) → per run
    ``estimators.calibration.calibrate`` with the nominal model (URDF + ARM7_ARMATURE) and the
@@ -79,7 +84,8 @@ from gatewayd.estimators.kalman import (ClosedFormDiscretization, KalmanWrenchEs
                                         discretize_closed_form, discretize_expm)
 from gatewayd.settings import load_settings                             # noqa: E402
 from gatewayd.sim.arm7 import (ARM7_ARMATURE, Arm7Plant, Arm7SimParams, FrictionParams,  # noqa: E402
-                               default_scenario, free_motion_scenario, load_arm7_model, run)
+                               TrajectorySpec, default_scenario, free_motion_scenario,
+                               load_arm7_model, run)
 from gatewayd.sim.measure import DriveArrays, drive_measurements       # noqa: E402
 
 CONFIG = ROOT / "config" / "arm7.yaml"
@@ -122,12 +128,14 @@ clock = time.perf_counter
 # data
 # --------------------------------------------------------------------------------------------
 SIM_KW: dict[str, Any] = {"robot_seed": ROBOT_SEED}   # Arm7SimParams of every run (options can change it)
+TRAJ_KW: dict[str, Any] = {"stagger": True}          # TrajectorySpec of every run (staggered standstills)
 
 
 def simulate(seed: int, duration_s: float, scenario, drives: DriveArrays) -> dict[str, Any]:
     """One arm7 run through the daemon's data path (drive_measurements)."""
     wrench = scenario(duration_s, seed)
-    plant = Arm7Plant(Arm7SimParams(seed=seed, dt=DT, wrench=wrench, **SIM_KW))
+    plant = Arm7Plant(Arm7SimParams(seed=seed, dt=DT, wrench=wrench, trajectory=TrajectorySpec(**TRAJ_KW),
+                                    **SIM_KW))
     r = run(plant, int(round(duration_s / DT)))
     q, dq, tau = drive_measurements(r["t"], r["q"], r["tau"], drives, DT)
     return {"seed": seed, "t": r["t"], "q": q, "dq": dq, "tau": tau, "f_true": r["f_true"],
@@ -587,10 +595,14 @@ def main(argv: list[str] | None = None) -> int:
                       help="half-range of the true links' mass/inertia factors (simulator default 0.05)")
     diag.add_argument("--friction-error", type=float, nargs=2, default=None, metavar=("GAIN", "QUAD"),
                       help="friction_gain_error, friction_quad_error of the truth (simulator default 0.05 0.2)")
+    diag.add_argument("--synchronous-standstill", action="store_true",
+                      help="old trajectory: all joints stop together (TrajectorySpec stagger=False)")
     args = ap.parse_args(argv)
     plan = QUICK if args.quick else FULL
     SIM_KW["robot_seed"] = args.robot_seed
-    diagnostic = args.robot_seed != ROBOT_SEED or args.inertia_mismatch is not None or args.friction_error
+    diagnostic = (args.robot_seed != ROBOT_SEED or args.inertia_mismatch is not None or args.friction_error
+                  or args.synchronous_standstill)
+    TRAJ_KW["stagger"] = not args.synchronous_standstill
     if args.inertia_mismatch is not None:
         SIM_KW["inertia_mismatch"] = args.inertia_mismatch
     if args.friction_error:
@@ -613,7 +625,9 @@ def main(argv: list[str] | None = None) -> int:
     friction = nominal_friction()
 
     print(f"arm7 Kalman vs momentum observer ({'quick' if args.quick else 'full'}), "
-          f"{', '.join(f'{k} {v}' for k, v in SIM_KW.items())}, 1 kHz, daemon data path (config/arm7.yaml drives)")
+          f"{', '.join(f'{k} {v}' for k, v in SIM_KW.items())}, "
+          f"{'staggered' if TRAJ_KW['stagger'] else 'synchronous'} standstills, "
+          f"1 kHz, daemon data path (config/arm7.yaml drives)")
     print("command: " + " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:]))
           + f"   (OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')})")
     for phase, (seeds, dur) in plan.items():
@@ -761,7 +775,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
         details = {n: {k: v for k, v in m.items()} for n, m in metrics.items()}
         Path(args.json).write_text(json.dumps({
-            "summary": summary, "metrics": details, "plan": plan, "sim": SIM_KW,
+            "summary": summary, "metrics": details, "plan": plan, "sim": SIM_KW, "trajectory": TRAJ_KW,
             "tuned": {"Q_f": Q_f, "K_O": K_O, "contact": {n: tuned[n]["contact"] for n in ESTIMATORS}},
             "kf_step_us": {"mean": float(kt.mean()), "median": float(np.median(kt)),
                            "p10": float(np.percentile(kt, 10))},
@@ -771,7 +785,8 @@ def main(argv: list[str] | None = None) -> int:
         entries = [{"name": n, "type": ESTIMATORS[n][0], **tuned[n]} for n in ESTIMATORS]
         header = (f"# Generated by bench/kalman_vs_gmo.py{' --quick' if args.quick else ''}: arm7 estimators, "
                   f"noise calibrated on free-motion runs\n# (robot_seed {SIM_KW['robot_seed']}, seeds "
-                  f"{plan['calibration'][0]}), Q_f / K_O tuned on wrench runs (seeds {plan['tuning'][0]}).\n"
+                  f"{plan['calibration'][0]}), Q_f / K_O tuned on wrench runs (seeds {plan['tuning'][0]});\n"
+                  f"# trajectory: {'staggered' if TRAJ_KW['stagger'] else 'synchronous'} standstills.\n"
                   "# The `estimators:` list of a config (paste under `estimators:`). Do not edit by hand.\n")
         write_config(args.out, entries, header)
         ok = validate_config(args.out, setup, tuned)

@@ -39,7 +39,9 @@ sources:
 
 # Contact-wrench estimators (docs/estimators.md). The wrench acts ON the robot at the TCP origin,
 # in base axes. The noise model comes from `gatewayd calibrate` on free-motion data (here: from
-# bench/kalman_vs_gmo.py's calibration runs of the simulated arm); Q_f and K_O are the tuning knobs.
+# bench/kalman_vs_gmo.py's calibration runs of the simulated arm, config/arm7_estimators.generated.yaml);
+# Q_f and K_O are the tuning knobs. The contact gates (min_force) are kept above the bench's tuned
+# 6 / 8 N, which gave 5 false contacts/min on held-out runs.
 estimators:
   - name: kf                    # Wahrburg et al.: Kalman filter on x = [p; f]
     type: kalman
@@ -52,17 +54,17 @@ estimators:
         c_S: [0.8, 0.8, 0.52, 0.52, 0.28, 0.2, 0.14]       # N·m
         v_S: [0.02, 0.02, 0.025, 0.025, 0.03, 0.03, 0.03]  # rad/s
         c_V: [3.0, 3.0, 2.0, 2.0, 1.0, 0.7, 0.5]           # N·m·s/rad
-      Q_qdot: [1.22563e-05, 1.18342e-05, 2.1849e-05, 2.11736e-05, 2.63574e-06, 2.561e-06, 2.79131e-06]
-      Q_p_standstill: [0.842416, 2.57319, 0.585337, 0.908404, 0.186643, 0.108701, 0.0447188]
-      Q_p_moving: [0.157815, 1.26372, 0.07414, 0.332471, 0.0147649, 0.0106858, 0.00651591]
-      beta: [0.0143811, 0.00479369, 0.0191748, 0.00639159, 0.00575243, 0.00575243, 0.00575243]
+      Q_qdot: [1.30784e-05, 1.25449e-05, 2.32824e-05, 2.24907e-05, 2.86636e-06, 2.71709e-06, 3.06916e-06]
+      Q_p_standstill: [1.07516, 3.14825, 0.739239, 0.987878, 0.26449, 0.120267, 0.0501785]
+      Q_p_moving: [0.157044, 1.2679, 0.0733029, 0.330147, 0.0148621, 0.0106036, 0.00651852]
+      beta: [0.0143811, 0.00479369, 0.0191748, 0.00958738, 0.00479369, 0.00575243, 0.00575243]
       noise_sample_period_s: 0.001
-    Q_f: [3.162, 3.162, 3.162, 0.03162, 0.03162, 0.03162]  # N²/s, (N·m)²/s
+    Q_f: [10.0, 10.0, 10.0, 0.3162, 0.3162, 0.3162]      # N²/s, (N·m)²/s
     contact: {threshold: 0.9973, force_level: 5.0, min_force: 10.0, release_force: 5.0}  # P_C = P(F_C > 5 N)
   - name: gmo                   # baseline: momentum observer, f = (Jᵀ)⁺ r
     type: gmo
     <<: *arm7_model
-    K_O: 17.78                  # 1/s
+    K_O: 31.62                  # 1/s
     contact: {threshold: 0.9973, force_level: 6.0, min_force: 12.0, release_force: 6.0}
   - name: gmo_weighted          # baseline: momentum observer, weighted pseudo-inverse (eq. 17)
     type: gmo_weighted

@@ -108,22 +108,61 @@ def test_plant_friction_slope_matches_finite_difference():
 
 
 # ----------------------------------------------------------------------------- trajectory
-def test_trajectory_derivatives_and_start_at_rest():
-    spec = TrajectorySpec(move_s=1.0, transition_s=0.3, standstill_s=0.4)
-    tr = Trajectory(spec, np.random.default_rng(1))
-    q0, dq0, _ = (x.copy() for x in tr.evaluate(0.0))
-    assert np.allclose(dq0, 0.0)
+def _check_derivatives(tr, t_end, t0=0.01):
     h = 1e-5
-    for t in np.linspace(0.01, 6.0, 97):
+    for t in np.linspace(t0, t_end, 97):    # (grid off the warp's breakpoints: ddq has kinks there)
         qm, dqm, _ = (x.copy() for x in tr.evaluate(t - h))
         qp, dqp, _ = (x.copy() for x in tr.evaluate(t + h))
         q, dq, ddq = (x.copy() for x in tr.evaluate(t))
         assert np.allclose(dq, (qp - qm) / (2 * h), atol=1e-6)
         assert np.allclose(ddq, (dqp - dqm) / (2 * h), atol=1e-4)
+
+
+def test_trajectory_derivatives_and_start_at_rest():
+    # synchronous warp (the pre-stagger behaviour): all joints stop together, standstill first
+    spec = TrajectorySpec(move_s=1.0, transition_s=0.3, standstill_s=0.4, stagger=False)
+    tr = Trajectory(spec, np.random.default_rng(1))
+    q0, dq0, _ = (x.copy() for x in tr.evaluate(0.0))
+    assert np.allclose(dq0, 0.0)
+    _check_derivatives(tr, 6.0)
     # standstill stretch: constant pose
     qa = tr.evaluate(2.0 + 0.05)[0].copy()    # cycle length 2.0 s, standstill first
     qb = tr.evaluate(2.0 + 0.35)[0].copy()
     assert np.allclose(qa, qb) and np.allclose(tr.evaluate(2.2)[1], 0.0)
+    assert TrajectorySpec.synchronous().stagger is False
+
+
+def test_staggered_trajectory_default():
+    # default: staggered standstill windows, same checks (rest at t = 0, derivatives, C2)
+    spec = TrajectorySpec(move_s=1.0, transition_s=0.3, standstill_s=0.4)
+    assert spec.stagger
+    tr = Trajectory(spec, np.random.default_rng(1))
+    q0, dq0, ddq0 = (x.copy() for x in tr.evaluate(0.0))
+    assert np.allclose(dq0, 0.0) and np.allclose(ddq0, 0.0)
+    _check_derivatives(tr, 7.9, t0=0.0137)
+    # cycle 2.0 s, offsets j * 2/7 s: joint j at standstill on [1.6 + d_j, 2.0 + d_j) + k * 2.0
+    d = np.arange(7) * 2.0 / 7
+    for j in range(7):
+        ta, tb = 1.6 + d[j] + 2.0 + 0.02, 1.6 + d[j] + 2.0 + 0.38
+        qa, qb = tr.evaluate(ta)[0][j], tr.evaluate(tb)[0][j]
+        assert qa == pytest.approx(qb, abs=1e-12) and tr.evaluate(ta)[1][j] == 0.0
+        assert tr.standstill_mask(0.5 * (ta + tb))[j]
+    # defaults (cycle 6.5 s, 1.5 s standstill): never more than two joints at standstill after t = 0
+    tr = Trajectory(TrajectorySpec(), np.random.default_rng(2))
+    ts = np.arange(1e-3, 20.0, 1e-3)
+    counts = np.array([tr.standstill_mask(t).sum() for t in ts])
+    assert counts.max() == 2 and (counts > 0).mean() > 0.5
+    # the warp changes neither the amplitude bound nor the velocity bound
+    sync = Trajectory(TrajectorySpec(stagger=False), np.random.default_rng(2))
+    amp = np.array(TrajectorySpec().amplitude)
+    for t in ts[::50]:
+        q, dq, _ = tr.evaluate(t)
+        assert np.all(np.abs(q - tr.q0) <= amp + 1e-12)
+    dq_max = np.abs(tr._B[7:14]).sum(axis=1)               # |q'(s)| <= sum_k a w
+    assert all(np.all(np.abs(tr.evaluate(t)[1]) <= dq_max + 1e-12) for t in ts[::50])
+    assert np.allclose(sync.evaluate(0.0)[0], tr.evaluate(0.0)[0])
+    with pytest.raises(ValueError):
+        Trajectory(TrajectorySpec(stagger_offsets_s=[-1.0] * 7), np.random.default_rng(0))
 
 
 # ----------------------------------------------------------------------------- wrench script
