@@ -78,10 +78,9 @@ from gatewayd.estimators.calibration import NoiseCalibration, calibrate  # noqa:
 from gatewayd.estimators.contact import ContactDetector, ContactParams  # noqa: E402
 from gatewayd.estimators.friction import FrictionModel                  # noqa: E402
 from gatewayd.estimators.friction import FrictionParams as EstFrictionParams  # noqa: E402
-from gatewayd.estimators.kalman import (ClosedFormDiscretization, KalmanWrenchEstimator,  # noqa: E402
+from gatewayd.estimators.kalman import (KalmanWrenchEstimator,  # noqa: E402
                                         MomentumObserverEstimator,
-                                        WeightedMomentumObserverEstimator, continuous_model,
-                                        discretize_closed_form, discretize_expm)
+                                        WeightedMomentumObserverEstimator, time_discretization)
 from gatewayd.settings import load_settings                             # noqa: E402
 from gatewayd.sim.arm7 import (ARM7_ARMATURE, Arm7Plant, Arm7SimParams, FrictionParams,  # noqa: E402
                                TrajectorySpec, default_scenario, free_motion_scenario,
@@ -504,34 +503,12 @@ def tune_gmo(kind: str, base: dict, runs: list[dict], setup: SetupContext, quick
 def discretization_timing(model, reps: int = 20) -> dict[str, float]:
     import pinocchio as pin
     rng = np.random.default_rng(0)
-    N, n = model.nv, 6
+    N = model.nv
     data = model.createData()
     q = np.array([0.1, 0.6, -0.1, -1.4, 0.1, 0.9, 0.0])
     JT = pin.computeFrameJacobian(model, data, q, model.getFrameId("tcp"), pin.LOCAL_WORLD_ALIGNED).T.copy()
     qcp = rng.uniform(1e-4, 1e-2, N)
-    qcf = np.array([100.0, 100, 100, 1, 1, 1])
-    disc = ClosedFormDiscretization(N, n)
-    A_c, B_c, Q_c = continuous_model(JT, qcp, qcf)
-    closed, van_loan = [], []
-    for _ in range(reps):                     # alternate batches: both see the same load
-        t0 = clock()
-        for _ in range(200):
-            disc(JT, qcp, qcf, DT)
-        closed.append((clock() - t0) / 200)
-        t0 = clock()
-        for _ in range(20):
-            A_c[:N, N:] = JT
-            Q_c[:N, :N].flat[:: N + 1] = qcp
-            discretize_expm(A_c, B_c, Q_c, DT)
-        van_loan.append((clock() - t0) / 20)
-    c, v = np.array(closed) * 1e6, np.array(van_loan) * 1e6
-    A1, B1, Q1 = discretize_closed_form(JT, qcp, qcf, DT)
-    A2, B2, Q2 = discretize_expm(A_c, B_c, Q_c, DT)
-    err = max(np.abs(A1 - A2).max(), np.abs(B1 - B2).max(), np.abs(Q1 - Q2).max() / np.abs(Q2).max())
-    return {"closed_med": float(np.median(c)), "closed_best": float(c.min()),
-            "expm_med": float(np.median(v)), "expm_best": float(v.min()),
-            "ratio_med": float(np.median(v) / np.median(c)), "ratio_best": float(v.min() / c.min()),
-            "max_diff": float(err)}
+    return time_discretization(JT, qcp, np.array([100.0, 100, 100, 1, 1, 1]), DT, reps=reps)
 
 
 # --------------------------------------------------------------------------------------------

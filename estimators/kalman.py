@@ -586,17 +586,30 @@ def _benchmark(n_steps: int = 20000, batch: int = 500) -> None:  # pragma: no co
         us = run(cls("bench", model, params, T))
         print(f"{name:36s} step: median {np.median(us):6.1f} µs, best {us.min():6.1f} µs")
 
-    # discretization: closed form (in place, as in the filter: the previous Jᵀ already in its
-    # workspace, a read-only Q_c,f) vs expm + Van Loan (11a, 11c–e)
-    disc = ClosedFormDiscretization(N, 6)
     JT = rng.normal(size=(N, 6))
-    np.copyto(disc.JT, JT)
     qcp = rng.uniform(1e-4, 1e-2, N)
-    qcf = np.array([100.0, 100, 100, 1, 1, 1])
+    r = time_discretization(JT, qcp, np.array([100.0, 100, 100, 1, 1, 1]), T)
+    print(f"discretization: closed form median {r['closed_med']:5.1f} µs (best {r['closed_best']:5.1f}), "
+          f"expm/Van Loan median {r['expm_med']:5.1f} µs (best {r['expm_best']:5.1f}); "
+          f"ratio of medians {r['ratio_med']:4.1f}x, of bests {r['ratio_best']:4.1f}x; "
+          f"max difference {r['max_diff']:.1e}")
+
+
+def time_discretization(JT: np.ndarray, qcp: np.ndarray, qcf: np.ndarray, T: float,
+                        reps: int = 20) -> dict[str, float]:
+    """Closed-form discretization (in place, exactly as the filter calls it: the previous Jᵀ in
+    its workspace, a read-only Q_c,f) vs expm + Van Loan (11a, 11c–e) on the same (Jᵀ, Q, T),
+    in alternating batches so both see the same load; µs and their ratios, and the largest
+    difference of the results. Used by ``python -m gatewayd.estimators.kalman`` and bench/."""
+    from time import perf_counter as clock
+    N, n = JT.shape
+    disc = ClosedFormDiscretization(N, n)
+    np.copyto(disc.JT, JT)
+    qcf = np.array(qcf, dtype=np.float64)
     qcf.setflags(write=False)
     A_c, B_c, Q_c = continuous_model(JT, qcp, qcf)
     closed, van_loan = [], []
-    for _ in range(20):
+    for _ in range(reps):
         t0 = clock()
         for _ in range(200):
             disc(disc.JT, qcp, qcf, T)
@@ -611,10 +624,10 @@ def _benchmark(n_steps: int = 20000, batch: int = 500) -> None:  # pragma: no co
     A1, B1, Q1 = discretize_closed_form(JT, qcp, qcf, T)
     A2, B2, Q2 = discretize_expm(A_c, B_c, Q_c, T)
     err = max(np.abs(A1 - A2).max(), np.abs(B1 - B2).max(), np.abs(Q1 - Q2).max() / np.abs(Q2).max())
-    print(f"discretization: closed form median {np.median(c):5.1f} µs (best {c.min():5.1f}), "
-          f"expm/Van Loan median {np.median(v):5.1f} µs (best {v.min():5.1f}); "
-          f"ratio of medians {np.median(v) / np.median(c):4.1f}x, of bests {v.min() / c.min():4.1f}x; "
-          f"max difference {err:.1e}")
+    return {"closed_med": float(np.median(c)), "closed_best": float(c.min()),
+            "expm_med": float(np.median(v)), "expm_best": float(v.min()),
+            "ratio_med": float(np.median(v) / np.median(c)), "ratio_best": float(v.min() / c.min()),
+            "max_diff": float(err)}
 
 
 if __name__ == "__main__":  # pragma: no cover
