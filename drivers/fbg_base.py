@@ -34,6 +34,18 @@ GROUP = "gratings"
 FIELDS = ("wavelength",)
 
 
+
+def close_socket(s: socket.socket) -> None:
+    """Shut down and close, ignoring a peer that is already gone (driver and emulators)."""
+    try:
+        s.shutdown(socket.SHUT_RDWR)
+    except OSError:
+        pass
+    try:
+        s.close()
+    except OSError:
+        pass
+
 class GratingParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     name: str = Field(min_length=1, description="grating (signal) name, e.g. f1_g3")
@@ -307,14 +319,7 @@ class FbgDriver(Driver):
     def _close(self, s: socket.socket) -> None:
         with self._socks_lock:
             self._socks.discard(s)
-        try:
-            s.shutdown(socket.SHUT_RDWR)
-        except OSError:
-            pass
-        try:
-            s.close()
-        except OSError:
-            pass
+        close_socket(s)
 
     def _close_all(self) -> None:
         with self._socks_lock:

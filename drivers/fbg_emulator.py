@@ -32,6 +32,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from .fbg_base import close_socket
 from .fbg_frames import (
     HYPERION_COMMAND_PORT, HYPERION_PEAKS_PORT, SM130_CHANNELS, SM130_DEFAULT_GRANULARITY,
     SM130_PORT, STATUS_ERROR, CommandDecoder, ParseError, RequestDecoder, encode_frame,
@@ -83,7 +84,7 @@ class _Server:
             except OSError:
                 break
             if not self.accepting or self._stop.is_set():
-                _close(conn)
+                close_socket(conn)
                 continue
             conn.settimeout(None)
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -108,7 +109,7 @@ class _Server:
     def drop(self, conn: socket.socket) -> None:
         with self.lock:
             self.clients.discard(conn)
-        _close(conn)
+        close_socket(conn)
 
     def snapshot(self) -> list[socket.socket]:
         with self.lock:
@@ -121,21 +122,12 @@ class _Server:
     def stop(self) -> None:
         self._stop.set()
         if self.sock is not None:
-            _close(self.sock)
+            close_socket(self.sock)
         self.disconnect_all()
         for t in self._threads:
             t.join(timeout=1.0)
 
 
-def _close(s: socket.socket) -> None:
-    try:
-        s.shutdown(socket.SHUT_RDWR)
-    except OSError:
-        pass
-    try:
-        s.close()
-    except OSError:
-        pass
 
 
 class _FbgEmulator:
