@@ -208,6 +208,10 @@ def cmd_demo(args) -> int:
     stop = _StopOn(args.duration)
     rt.start()
     sim.start()
+    if s.runtime.gc_freeze:                # as the daemon does: start-up objects out of the GC's way
+        import gc
+        gc.collect()
+        gc.freeze()
     endpoints = args.listen or s.zenoh.listen or ["tcp/127.0.0.1:7447"]
     print(f"gatewayd demo {s.robot}: publishing on {s.prefix}/** at {', '.join(endpoints)}; "
           f"try: gatewayd echo '{s.prefix}/joints'  (Ctrl-C to stop)", flush=True)
