@@ -172,3 +172,30 @@ def collector():
     yield make
     for c in made:
         c.close()
+
+
+class FakePort:
+    """A driver's view of a CAN bus (drivers.base.BusPort) without a bus: handlers by id, and
+    `feed` to deliver a frame as the receive loop would."""
+
+    def __init__(self, name: str = "can0"):
+        self.name = name
+        self.handlers: dict = {}
+        self.sent: list = []
+
+    def register(self, arbitration_id, handler):
+        assert arbitration_id not in self.handlers, f"0x{arbitration_id:03X} registered twice"
+        self.handlers[arbitration_id] = handler
+
+    def send(self, msg):
+        self.sent.append(msg)
+
+    def feed(self, frame_id, data, t, **kw):
+        import can
+        self.handlers[frame_id](can.Message(arbitration_id=frame_id, data=data, timestamp=t,
+                                            is_extended_id=False, **kw))
+
+    def feed_msg(self, msg, t):
+        """Deliver an emulator's frame at time ``t`` (ids without a handler are dropped)."""
+        if msg.arbitration_id in self.handlers:
+            self.feed(msg.arbitration_id, bytes(msg.data), t)

@@ -4,7 +4,6 @@ from __future__ import annotations
 import math
 import struct
 
-import can
 import numpy as np
 import pytest
 
@@ -16,26 +15,13 @@ from gatewayd.drivers.cia402_frames import (compile_layout, lookup_object, parse
                                             statusword_state, tpdo_cob_id)
 from gatewayd.state import StateStore
 
+from conftest import FakePort
 
-class Port:
-    name = "can0"
-
-    def __init__(self):
-        self.handlers = {}
-
-    def register(self, i, h):
-        self.handlers[i] = h
-
-    def send(self, msg):
-        pass
-
-    def feed(self, cob, data, t):
-        self.handlers[cob](can.Message(arbitration_id=cob, data=data, timestamp=t, is_extended_id=False))
 
 
 def make(nodes, **kw):
     p = Cia402Params.model_validate({"bus": "can0", "heartbeat_timeout_ms": None, "nodes": nodes, **kw})
-    port = Port()
+    port = FakePort()
     drv = Cia402Driver("drives", p, DriverContext(bus=lambda n: port, cycle_period_s=1e-3, clock=lambda: 0.0))
     store = StateStore()
     blocks = [store.block(sp.group, sp.fields, sp.names, sp.max_age_s) for sp in drv.signals()]

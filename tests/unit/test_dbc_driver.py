@@ -26,27 +26,11 @@ from gatewayd.runtime import Runtime
 from gatewayd.settings import load_settings
 from gatewayd.state import StateStore
 from gatewayd.yamlconf import ConfigError
+from conftest import FakePort
 
 DBC = "package:soft_arm.dbc"
 _chan = itertools.count()
 
-
-class Port:
-    name = "can1"
-
-    def __init__(self):
-        self.handlers = {}
-
-    def register(self, i, h):
-        assert i not in self.handlers
-        self.handlers[i] = h
-
-    def send(self, msg):
-        pass
-
-    def feed(self, frame_id, data, t, **kw):
-        self.handlers[frame_id](can.Message(arbitration_id=frame_id, data=data, timestamp=t,
-                                            is_extended_id=False, **kw))
 
 
 def soft_arm_items():
@@ -64,7 +48,7 @@ def soft_arm_items():
 
 def make(params: dict, config_dir: str = "."):
     p = DbcParams.model_validate({"bus": "can1", "dbc": DBC, **params})
-    port = Port()
+    port = FakePort("can1")
     drv = DbcDriver("nodes", p, DriverContext(bus=lambda n: port, cycle_period_s=5e-3,
                                               clock=time.time, config_dir=config_dir))
     store = StateStore()
@@ -147,7 +131,7 @@ def test_units_and_byte_orders_convert_to_si(tmp_path):
         + [{"name": "mb", "message": "ANGLES", "signal": "A_mbar"},
            {"name": "override", "message": "WEIRD", "signal": "W", "unit": "hPa"}],
         "joints": [{"name": "j", "message": "ANGLES", "signal": "A_deg", "sign": -1, "offset": 0.5}]})
-    port = Port()
+    port = FakePort("can1")
     drv = DbcDriver("u", p, DriverContext(bus=lambda n: port, cycle_period_s=1e-3, clock=time.time))
     store = StateStore()
     bp, bj = [store.block(sp.group, sp.fields, sp.names, sp.max_age_s) for sp in drv.signals()]

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import can
 import numpy as np
 import pytest
 
@@ -14,28 +13,11 @@ from gatewayd.settings import load_settings
 from gatewayd.sim.measure import drive_measurements
 from gatewayd.state import StateStore
 from gatewayd.units import drive_scales
+from conftest import FakePort
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "arm7.yaml"
 PERIOD = 1e-3
 
-
-class Port:
-    name = "can0"
-
-    def __init__(self):
-        self.handlers = {}
-
-    def register(self, i, h):
-        self.handlers[i] = h
-
-    def send(self, msg):
-        pass
-
-    def feed(self, msg: can.Message, t: float) -> None:
-        h = self.handlers.get(msg.arbitration_id)
-        if h is not None:
-            h(can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data), timestamp=t,
-                          is_extended_id=False))
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +28,7 @@ def nodes():
 def daemon_path(nodes, t, q, tau, sync_counter):
     """Emulated drives (one per node) → frames → Cia402Driver.update, one cycle per row."""
     params = Cia402Params(bus="can0", heartbeat_timeout_ms=None, nodes=list(nodes))
-    port = Port()
+    port = FakePort()
     drv = Cia402Driver("drives", params, DriverContext(bus=lambda n: port, cycle_period_s=PERIOD,
                                                         clock=lambda: 0.0))
     store = StateStore()
@@ -61,7 +43,7 @@ def daemon_path(nodes, t, q, tau, sync_counter):
         drv.on_sync(t[k], int(sync_counter[k]))
         for j, emu in enumerate(emus):
             for m in emu.frames(float(q[k, j]), 0.0, float(tau[k, j]), t[k], sync=True):
-                port.feed(m, t[k] + 1e-4 + 1e-5 * j)
+                port.feed_msg(m, t[k] + 1e-4 + 1e-5 * j)
         drv.update([blk], t[k] + 5e-4)
         for f in out:
             out[f][k] = blk.field(f)
