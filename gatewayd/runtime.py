@@ -137,6 +137,9 @@ class Runtime:
                              cycle_period_s=s.cycle.period_s)
         self.estimators = [plugins.estimator(e.type).from_config(e.name, e.params, setup)
                            for e in s.estimators]
+        # each estimator's input views, built once: they hold the state's arrays, updated in place
+        self._est_inputs = [{g: GroupView(self.state.groups[g].values, names=self.state.groups[g].names)
+                             for g in e.inputs if g in self.state.groups} for e in self.estimators]
         self.est_stats = {e.name: {"steps": 0, "invalid": 0, "errors": 0, "step_us": 0.0,
                                    "p_contact": None, "contact": False, "force_norm": None}
                           for e in self.estimators}
@@ -311,9 +314,8 @@ class Runtime:
         if not self.estimators:
             return
         groups = self.state.groups
-        for e in self.estimators:
+        for e, inputs in zip(self.estimators, self._est_inputs):
             st = self.est_stats[e.name]
-            inputs = {g: GroupView(groups[g].values, names=groups[g].names) for g in e.inputs if g in groups}
             valid = len(inputs) == len(e.inputs) and all(fresh_all[g] for g in e.inputs)
             t = max((groups[g].newest() for g in inputs), default=now)
             if not math.isfinite(t):
