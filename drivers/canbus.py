@@ -3,7 +3,7 @@
 The loop is ours (python-can's Notifier thread dies on the first unhandled error): it switches on
 the error — link down (ENETDOWN) marks the bus down and keeps the socket; a vanished adapter
 (ENODEV, or any other failure) closes the bus and recreates it with exponential backoff. Kernel
-filters are installed for exactly the ids that have handlers, so the hot path sees only our
+filters are installed for exactly the ids that have handlers (where they run below Python), so the hot path sees only our
 frames; on SocketCAN the receive buffer is enlarged for bursts.
 
 ``udp_multicast`` buses are kept on the loopback interface (TTL 0, multicast interface
@@ -69,6 +69,10 @@ def _keep_multicast_on_loopback(bus: can.BusABC) -> None:
     sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, group + lo)
 
 
+#: python-can buses whose set_filters() would only filter in Python
+_PYTHON_FILTERED = {"VirtualBus", "UdpMulticastBus"}
+
+
 def set_realtime(priority: int | None) -> None:
     """SCHED_FIFO for the calling thread (Linux: pid 0 is the thread); needs LimitRTPRIO=."""
     if not priority:
@@ -128,6 +132,11 @@ class BusRunner:
                 log.error("bus %s: start-up hook failed: %s", self.name, e)
 
     def _apply_filters(self) -> None:
+        # Only where the filter runs below Python (SocketCAN kernel filters, adapter hardware):
+        # on virtual and udp_multicast python-can would match every frame in Python, which the
+        # dispatch table already does for free (unknown ids are counted as `unhandled`).
+        if type(self.bus).__name__ in _PYTHON_FILTERED:
+            return
         if self.bus is not None and self.handlers:
             self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False}
                                   for i in sorted(self.handlers)])
