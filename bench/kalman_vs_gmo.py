@@ -17,7 +17,8 @@ unobservable from the currents).
    nominal friction (FrictionParams.arm7_nominal); β per joint = median of the runs' change
    points, then the variances re-estimated with that β and pooled over the runs.
 2. Tuning (paper III-B3): wrench runs (``default_scenario``, their own seeds): Q_f of the
-   Kalman filter (force and torque level) and K_O of each momentum observer by a small
+   Kalman filter (force and torque level) and its wrench model (random walk, eq. 6, or
+   Gauss–Markov with a tuned τ_f) and K_O of each momentum observer by a small
    coordinate grid search minimising J = RMS_F / RMS(F_true) + RMS_T / RMS(T_true) on the
    tuning runs only.
 3. Evaluation on held-out wrench runs (other seeds): for kf (Kalman), gmo (Jᵀ⁺) and
@@ -31,6 +32,9 @@ Metric definitions (the first ``WARMUP_S`` of every run are left out):
 * RMS force error = sqrt(mean_k ‖F̂_k − F_k‖²) over all samples (N), likewise torque (N·m);
   row k of a run compares the estimate from the sample at t_{k+1} with the wrench that acted
   over [t_k, t_{k+1}) (the plant's alignment, gatewayd.sim.arm7 docstring).
+* held steps: the mean of the estimate over the last 30 % of each such step, projected on its
+  direction, over the step height (1 = no steady-state bias; the Gauss–Markov wrench model
+  shrinks weakly observed directions towards 0).
 * rise time: per ``step`` segment with ‖F‖ ≥ 5 N (force) or ‖T‖ ≥ 0.5 N·m (torque): time from
   the onset until the estimate, projected on the step direction and taken relative to its
   mean over the 100 ms before the onset, first reaches 90 % of the step height; steps whose
@@ -172,9 +176,14 @@ def pooled_calibration(runs: list[dict], model, friction: EstFrictionParams,
     v_mv = np.where(n_mv.sum(0) > 0, v_mv, v_st)
     m_st = pool([c.mean_standstill for c in cals], n_st)
     m_mv = pool([c.mean_moving for c in cals], n_mv)
-    cal = NoiseCalibration(Q_qdot, v_st, v_mv, beta, cals[0].sample_period_s,
+    c_st = pool([c.corr_standstill for c in cals], n_st)
+    c_mv = pool([c.corr_moving for c in cals], n_mv)
+    T0 = cals[0].sample_period_s
+    c_st = np.where(n_st.sum(0) > 0, c_st, T0)
+    c_mv = np.where(n_mv.sum(0) > 0, c_mv, T0)
+    cal = NoiseCalibration(Q_qdot, v_st, v_mv, beta, T0,
                            FrictionModel.from_params(friction, len(names)), False, m_st, m_mv,
-                           n_st.sum(0).astype(int), n_mv.sum(0).astype(int), names)
+                           n_st.sum(0).astype(int), n_mv.sum(0).astype(int), names, c_st, c_mv)
     return cal, first
 
 
@@ -203,7 +212,10 @@ def base_params(cal: NoiseCalibration) -> dict[str, Any]:
 def estimator_params(kind: str, base: dict[str, Any], knob: Any) -> dict[str, Any]:
     p = copy.deepcopy(base)
     if kind == "kalman":
-        p["Q_f"] = rounded([float(v) for v in knob], 4)
+        q_f, tau_f = knob
+        p["Q_f"] = rounded([float(v) for v in q_f], 4)
+        if tau_f is not None:
+            p["wrench_time_constant_s"] = rounded(float(tau_f), 4)
     else:
         p["K_O"] = rounded(float(knob), 4)
     return p
@@ -274,7 +286,7 @@ def rms_from_sums(sums: list[dict]) -> dict[str, float]:
 def rise_times(data: dict, res: dict) -> dict[str, list[float]]:
     """90 % rise times (s) of the force and torque parts of every step segment (nan: not reached)."""
     W = res["W"]
-    out: dict[str, list[float]] = {"force": [], "torque": []}
+    out: dict[str, list[float]] = {"force": [], "torque": [], "ss_force": [], "ss_torque": []}
     n_pre = int(round(0.1 / DT))
     for sg in data["segments"]:
         if sg.kind != "step":
@@ -293,6 +305,8 @@ def rise_times(data: dict, res: dict) -> dict[str, list[float]]:
             base = float(y[r0 - n_pre:r0].mean())
             hit = np.flatnonzero(y[r0:r1] - base >= 0.9 * h)
             out[part].append(float((hit[0] + 1) * DT) if hit.size else math.nan)
+            tail = y[r1 - max((r1 - r0) * 3 // 10, 1):r1]          # last 30 % of the held step
+            out["ss_" + part].append(float(tail.mean()) / h)
     return out
 
 
@@ -384,14 +398,14 @@ def nees(data: dict, res: dict) -> np.ndarray:
 def evaluate(data_runs: list[dict], results: list[dict]) -> dict[str, Any]:
     sums = [error_sums(d, r) for d, r in zip(data_runs, results)]
     m = rms_from_sums(sums)
-    rt = {"force": [], "torque": []}
+    rt = {"force": [], "torque": [], "ss_force": [], "ss_torque": []}
     ne, ne_free, nis, nis_free = [], [], [], []
     online = contact_summary(data_runs, [r["contact"] for r in results])
     plain = contact_summary(data_runs, [replay_contact(r, CONTACT) for r in results])
     for d, r in zip(data_runs, results):
         x = rise_times(d, r)
-        rt["force"] += x["force"]
-        rt["torque"] += x["torque"]
+        for k in rt:
+            rt[k] += x[k]
         v = nees(d, r)
         ne.append(v)
         ne_free.append(v[free_mask(d)[_keep(d)]])
@@ -403,7 +417,7 @@ def evaluate(data_runs: list[dict], results: list[dict]) -> dict[str, Any]:
     nis = np.concatenate(nis)
     nis_free = np.concatenate(nis_free)
     m.update({
-        "rise_F": rt["force"], "rise_T": rt["torque"],
+        "rise_F": rt["force"], "rise_T": rt["torque"], "ss_F": rt["ss_force"], "ss_T": rt["ss_torque"],
         "contact": online, "contact_3sigma": plain, "free_s": online["free_s"],
         "nees": float(ne.mean()), "nees_median": float(np.median(ne)),
         "nees_free": float(ne_free.mean()) if ne_free.size else math.nan,
@@ -457,25 +471,34 @@ def pattern_search(J, start: list[float], bounds: list[tuple[float, float]], ste
     return x
 
 
-def tune_kalman(base: dict, runs: list[dict], setup: SetupContext, quick: bool, log) -> tuple[list[float], dict]:
-    """Q_f = [a, a, a, b, b, b]: a decade grid over a (b = 1), then a half-decade pattern search
-    over (log a, log b)."""
-    cache: dict[tuple[float, float], dict] = {}
+def tune_kalman(base: dict, runs: list[dict], setup: SetupContext, quick: bool, log
+                ) -> tuple[tuple[list[float], float | None], dict]:
+    """Q_f = [a, a, a, b, b, b] and the wrench model. Random walk (eq. 6): a decade grid over a
+    (b = 1), then a half-decade pattern search over (log a, log b). Gauss–Markov wrench: a
+    pattern search over (log a, log b, log τ_f) from the random walk's (a, b)·√10 and τ_f = 0.32 s.
+    The one with the lower J is kept."""
+    cache: dict[tuple, dict] = {}
 
     def J(x: list[float]) -> float:
-        key = (round(x[0], 3), round(x[1], 3))
+        key = tuple(round(v, 3) for v in x)
         if key not in cache:
             a, b = 10.0 ** key[0], 10.0 ** key[1]
-            s = score("kalman", estimator_params("kalman", base, [a] * 3 + [b] * 3), runs, setup)
+            tau = 10.0 ** key[2] if len(key) > 2 else None
+            s = score("kalman", estimator_params("kalman", base, ([a] * 3 + [b] * 3, tau)), runs, setup)
             cache[key] = s
-            log(f"    Q_f force {a:9.4g} N²/s, torque {b:9.4g} (N·m)²/s: RMS F {s['rms_F']:6.3f} N, "
-                f"T {s['rms_T']:6.3f} N·m, J {s['J']:.4f}")
+            log(f"    Q_f force {a:9.4g} N²/s, torque {b:9.4g} (N·m)²/s, "
+                + (f"τ_f {tau:7.4g} s" if tau else "random walk") +
+                f": RMS F {s['rms_F']:6.3f} N, T {s['rms_T']:6.3f} N·m, J {s['J']:.4f}")
         return cache[key]["J"]
 
     grid = [1.0, 2.0, 3.0, 4.0] if quick else [1.0, 2.0, 3.0, 4.0, 5.0]
     la = min(grid, key=lambda e: J([e, 0.0]))
     x = pattern_search(J, [la, 0.0], [(-1.0, 7.0), (-5.0, 4.0)], step=0.5, max_evals=10 if quick else 24)
-    return [10.0 ** x[0]] * 3 + [10.0 ** x[1]] * 3, cache
+    y = pattern_search(J, [x[0] + 0.5, x[1] + 0.5, -0.5], [(-1.0, 7.0), (-5.0, 4.0), (-2.0, 0.5)],
+                       step=0.5, max_evals=12 if quick else 30)
+    if J(y) < J(x):
+        return ([10.0 ** y[0]] * 3 + [10.0 ** y[1]] * 3, 10.0 ** y[2]), cache
+    return ([10.0 ** x[0]] * 3 + [10.0 ** x[1]] * 3, None), cache
 
 
 def tune_gmo(kind: str, base: dict, runs: list[dict], setup: SetupContext, quick: bool, log) -> tuple[float, dict]:
@@ -546,6 +569,12 @@ def validate_config(path: Path, setup: SetupContext, expected: dict[str, dict]) 
         if [e.name for e in s.estimators] != [e["name"] for e in entries]:
             raise RuntimeError("estimators lost in the config loader")
     return names
+
+
+def fmt_ratio(v: list[float]) -> str:
+    """Median of the last-30 % mean of held force steps, projected on the step, over its height."""
+    a = np.array(v, float)
+    return f"{np.median(a):.3f} (n={a.size})" if a.size else "n/a"
 
 
 def fmt_rise(v: list[float]) -> str:
@@ -633,14 +662,16 @@ def main(argv: list[str] | None = None) -> int:
     tuned = {"kf": estimator_params("kalman", base, Q_f),
              "gmo": estimator_params("gmo", base, K_O["gmo"]),
              "gmo_weighted": estimator_params("gmo_weighted", base, K_O["gmo_weighted"])}
-    Q_f = tuned["kf"]["Q_f"]                             # the rounded values that are used and written
+    tau_f = tuned["kf"].get("wrench_time_constant_s")    # the rounded values that are used and written
+    Q_f = tuned["kf"]["Q_f"]
     K_O = {n: tuned[n]["K_O"] for n in ("gmo", "gmo_weighted")}
     for name, (kind, _) in ESTIMATORS.items():
         log(f"  {name}: contact min_force (3σ rule and μ_C ≥ min_force; release below half of it)")
         results = [run_estimator(make_estimator(name, kind, tuned[name], setup), d) for d in tune_runs]
         tuned[name]["contact"] = tune_contact(results, tune_runs, log)
         del results
-    log(f"tuned: kf Q_f = {[float(f'{v:.4g}') for v in Q_f]}, gmo K_O = {K_O['gmo']:.4g} 1/s, "
+    log(f"tuned: kf Q_f = {[float(f'{v:.4g}') for v in Q_f]}, "
+        + (f"Gauss–Markov wrench τ_f = {tau_f:g} s" if tau_f else "random-walk wrench") + f", gmo K_O = {K_O['gmo']:.4g} 1/s, "
         f"gmo_weighted K_O = {K_O['gmo_weighted']:.4g} 1/s, contact min_force "
         + ", ".join(f"{n} {tuned[n]['contact']['min_force']:g} N" for n in ESTIMATORS))
     del tune_runs
@@ -683,11 +714,13 @@ def main(argv: list[str] | None = None) -> int:
     print(hdr)
     print("-" * len(hdr))
     rows = [
-        ("tuning knob", f"Q_f {Q_f[0]:.3g}/{Q_f[3]:.3g}", f"K_O {K_O['gmo']:.3g}", f"K_O {K_O['gmo_weighted']:.3g}"),
+        ("tuning knob", f"Q_f {Q_f[0]:.3g}/{Q_f[3]:.3g}" + (f" τ {tau_f:.2g}" if tau_f else ""),
+         f"K_O {K_O['gmo']:.3g}", f"K_O {K_O['gmo_weighted']:.3g}"),
         ("RMS force error (N)", *(f"{m['rms_F']:.3f}" for m in (kf, gmo, gw))),
         ("RMS torque error (N·m)", *(f"{m['rms_T']:.4f}" for m in (kf, gmo, gw))),
         ("90 % rise, force steps (median)", *(fmt_rise(m["rise_F"]) for m in (kf, gmo, gw))),
         ("90 % rise, torque steps (median)", *(fmt_rise(m["rise_T"]) for m in (kf, gmo, gw))),
+        ("held steps, estimate/true (median)", *(fmt_ratio(m["ss_F"]) for m in (kf, gmo, gw))),
         ("contact min_force (tuned)", *(f"{tuned[n]['contact']['min_force']:g} N" for n in ESTIMATORS)),
         ("false contacts / min (free)", *(f"{m['contact']['false_per_min']:.2f}" for m in (kf, gmo, gw))),
         (f"  events ≥ {EVENT_MIN_FORCE:g} N detected", *(f"{m['contact']['detected']}/{m['contact']['events']}"
@@ -753,7 +786,7 @@ def main(argv: list[str] | None = None) -> int:
         details = {n: {k: v for k, v in m.items()} for n, m in metrics.items()}
         Path(args.json).write_text(json.dumps({
             "summary": summary, "metrics": details, "plan": plan, "sim": SIM_KW, "trajectory": TRAJ_KW,
-            "tuned": {"Q_f": Q_f, "K_O": K_O, "contact": {n: tuned[n]["contact"] for n in ESTIMATORS}},
+            "tuned": {"Q_f": Q_f, "wrench_time_constant_s": tau_f, "K_O": K_O, "contact": {n: tuned[n]["contact"] for n in ESTIMATORS}},
             "kf_step_us": {"mean": float(kt.mean()), "median": float(np.median(kt)),
                            "p10": float(np.percentile(kt, 10))},
             "discretization": disc}, indent=2, default=float))

@@ -59,7 +59,9 @@ estimators:
       Q_p_moving: [0.157044, 1.2679, 0.0733029, 0.330147, 0.0148621, 0.0106036, 0.00651852]
       beta: [0.0143811, 0.00479369, 0.0191748, 0.00958738, 0.00479369, 0.00575243, 0.00575243]
       noise_sample_period_s: 0.001
-    Q_f: [10.0, 10.0, 10.0, 0.3162, 0.3162, 0.3162]      # N²/s, (N·m)²/s
+      Q_p_correlation_standstill_s: [0.047321, 0.0398167, 0.067312, 0.0275286, 0.0486387, 0.0418074, 0.0344749]  # s
+    Q_f: [31.62, 31.62, 31.62, 1.0, 1.0, 1.0]            # N²/s, (N·m)²/s
+    wrench_time_constant_s: 0.3162                       # s, Gauss–Markov wrench (tuned against the random walk)
     contact: {threshold: 0.9973, force_level: 5.0, min_force: 10.0, release_force: 5.0}  # P_C = P(F_C > 5 N)
   - name: gmo                   # baseline: momentum observer, f = (Jᵀ)⁺ r
     type: gmo

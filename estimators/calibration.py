@@ -30,6 +30,14 @@ What is computed, and how:
   over |q̇| (the step of the paper's Fig. 3): the split of the samples, sorted by speed, that
   maximises the Gaussian likelihood of the two variances; if the split explains too little
   (log-likelihood gain < ``min_gain``) the joint gets β = 0 and one variance.
+* **Correlation times** (``correlation_time``): the friction-model error is far from white at
+  standstill (a stuck joint's friction holds its value), so per joint and class the integrated
+  correlation time τ = T₀·Σ_k ρ_k is estimated by batch means — blocks of ``corr_block_s``
+  consecutive samples of one class, τ = L·T₀·mean(block mean²)/σ² (L samples a block), clipped
+  to [T₀, L·T₀]; it measures correlations up to the block length, the time scale a wrench
+  filter averages over. The estimators then use σ²·τ as the error's PSD. ``to_config`` writes
+  the standstill times (``Q_p_correlation_standstill_s``); the moving ones are reported, and
+  written only with ``to_config(moving_correlation=True)``.
 * **Friction refit** (optional): per joint, ``scipy.optimize.least_squares`` (soft-L1 loss) of
   eq. (15)'s four coefficients to τ̃_fric on samples with |q̇| ≥ ``refit_min_speed``; the error
   statistics are then computed with the refitted model.
@@ -197,6 +205,26 @@ def _change_point(speed: np.ndarray, e2: np.ndarray, min_fraction: float, min_sa
     return float(0.5 * (s[kk - 1] + s[kk])), float(v1[j]), float(v2[j])
 
 
+def correlation_time(err: np.ndarray, mask: np.ndarray, T0: float, variance: float, *,
+                     block_s: float = 0.1, min_blocks: int = 4) -> tuple[float, int]:
+    """(τ, blocks): integrated correlation time (s) of the zero-mean error ``err`` on the samples
+    where ``mask`` holds, by batch means over blocks of ``block_s`` inside each run of ``mask``
+    (see the module docstring); τ = T₀ (white) with fewer than ``min_blocks`` blocks."""
+    err = np.asarray(err, dtype=np.float64)
+    L = max(int(round(block_s / T0)), 1)
+    sq, nb = 0.0, 0
+    for a, b in _runs(np.asarray(mask, bool)):
+        k = (b - a) // L
+        if k:
+            m = err[a:a + k * L].reshape(k, L).mean(axis=1)
+            sq += float(np.sum(m * m))
+            nb += k
+    if nb < min_blocks or not variance > 0.0 or L == 1:
+        return float(T0), nb
+    tau = L * T0 * (sq / nb) / variance
+    return float(min(max(tau, T0), L * T0)), nb
+
+
 def refit_friction(dq: np.ndarray, tau_fric: np.ndarray, friction: FrictionModel, *,
                    min_speed: float = 0.005, f_scale: float | None = None) -> FrictionModel:
     """Least-squares refit of eq. (15) per joint to measured friction τ̃_fric (|q̇| ≥ min_speed)."""
@@ -220,6 +248,10 @@ def refit_friction(dq: np.ndarray, tau_fric: np.ndarray, friction: FrictionModel
     return FrictionModel(coeffs[:, 0], coeffs[:, 1], coeffs[:, 2], coeffs[:, 3], n=N)
 
 
+def _ms(a: np.ndarray, i: int) -> str:
+    return f"{a[i] * 1e3:.1f}" if a.size else "—"
+
+
 @dataclass
 class NoiseCalibration:
     """Calibrated noise parameters (per joint) and the friction model they refer to."""
@@ -236,10 +268,12 @@ class NoiseCalibration:
     n_standstill: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     n_moving: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     joint_names: tuple[str, ...] = ()
+    corr_standstill: np.ndarray = field(default_factory=lambda: np.zeros(0))   # s, τ below β
+    corr_moving: np.ndarray = field(default_factory=lambda: np.zeros(0))       # s, τ above β
 
-    def to_config(self) -> dict[str, Any]:
+    def to_config(self, moving_correlation: bool = False) -> dict[str, Any]:
         """A params fragment for the momentum estimators (plain lists and floats)."""
-        return {
+        out = {
             "friction": self.friction.to_params().model_dump(),
             "Q_qdot": [float(v) for v in self.Q_qdot],
             "Q_p_standstill": [float(v) for v in self.Q_p_standstill],
@@ -247,6 +281,11 @@ class NoiseCalibration:
             "beta": [float(v) for v in self.beta],
             "noise_sample_period_s": float(self.sample_period_s),
         }
+        if self.corr_standstill.size:
+            out["Q_p_correlation_standstill_s"] = [float(v) for v in self.corr_standstill]
+        if moving_correlation and self.corr_moving.size:
+            out["Q_p_correlation_moving_s"] = [float(v) for v in self.corr_moving]
+        return out
 
     def report(self) -> str:
         N = len(self.Q_qdot)
@@ -255,7 +294,8 @@ class NoiseCalibration:
             f"noise calibration, T0 = {self.sample_period_s * 1e3:.3f} ms"
             + (", friction refitted" if self.friction_refit else ""),
             f"{'joint':>10} {'σ_q̇ rad/s':>11} {'σ_still N·m':>12} {'σ_move N·m':>11} "
-            f"{'β rad/s':>9} {'n_still':>8} {'n_move':>8} {'mean_still':>11} {'mean_move':>10}",
+            f"{'β rad/s':>9} {'n_still':>8} {'n_move':>8} {'mean_still':>11} {'mean_move':>10}"
+            f" {'τ_still ms':>10} {'τ_move ms':>9}",
         ]
         for i in range(N):
             ms = self.mean_standstill[i] if self.mean_standstill.size else float("nan")
@@ -265,7 +305,7 @@ class NoiseCalibration:
             lines.append(
                 f"{names[i]:>10} {np.sqrt(self.Q_qdot[i]):11.3e} {np.sqrt(self.Q_p_standstill[i]):12.4f} "
                 f"{np.sqrt(self.Q_p_moving[i]):11.4f} {self.beta[i]:9.4f} {ns:8d} {nm:8d} "
-                f"{ms:11.4f} {mm:10.4f}")
+                f"{ms:11.4f} {mm:10.4f} {_ms(self.corr_standstill, i):>10} {_ms(self.corr_moving, i):>9}")
         f = self.friction
         lines.append("friction (eq. 15): " + ", ".join(
             f"{k} = [{', '.join(f'{v:.4g}' for v in getattr(f, k))}]" for k in ("c_C", "c_S", "v_S", "c_V")))
@@ -288,6 +328,7 @@ def calibrate(
     qdot_method: str = "highpass",
     qdot_mask: np.ndarray | None = None,
     joint_names: Sequence[str] = (),
+    corr_block_s: float = 0.1,
 ) -> NoiseCalibration:
     """Q_q̇, σ²_standstill, σ²_moving, β (and optionally the friction model) from free motion."""
     t = np.asarray(t, dtype=np.float64)
@@ -315,6 +356,7 @@ def calibrate(
     out_beta, v_st, v_mv = np.zeros(N), np.zeros(N), np.zeros(N)
     m_st, m_mv = np.zeros(N), np.zeros(N)
     n_st, n_mv = np.zeros(N, int), np.zeros(N, int)
+    tau_st, tau_mv = np.zeros(N), np.zeros(N)
     for i in range(N):
         out_beta[i], v_st[i], v_mv[i] = two_level_variance(speed[:, i], err[:, i], beta=betas[i],
                                                            noise=ddq_noise[keep, i])
@@ -322,5 +364,7 @@ def calibrate(
         n_st[i], n_mv[i] = int(still.sum()), int((~still).sum())
         m_st[i] = err[still, i].mean() if n_st[i] else 0.0
         m_mv[i] = err[~still, i].mean() if n_mv[i] else 0.0
+        tau_st[i], _ = correlation_time(err[:, i], still, T0, v_st[i], block_s=corr_block_s)
+        tau_mv[i], _ = correlation_time(err[:, i], ~still, T0, v_mv[i], block_s=corr_block_s)
     return NoiseCalibration(Q_qdot, v_st, v_mv, out_beta, T0, friction, refit, m_st, m_mv,
-                            n_st, n_mv, tuple(joint_names))
+                            n_st, n_mv, tuple(joint_names), tau_st, tau_mv)

@@ -23,6 +23,14 @@ variances of *samples* as identified at the sampling period T₀ = ``noise_sampl
 Treated as white noise, their power spectral densities are T₀ times these (the continuous
 Q_c,p in (N·m)²·s, R_c = T₀·M Q_q̇ Mᵀ in (N·m·s)²·s), so that the discrete covariances of the
 paper's eq. (11) (T·Q_c,p and R_c/T) equal the identified sample variances at T = T₀.
+
+The friction-model error is not white where a joint sticks: at standstill the friction takes
+whatever value inside the stiction band holds the joint, and keeps it (the paper's remark on
+Fig. 3). A filter that takes its sample variance for white noise at T₀ averages it down over
+its own time constant and trusts a stuck joint far too much. ``Q_p_correlation_standstill_s`` /
+``Q_p_correlation_moving_s`` (integrated correlation times τ = T₀·Σ_k ρ_k over all lags, from
+``calibration.correlation_time``) make the PSD σ²·τ — the low-frequency level of the coloured
+error, which is what a filter that averages over ≫ τ sees; None keeps τ = T₀ (white).
 """
 from __future__ import annotations
 
@@ -262,6 +270,10 @@ class MomentumParams(BaseModel):
     Q_p_moving: PosPerJoint = 0.01              # (N·m)², friction-model error variance, |q̇| ≥ β
     beta: NonNegPerJoint = 0.02                 # rad/s, standstill/moving switch, eq. (16)
     noise_sample_period_s: PositiveFloat | None = None   # s, T₀ of the variances; None: cycle period
+    # s, per joint: integrated correlation time τ of the friction-model error below / above β;
+    # its PSD is σ²·τ instead of σ²·T₀ (None: white, τ = T₀). See the module docstring.
+    Q_p_correlation_standstill_s: PosPerJoint | None = None
+    Q_p_correlation_moving_s: PosPerJoint | None = None
     reset_after_s: PositiveFloat = 0.5          # s, forget the state after this long invalid
     contact: ContactParams = Field(default_factory=ContactParams)
 
@@ -306,8 +318,11 @@ class MomentumEstimator(Estimator):
         friction = FrictionModel.from_params(params.friction, N)
         self.terms = MomentumTerms(model, params.tcp_frame, n_ext, friction, input_index)
         self.Q_qdot = per_joint(params.Q_qdot, N, "Q_qdot")
-        self.Q_p_standstill = per_joint(params.Q_p_standstill, N, "Q_p_standstill")
-        self.Q_p_moving = per_joint(params.Q_p_moving, N, "Q_p_moving")
+        # σ² scaled by τ/T₀, so that T₀·σ² (the PSD the filters use) is σ²·τ
+        self.Q_p_standstill = per_joint(params.Q_p_standstill, N, "Q_p_standstill") * self._corr(
+            params.Q_p_correlation_standstill_s, N, "Q_p_correlation_standstill_s")
+        self.Q_p_moving = per_joint(params.Q_p_moving, N, "Q_p_moving") * self._corr(
+            params.Q_p_correlation_moving_s, N, "Q_p_correlation_moving_s")
         self.beta = per_joint(params.beta, N, "beta")
         self.detector = ContactDetector.from_params(params.contact)
         # shared workspace
@@ -323,6 +338,10 @@ class MomentumEstimator(Estimator):
         self.n_resets = 0
         self.n_reanchors = 0
         self.n_repeated = 0
+
+    def _corr(self, tau: Any, N: int, name: str) -> np.ndarray:
+        """τ/T₀ per joint (1 for white noise)."""
+        return np.ones(N) if tau is None else per_joint(tau, N, name) / self.T0
 
     @classmethod
     def from_config(cls, name: str, params: Any, setup: SetupContext) -> "MomentumEstimator":

@@ -32,6 +32,7 @@ for the SPEC §6 figures (step times on simulated arm7 data, closed form vs expm
 """
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, ClassVar, Union
 
 import numpy as np
@@ -52,12 +53,17 @@ PosPerExt = Union[PositiveFloat, Annotated[list[PositiveFloat], Field(min_length
 # ------------------------------------------------------------------------------------------------
 # Discretization (11)
 # ------------------------------------------------------------------------------------------------
-def continuous_model(JT: np.ndarray, Qc_p: np.ndarray, Qc_f: np.ndarray, s: float = 1.0):
-    """(A_c, B_c, Q_c) of eqs. (7)–(8) for Jᵀ (N×n); Q's as diagonals (1-D) or matrices."""
+def continuous_model(JT: np.ndarray, Qc_p: np.ndarray, Qc_f: np.ndarray, s: float = 1.0,
+                     a: float = 0.0):
+    """(A_c, B_c, Q_c) of eqs. (7)–(8) for Jᵀ (N×n); Q's as diagonals (1-D) or matrices.
+
+    ``a`` > 0 replaces the wrench random walk (6) by the first-order Gauss–Markov model
+    ḟ = −a·f + w_f (``gauss_markov_coefficients``)."""
     N, n = JT.shape
     D = N + n
     A_c = np.zeros((D, D))
     A_c[:N, N:] = s * JT                                                                   # (7)
+    A_c[N:, N:] = -a * np.eye(n)
     B_c = np.zeros((D, N))
     B_c[:N, :] = np.eye(N)
     Q_c = np.zeros((D, D))                                                                 # (8)
@@ -84,6 +90,30 @@ def discretize_expm(A_c: np.ndarray, B_c: np.ndarray, Q_c: np.ndarray, T: float)
     return A_k, B_k, Q_k
 
 
+def gauss_markov_coefficients(a: float, T: float) -> tuple[float, float, float, float, float]:
+    """(g₁, e, c₁, c₂, c₃) of the discretization over T of ḟ = −a·f + w_f coupled into ṗ by Jᵀ.
+
+    With e^{A_c t} = [[I, s·φ(t)·Jᵀ], [0, ε(t)·I]], ε(t) = e^{−at}, φ(t) = (1 − e^{−at})/a:
+    A_k = [[I, s·g₁·Jᵀ], [0, e·I]] with g₁ = φ(T), e = ε(T), and Q_k = ∫₀ᵀ e^{A_c t} Q_c e^{A_cᵀ t} dt
+    has the blocks T·Q_c,p + c₃·Jᵀ Q_c,f J, s·c₂·Jᵀ Q_c,f, c₁·Q_c,f with c₁ = ∫ε², c₂ = ∫φε,
+    c₃ = ∫φ². a = 0 gives the random walk's (T, 1, T, T²/2, T³/3). For aT < 10⁻³ the series
+    (three terms) replaces the closed form, whose c₃ loses digits to cancellation there.
+    """
+    x = a * T
+    if x < 1e-3:
+        T2 = T * T
+        g1 = T * (1.0 - 0.5 * x + x * x / 6.0)
+        c1 = T * (1.0 - x + 2.0 * x * x / 3.0)
+        c2 = T2 * (0.5 - 0.5 * x + 7.0 * x * x / 24.0)
+        c3 = T2 * T * (1.0 / 3.0 - 0.25 * x + 7.0 * x * x / 60.0)
+        return g1, math.exp(-x), c1, c2, c3
+    g1 = -math.expm1(-x) / a
+    c1 = -math.expm1(-2.0 * x) / (2.0 * a)
+    c2 = (g1 - c1) / a
+    c3 = (T - 2.0 * g1 + c1) / (a * a)
+    return g1, math.exp(-x), c1, c2, c3
+
+
 class ClosedFormDiscretization:
     """A_k and Q_k of eq. (11) in closed form, written into preallocated arrays.
 
@@ -107,11 +137,18 @@ class ClosedFormDiscretization:
     ``JT`` is the workspace view of Jᵀ inside L (kept as Lᵀ, so that every product has
     contiguous operands): a caller that writes Jᵀ there (the Kalman filter stores the previous
     sample's Jacobian in it) saves the copy.
+
+    ``a`` > 0 (1/s): Gauss–Markov wrench ḟ = −a·f + w_f instead of the random walk (6); then
+    [T, T², T³] become [c₁, 2c₂, 3c₃] and Γ's blocks s·g₁·I and e·I
+    (``gauss_markov_coefficients``), and the cost is the same plus a few scalar exp calls.
     """
 
-    def __init__(self, N: int, n: int):
+    def __init__(self, N: int, n: int, a: float = 0.0):
         D, Dp = N + n, N + 2 * n
         self.N, self.n, self.D = N, n, D
+        if not (a >= 0.0 and math.isfinite(a)):
+            raise ValueError("Gauss–Markov rate a must be finite and >= 0")
+        self.a = float(a)
         self._LT = LT = np.zeros((Dp, D))                # Lᵀ = [[I_N, 0], [J, 0], [0, I_n]]
         LT[:N, :N] = np.eye(N)
         LT[N + n:, N:] = np.eye(n)
@@ -121,6 +158,7 @@ class ClosedFormDiscretization:
         GT[:N, :N] = np.eye(N)
         GT[N:, N + n:] = np.eye(n)
         self._GT_sT = GT.reshape(-1)[N * (Dp + 1):N * (Dp + 1) + n * (Dp + 1):Dp + 1]
+        self._GT_e = GT.reshape(-1)[N * (Dp + 1) + n:N * (Dp + 1) + n + n * (Dp + 1):Dp + 1]   # e·I
         self._W_diag_p = W.reshape(-1)[:N * (Dp + 1):Dp + 1]  # T·Q_c,p entries of Ω
         self._W_f = W[N:].reshape(-1)                    # rows of the Q_c,f entries (a view)
         self._W_stack = np.zeros((3, n * 2 * Dp))        # Ω[N:] = T·Ω₁ + T²·Ω₂ + T³·Ω₃
@@ -178,37 +216,50 @@ class ClosedFormDiscretization:
             if (s != self._s or type(Qc_f) is not np.ndarray or not Qc_f.flags.writeable
                     or Qc_f.tolist() != self._qf_key):   # (a writeable array: compare values)
                 self._set_qf(Qc_f, s)
-        T2 = T * T
-        tp[0] = T
-        tp[1] = T2
-        tp[2] = T2 * T
+        a = self.a
+        if a == 0.0:                                     # random walk (6)
+            T2 = T * T
+            tp[0] = T
+            tp[1] = T2
+            tp[2] = T2 * T
+            GT_sT_fill(s * T)                            # Γ
+        else:                                            # Gauss–Markov wrench
+            g1, e, c1, c2, c3 = gauss_markov_coefficients(a, T)
+            tp[0] = c1
+            tp[1] = 2.0 * c2
+            tp[2] = 3.0 * c3
+            GT_sT_fill(s * g1)
+            self._GT_e.fill(e)
         tp_dot(W_stack, W_f)                             # Ω without its Q_c,p block
         Ta[()] = T
         _multiply(Qc_p, Ta, W_diag_p)                    # … and with it
-        GT_sT_fill(s * T)                                # Γ
         WG_dot(LT, Z)                                    # [Ω Lᵀ; Γᵀ Lᵀ] = [Ω Lᵀ; A_kᵀ]
         L_dot(WLT, Q)                                    # Q_k = L Ω Lᵀ
         return A, Q
 
 
 def discretize_closed_form(JT: np.ndarray, Qc_p: np.ndarray, Qc_f: np.ndarray, T: float,
-                           s: float = 1.0):
-    """(A_k, B_k, Q_k) of eq. (11) in closed form (A_c² = 0). Q's as diagonals or matrices."""
+                           s: float = 1.0, a: float = 0.0):
+    """(A_k, B_k, Q_k) of eq. (11) in closed form (A_c² = 0 for the random walk; a > 0: the
+    Gauss–Markov wrench, ``gauss_markov_coefficients``). Q's as diagonals or matrices."""
     N, n = JT.shape
     D = N + n
     A = np.eye(D)
     Q = np.zeros((D, D))
     if np.ndim(Qc_p) == 1 and np.ndim(Qc_f) == 1:
-        disc = ClosedFormDiscretization(N, n)
+        disc = ClosedFormDiscretization(N, n, a)
         A, Q = disc(JT, np.asarray(Qc_p, float), np.asarray(Qc_f, float), T, s)
+        A, Q = A.copy(), Q.copy()
     else:
         Qp = np.diag(Qc_p) if np.ndim(Qc_p) == 1 else np.asarray(Qc_p, float)
         Qf = np.diag(Qc_f) if np.ndim(Qc_f) == 1 else np.asarray(Qc_f, float)
-        A[:N, N:] = s * T * JT
-        Q[:N, :N] = T * Qp + (T ** 3 / 3.0) * JT @ Qf @ JT.T
-        Q[:N, N:] = s * (T ** 2 / 2.0) * JT @ Qf
+        g1, e, c1, c2, c3 = gauss_markov_coefficients(a, T)
+        A[:N, N:] = s * g1 * JT
+        A[N:, N:] = e * np.eye(n)
+        Q[:N, :N] = T * Qp + c3 * JT @ Qf @ JT.T
+        Q[:N, N:] = s * c2 * JT @ Qf
         Q[N:, :N] = Q[:N, N:].T
-        Q[N:, N:] = T * Qf
+        Q[N:, N:] = c1 * Qf
     B = np.zeros((D, N))
     B[:N, :] = T * np.eye(N)
     return A, B, Q
@@ -223,6 +274,11 @@ class KalmanParams(MomentumParams):
     # Q_c,f (6): PSD of the wrench random walk, N²/s for forces, (N·m)²/s for torques; the one
     # tuning knob (larger: faster, noisier). Scalar, n_ext values, or 6 (first 3 used if point contact).
     Q_f: PosPerExt = [100.0, 100.0, 100.0, 1.0, 1.0, 1.0]
+    # s; None: the wrench is a random walk, ḟ = w_f (eq. 6). A time constant τ_f: first-order
+    # Gauss–Markov wrench ḟ = −f/τ_f + w_f (the "dynamic model of a non-constant wrench" the
+    # paper allows in place of (6)): f̂ relaxes towards 0 with τ_f where the joints do not see
+    # it, and its stationary covariance is Q_f·τ_f/2. See docs/estimators.md for the bias.
+    wrench_time_constant_s: PositiveFloat | None = None
     # initial covariance of f: N², (N·m)²
     P0_f: PosPerExt = [100.0, 100.0, 100.0, 4.0, 4.0, 4.0]
 
@@ -257,7 +313,9 @@ class KalmanWrenchEstimator(MomentumEstimator):
         self._xw = np.zeros(2 * D)            # [x̂; T·u; 0]: x⁻ = [A_k | I] · this
         self.x = self._xw[:D]                 # x̂ = [p̂; f̂]
         self.P = np.zeros((D, D))
-        self.discretize = ClosedFormDiscretization(N, n)   # holds A_k, Q_k
+        tau_f = params.wrench_time_constant_s
+        self.wrench_rate = 0.0 if tau_f is None else 1.0 / float(tau_f)     # a of ḟ = −a·f + w_f
+        self.discretize = ClosedFormDiscretization(N, n, self.wrench_rate)   # holds A_k, Q_k
         self.JT_prev = self.discretize.JT     # the previous Jᵀ is kept in the discretization's workspace
         self.R = np.zeros((N, N))             # R_k
         self.S = np.zeros((N, N))             # innovation covariance (overwritten by its Cholesky factor)

@@ -15,11 +15,12 @@ import pytest
 from pydantic import ValidationError
 
 from gatewayd.estimators.base import ON_ROBOT, SetupContext
-from gatewayd.estimators.calibration import calibrate, two_level_variance
+from gatewayd.estimators.calibration import calibrate, correlation_time, two_level_variance
 from gatewayd.estimators.dynamics import MomentumTerms, input_index_for
 from gatewayd.estimators.friction import (FrictionModel, FrictionParams, friction_torque,
                                           speed_dependent_variance)
-from gatewayd.estimators.kalman import (KalmanParams, KalmanWrenchEstimator,
+from gatewayd.estimators.kalman import (ClosedFormDiscretization, KalmanParams, KalmanWrenchEstimator,
+                                        gauss_markov_coefficients,
                                         MomentumObserverEstimator, MomentumObserverParams,
                                         WeightedMomentumObserverEstimator, continuous_model,
                                         discretize_closed_form, discretize_expm)
@@ -499,7 +500,12 @@ def test_calibration_recovers_noise_levels(arm):
     np.testing.assert_allclose(cal2.friction.c_V, 0.5, rtol=0.15)
     np.testing.assert_allclose(cal2.Q_p_moving, v_mv, rtol=0.15)
 
+    # white injected noise: correlation times of a few T₀ against the 100 ms blocks (the smoothed
+    # q̈ of eq. 14 leaves small smooth residuals; the Coulomb flips at standstill add more)
+    assert np.all(cal.corr_moving < 6 * T_S) and np.all(cal.corr_standstill < 0.1)
     cfg = cal2.to_config()
+    assert len(cfg["Q_p_correlation_standstill_s"]) == N and "Q_p_correlation_moving_s" not in cfg
+    assert len(cal2.to_config(moving_correlation=True)["Q_p_correlation_moving_s"]) == N
     params = KalmanParams(**cfg)                         # the fragment fits the params model
     assert params.noise_sample_period_s == pytest.approx(T_S)
     assert "β rad/s" in cal2.report() and "refitted" in cal2.report()
@@ -514,3 +520,92 @@ def test_two_level_variance_change_point():
     assert v_st == pytest.approx(1.0, rel=0.05) and v_mv == pytest.approx(0.04, rel=0.05)
     beta0, a, b = two_level_variance(speed, rng.normal(size=speed.size))
     assert beta0 == 0.0 and a == b                        # no speed dependence found
+
+
+# --------------------------------------------------------------------------------------------
+# Gauss–Markov wrench model (ḟ = −f/τ_f + w_f) and coloured friction-model error
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("a, T", [(0.3, 1e-3), (0.9, 1e-3), (5.0, 1e-3), (20.0, 2e-3), (300.0, 1e-3),
+                                  (20.0, 2e-4)])
+def test_gauss_markov_closed_form_matches_van_loan(a, T):
+    rng = np.random.default_rng(int(a * 10))
+    JT = rng.normal(size=(7, 6))
+    Qc_p = rng.uniform(1e-5, 1e-1, 7)
+    Qc_f = rng.uniform(1e-2, 1e2, 6)
+    for s in (1.0, -1.0):
+        A1, B1, Q1 = discretize_closed_form(JT, Qc_p, Qc_f, T, s, a)
+        A2, B2, Q2 = discretize_expm(*continuous_model(JT, Qc_p, Qc_f, s, a), T)
+        assert np.abs(A1 - A2).max() < 1e-12
+        assert np.abs(B1 - B2).max() < 1e-12 * T
+        assert np.abs(Q1 - Q2).max() < 1e-9 * np.abs(Q2).max()
+        # the full-matrix branch of discretize_closed_form agrees too
+        A3, _, Q3 = discretize_closed_form(JT, np.diag(Qc_p), np.diag(Qc_f), T, s, a)
+        assert np.abs(A3 - A2).max() < 1e-12 and np.abs(Q3 - Q2).max() < 1e-9 * np.abs(Q2).max()
+
+
+def test_gauss_markov_coefficients_limits():
+    T = 1e-3
+    g1, e, c1, c2, c3 = gauss_markov_coefficients(0.0, T)
+    assert (g1, e, c1) == (pytest.approx(T), 1.0, pytest.approx(T))
+    assert c2 == pytest.approx(T * T / 2) and c3 == pytest.approx(T ** 3 / 3)
+    # both sides of the series / closed-form switch (aT = 1e-3) agree
+    lo = np.array(gauss_markov_coefficients(0.999, T))
+    hi = np.array(gauss_markov_coefficients(1.001, T))
+    np.testing.assert_allclose(lo, hi, rtol=5e-3)
+
+
+def test_gauss_markov_stationary_covariance():
+    """Without information on f, P_f of the Gauss–Markov model settles at Q_f·τ_f/2."""
+    tau_f, T = 0.05, 1e-3
+    Qf = np.array([200.0, 200.0, 200.0, 1.0, 1.0, 1.0])
+    disc = ClosedFormDiscretization(7, 6, 1.0 / tau_f)
+    A, Q = disc(np.zeros((7, 6)), np.full(7, 1e-3), Qf, T)
+    P = np.zeros((13, 13))
+    for _ in range(2000):
+        P = A @ P @ A.T + Q
+    np.testing.assert_allclose(np.diag(P)[7:], Qf * tau_f / 2, rtol=1e-6)
+
+
+def test_gauss_markov_kalman_tracks_constant_wrench(arm, moving_sim):
+    """Stationary std Q_f·τ_f/2 ≫ |f|: f̂ converges close to f (shrunk towards 0 by the
+    prior, never past it); a short τ_f shrinks it more."""
+    err = {}
+    for tau_f in (1.0, 0.01):
+        est = make(KalmanWrenchEstimator, arm, Q_f=[100.0] * 3 + [4.0] * 3, wrench_time_constant_s=tau_f)
+        assert est.wrench_rate == pytest.approx(1.0 / tau_f)
+        f_hat = means(run(est, moving_sim))[-500:].mean(axis=0)
+        err[tau_f] = np.linalg.norm(f_hat - F_TRUE) / np.linalg.norm(F_TRUE)
+        assert f_hat @ F_TRUE / (F_TRUE @ F_TRUE) < 1.0 + 1e-3
+    assert err[1.0] < 0.03
+    assert err[0.01] > err[1.0]
+    with pytest.raises(ValidationError):
+        KalmanParams(wrench_time_constant_s=0.0)
+
+
+def test_correlation_time_scales_the_process_noise(arm):
+    est = make(KalmanWrenchEstimator, arm, Q_p_correlation_standstill_s=0.02,
+               Q_p_correlation_moving_s=[0.001, 0.002, 0.001, 0.001, 0.001, 0.001, 0.001])
+    np.testing.assert_allclose(est.Q_p_standstill, NOISE["Q_p_standstill"] * 20.0)
+    np.testing.assert_allclose(est.Q_p_moving, NOISE["Q_p_moving"] * np.array([1, 2, 1, 1, 1, 1, 1]))
+    white = make(KalmanWrenchEstimator, arm)
+    np.testing.assert_allclose(white.Q_p_standstill, NOISE["Q_p_standstill"])
+
+
+def test_correlation_time_of_ar1_and_white_noise():
+    """Batch means give τ = T₀(1 + ρ)/(1 − ρ) for an AR(1) error, T₀ for white noise."""
+    rng = np.random.default_rng(3)
+    T0, rho, K = 1e-3, 0.9, 400_000
+    w = rng.normal(size=K)
+    x = np.empty(K)
+    x[0] = w[0]
+    for k in range(1, K):
+        x[k] = rho * x[k - 1] + math.sqrt(1 - rho * rho) * w[k]
+    mask = np.ones(K, bool)
+    mask[::5000] = False                               # runs of the class, as in real data
+    tau, nb = correlation_time(x, mask, T0, float(np.mean(x * x)), block_s=0.2)
+    assert nb > 1000
+    assert tau == pytest.approx(T0 * (1 + rho) / (1 - rho), rel=0.1)
+    tau_w, _ = correlation_time(w, mask, T0, float(np.mean(w * w)), block_s=0.2)
+    assert tau_w == pytest.approx(T0, rel=0.1)
+    # too few blocks: white
+    assert correlation_time(x[:300], np.ones(300, bool), T0, 1.0, block_s=0.2)[0] == T0
