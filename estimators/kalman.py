@@ -149,6 +149,7 @@ class ClosedFormDiscretization:
         if not (a >= 0.0 and math.isfinite(a)):
             raise ValueError("Gauss–Markov rate a must be finite and >= 0")
         self.a = float(a)
+        self._T_gm, self._s_gm = math.nan, math.nan      # T, s that tp and Γ were filled for (a > 0)
         self._LT = LT = np.zeros((Dp, D))                # Lᵀ = [[I_N, 0], [J, 0], [0, I_n]]
         LT[:N, :N] = np.eye(N)
         LT[N + n:, N:] = np.eye(n)
@@ -223,13 +224,14 @@ class ClosedFormDiscretization:
             tp[1] = T2
             tp[2] = T2 * T
             GT_sT_fill(s * T)                            # Γ
-        else:                                            # Gauss–Markov wrench
+        elif T != self._T_gm or s != self._s_gm:        # Gauss–Markov wrench (T rarely changes)
             g1, e, c1, c2, c3 = gauss_markov_coefficients(a, T)
             tp[0] = c1
             tp[1] = 2.0 * c2
             tp[2] = 3.0 * c3
             GT_sT_fill(s * g1)
             self._GT_e.fill(e)
+            self._T_gm, self._s_gm = T, s
         tp_dot(W_stack, W_f)                             # Ω without its Q_c,p block
         Ta[()] = T
         _multiply(Qc_p, Ta, W_diag_p)                    # … and with it
@@ -386,7 +388,10 @@ class KalmanWrenchEstimator(MomentumEstimator):
         self.P[:N, :] = 0.0
         self.P[N:, :N] = 0.0
         self.P[:N, :N] = self._measurement_cov(self.T0, self.R)
-        self.P[N:, N:].flat[:: self.n_ext + 1] += T * self.Qc_f
+        _, e, c1, _, _ = gauss_markov_coefficients(self.wrench_rate, T)   # random walk: e = 1, c1 = T
+        self.x[N:] *= e
+        self.P[N:, N:] *= e * e
+        self.P[N:, N:].flat[:: self.n_ext + 1] += c1 * self.Qc_f
 
     def _advance(self, T: float) -> dict[str, Any]:
         (x, P, t1, xw, Tu, xm, xm_p, Ta, dx, sigma2_prev, qc_p, T0, u_prev, JT_prev, Qc_f,

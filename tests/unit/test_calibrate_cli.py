@@ -58,6 +58,9 @@ def test_calibrate_writes_a_valid_fragment(tmp_path):
     sq = np.sqrt(params.Q_qdot)
     assert np.all(sq > 5e-4) and np.all(sq < 2e-2), sq
     assert np.all(np.asarray(params.Q_p_standstill) > 0) and np.all(np.asarray(params.Q_p_moving) > 0)
+    # the standstill correlation times: between T₀ (white) and the 100 ms batch-means block
+    tau = np.asarray(params.Q_p_correlation_standstill_s)
+    assert tau.shape == (7,) and np.all((tau >= 1e-3) & (tau <= 0.1)), tau
     # the committed arm7 values were calibrated the same way on the same simulated robot
     ref = load_settings(CONFIG / "arm7.yaml").estimators[0].params
     ratio = np.asarray(params.Q_qdot) / np.asarray(ref.Q_qdot)

@@ -609,3 +609,18 @@ def test_correlation_time_of_ar1_and_white_noise():
     assert tau_w == pytest.approx(T0, rel=0.1)
     # too few blocks: white
     assert correlation_time(x[:300], np.ones(300, bool), T0, 1.0, block_s=0.2)[0] == T0
+
+
+def test_gauss_markov_reanchor_propagates_the_wrench_model(arm, moving_sim):
+    """Across a gap the wrench estimate and its covariance follow ḟ = −f/τ_f + w_f (e, c₁), not
+    the random walk's P + T·Q_f."""
+    est = make(KalmanWrenchEstimator, arm, Q_f=[100.0] * 3 + [4.0] * 3, wrench_time_constant_s=0.05)
+    run(est, SimpleNamespace(t=moving_sim.t[:1000], q=moving_sim.q, dq=moving_sim.dq, tau=moving_sim.tau))
+    f0, P0 = est.x[7:].copy(), est.P[7:, 7:].copy()
+    T = 5e-3
+    est.terms.load_joints({"q": moving_sim.q[1000], "dq": moving_sim.dq[1000], "tau": moving_sim.tau[1000]})
+    est.terms.compute()
+    est._reanchor(T)
+    _, e, c1, _, _ = gauss_markov_coefficients(20.0, T)
+    np.testing.assert_allclose(est.x[7:], e * f0)
+    np.testing.assert_allclose(est.P[7:, 7:], e * e * P0 + np.diag(c1 * est.Qc_f), rtol=1e-12)
