@@ -25,6 +25,11 @@ _chan = itertools.count()
 def rig():
     s = load_settings(CONFIG / "arm7.yaml")
     s.estimators = []            # drive faults only (estimators are covered elsewhere)
+    # The in-process simulator shares two cores with the daemon and the test: on a loaded CI machine
+    # it misses 5 ms of 1 kHz cycles now and then, which is a real "stale" but not what these tests
+    # are about (NMT, heartbeat, EMCY, malformed frames). Staleness itself: tests/unit/test_cia402_decode.py.
+    drives = s.sources[0]
+    drives.params = drives.params.model_copy(update={"max_age_ms": 100.0})
     channel = f"faults-{time.time_ns()}-{next(_chan)}"
     virtual = lambda name, cfg: can.Bus(interface="virtual", channel=channel)  # noqa: E731
     samples: list[dict] = []
@@ -83,7 +88,7 @@ def test_nmt_stop_of_one_drive_and_restart(rig):
     rig.tool.send(can.Message(arbitration_id=0x000, data=[0x02, 3], is_extended_id=False))
     h = rig.wait(lambda h: _node(h, "joint3")["state"] == "error", 1.0, "joint3 error")
     assert _node(h, "joint3")["nmt"] == "stopped" or "stale" in _node(h, "joint3")["problems"]
-    assert _node(h, "joint2")["state"] == "ok"
+    assert _node(h, "joint2")["state"] == "ok", _node(h, "joint2")
     n = len(rig.samples)
     time.sleep(0.1)
     late = rig.samples[n:]
@@ -105,7 +110,7 @@ def test_malformed_frames_are_counted_and_skipped(rig):
         rig.tool.send(m)
     h = rig.wait(lambda h: h["sources"]["drives"]["counters"]["malformed"] >= before + len(bad), 2,
                  "malformed counted")
-    assert h["state"] == "ok"
+    assert h["state"] == "ok", h["sources"]["drives"]
     time.sleep(0.05)
     assert rig.samples[-1]["valid"]
     assert all(abs(q) < 4 for q in rig.samples[-1]["q"])   # no garbage reached the state

@@ -126,3 +126,18 @@ def test_wrong_length_frames_are_counted_not_decoded():
     port.feed(0x181, b"\x01\x02", 1.0)
     port.feed(0x181, b"\x00" * 9, 1.0)
     assert drv.malformed == 2 and not marks and drv.raw[0] is None
+
+
+def test_sample_older_than_max_age_is_stale_in_health_and_block():
+    drv, port, (blk,), store, _ = make([EPOS, ELMO], max_age_ms=5)
+    port.feed(0x181, struct.pack("<ii", 0, 0), 10.0)
+    port.feed(0x182, struct.pack("<ihH", 0, 0, 0x0237), 10.0)
+    drv.update([blk], 10.001)
+    h = drv.health(10.004)
+    assert h["state"] == "ok" and all(n["problems"] == [] for n in h["nodes"].values())
+    port.feed(0x181, struct.pack("<ii", 0, 0), 10.005)        # j2 (Elmo) falls silent
+    drv.update([blk], 10.0055)
+    h = drv.health(10.0062)                                   # j2 is 6.2 ms old > 5 ms
+    assert h["nodes"]["j1"]["problems"] == [] and h["nodes"]["j2"]["problems"] == ["stale"]
+    assert h["state"] == "error" and h["nodes"]["j2"]["age_s"] == pytest.approx(6.2e-3)
+    assert store.groups["joints"].fresh(10.0062).tolist() == [True, False]   # the sample's valid_mask
