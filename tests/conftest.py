@@ -143,6 +143,22 @@ class Collector:
             time.sleep(0.05)
         raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
+    def healthy(self, timeout: float = 3.0, part=lambda h: h) -> dict:
+        """The first ``/health`` (or the ``part`` of it) in state ok received from now on.
+
+        A single message can be a real, momentary "stale" on a loaded 2-core CI machine (a 1 kHz
+        sample 5 ms late); a daemon that stays unhealthy still fails, with the last message shown.
+        """
+        since = time.time()
+        deadline = since + timeout
+        while time.time() < deadline:
+            for h in self.of("/health", since=since):
+                if part(h)["state"] == "ok":
+                    return h
+            time.sleep(0.05)
+        last = self.of("/health")
+        raise AssertionError(f"no healthy /health within {timeout} s; last: {last[-1] if last else None}")
+
     def query(self, key: str, timeout: float = 5.0) -> dict:
         from gatewayd import codec
         for _ in range(int(timeout / 0.5)):

@@ -85,8 +85,7 @@ def test_sim_and_run_over_virtual_can(tmp_path, mcast, zport, procs, collector, 
     assert pos_ok / n > 0.9, f"positions within quantization in {pos_ok}/{n} samples"
     assert tau_ok / n > 0.9, f"torques within quantization in {tau_ok}/{n} samples"
 
-    health = col.of("/health")[-1]
-    assert health["state"] == "ok", health
+    health = col.healthy()
     assert health["sources"]["drives"]["counters"]["malformed"] == 0
 
     meta = col.query("gatewayd/arm7/meta")

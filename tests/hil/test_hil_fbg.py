@@ -50,7 +50,7 @@ def test_fbg_tip_force_over_two_processes(tmp_path, mcast, zport, procs, collect
     assert len(peaks["peaks"]) >= 3 and sum(len(c) for c in peaks["peaks"]) == 24   # 3 fibres × 8
     shape = col.of("/fbg/shape")[-1]
     assert abs(shape["s"][-1] - 0.21) < 1e-6 and len(shape["points"]) == len(shape["s"])
-    assert col.of("/health")[-1]["sources"]["fbg"]["state"] == "ok"
+    col.healthy(part=lambda h: h["sources"]["fbg"])
 
     sim.stop()          # the interrogator goes away (and the drives with it)
     t_stop = time.time()

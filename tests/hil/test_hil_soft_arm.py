@@ -44,8 +44,8 @@ def test_soft_arm_contacts_over_two_processes(tmp_path, mcast, zport, procs, col
     assert np.mean([w["contact"] for w in free]) < 0.15
     if strong:     # the contacts scenario pulls with 3-8 N: strong samples are not guaranteed
         assert np.mean([w["p_contact"] >= 0.99 for w in strong]) > 0.9
-    h = col.of("/health")[-1]
-    assert h["state"] == "ok" and h["sources"]["sensors"]["counters"]["malformed"] == 0, h
+    h = col.healthy()
+    assert h["sources"]["sensors"]["counters"]["malformed"] == 0, h
     pressures = col.of("/pressures")[-1]
     assert len(pressures["p"]) == 18 and all(90e3 < p < 420e3 for p in pressures["p"])
 
