@@ -44,6 +44,9 @@ Metric definitions (the first ``WARMUP_S`` of every run are left out):
   of the settled zero-wrench time (≥ 0.25 s after the last non-zero wrench) with the decision
   on, the wrench events with ‖F‖ ≥ 5 N during which it was ever on, and both figures for the
   bare 3σ rule without min_force (replayed offline with the same ContactDetector).
+* breakdown: the same squared errors per class of samples (free / contact away from wrench
+  jumps, the 0.3 s after a jump, joint 2, 4 or 6 below its β, all three moving), with each
+  class's share of the run time and of the summed squared torque error (classes overlap).
 * NEES = mean_k e_kᵀ Σ_k⁻¹ e_k, e = ŵ − w (6-D), Σ the estimator's wrench covariance;
   consistent ≈ 6.  NIS = mean νᵀS⁻¹ν of the Kalman innovation; consistent ≈ N = 7.
 
@@ -427,6 +430,39 @@ def evaluate(data_runs: list[dict], results: list[dict]) -> dict[str, Any]:
     return m
 
 
+JUMP_S = 0.3            # breakdown: samples this long after a jump of the true wrench are "transient"
+BREAKDOWN = ("free, settled", "contact, settled", f"≤ {JUMP_S:g} s after a jump",
+             "joint2 still", "joint4 still", "joint6 still", "joints 2, 4, 6 moving")
+
+
+def breakdown_masks(data: dict, beta: np.ndarray) -> dict[str, np.ndarray]:
+    """Sample classes of the error breakdown (all inside the kept samples).
+
+    A jump: the true wrench changes by > 2 N or > 0.2 N·m in one sample (step on- and offsets).
+    Still: |q̇| below the joint's β (the estimator's own standstill switch, eq. 16). arm7 is an
+    S-R-S arm: with joint 2, 4 or 6 still, the other six joints' Jᵀ is (nearly) singular.
+    """
+    keep = _keep(data)
+    F = data["f_true"]
+    dj = np.abs(np.diff(F, axis=0))
+    jump = np.zeros(F.shape[0], bool)
+    jump[1:] = (dj[:, :3].max(axis=1) > 2.0) | (dj[:, 3:].max(axis=1) > 0.2)
+    n = int(round(JUMP_S / DT))
+    trans = np.convolve(jump, np.ones(n), mode="full")[:F.shape[0]] > 0     # jump within the last n samples
+    contact = ~np.all(F == 0.0, axis=1)
+    still = np.abs(data["dq"]) < beta
+    m = [~contact & ~trans, contact & ~trans, trans, still[:, 1], still[:, 3], still[:, 5],
+         ~(still[:, 1] | still[:, 3] | still[:, 5])]
+    return {k: v & keep for k, v in zip(BREAKDOWN, m)}
+
+
+def breakdown_sums(data: dict, res: dict, beta: np.ndarray) -> dict[str, np.ndarray]:
+    """Per class: [samples, Σ‖e_F‖², Σ‖e_T‖²] of one run (summed over runs by the caller)."""
+    e = res["W"] - data["f_true"]
+    return {k: np.array([m.sum(), np.sum(e[m, :3] ** 2), np.sum(e[m, 3:] ** 2)])
+            for k, m in breakdown_masks(data, beta).items()}
+
+
 def score(kind: str, params: dict, runs: list[dict], setup: SetupContext) -> dict[str, float]:
     sums = []
     for d in runs:
@@ -680,14 +716,18 @@ def main(argv: list[str] | None = None) -> int:
     seeds, dur = plan["evaluation"]
     eval_runs = [simulate(s, dur, default_scenario, drives) for s in seeds]
     log(f"evaluation on {len(eval_runs)} held-out run(s), {sum(r['t'].size for r in eval_runs) * DT:g} s")
-    metrics, kf_times = {}, []
+    metrics, kf_times, parts = {}, [], {}
+    beta = np.asarray(base["beta"], float)
     for name, (kind, _) in ESTIMATORS.items():
         results = []
+        parts[name] = {k: np.zeros(3) for k in BREAKDOWN}
         for d in eval_runs:
             est = make_estimator(name, kind, tuned[name], setup)
             res = run_estimator(est, d, timing=(name == "kf"))
             if name == "kf":
                 kf_times.append(res["times"][10:])          # the first steps: warm-up
+            for k, v in breakdown_sums(d, res, beta).items():
+                parts[name][k] += v
             results.append(res)
         metrics[name] = evaluate(eval_runs, results)
         del results
@@ -735,6 +775,23 @@ def main(argv: list[str] | None = None) -> int:
     ]
     for r in rows:
         print(f"{r[0]:34s} {r[1]:>16s} {r[2]:>16s} {r[3]:>16s}")
+    print()
+    n_all = sum(d["t"][_keep(d)].size for d in eval_runs)
+    print("where the errors are (held-out; classes overlap): share of time, RMS per class, kf's improvement "
+          "over gmo,\nand each class's share of the summed squared torque error")
+    hdr = (f"{'class':26s} {'time':>5s} | {'kf F':>6s} {'gmo F':>6s} {'kf T':>6s} {'gmo T':>6s} | "
+           f"{'F imp':>6s} {'T imp':>6s} | {'kf ΣeT²':>7s} {'gmo ΣeT²':>8s}")
+    print(hdr)
+    print("-" * len(hdr))
+    for k in BREAKDOWN:
+        (n, kF, kT), (_, gF, gT) = parts["kf"][k], parts["gmo"][k]
+        if n == 0:
+            print(f"{k:26s} {0:5.2f} | (no samples)")
+            continue
+        print(f"{k:26s} {n / n_all:5.2f} | {math.sqrt(kF / n):6.3f} {math.sqrt(gF / n):6.3f} "
+              f"{math.sqrt(kT / n):6.3f} {math.sqrt(gT / n):6.3f} | {1 - math.sqrt(kF / gF):6.0%} "
+              f"{1 - math.sqrt(kT / gT):6.0%} | {kT / (kf['rms_T'] ** 2 * n_all):7.0%} "
+              f"{gT / (gmo['rms_T'] ** 2 * n_all):8.0%}")
     print()
     print("targets (SPEC §6)")
     checks = [
@@ -784,6 +841,10 @@ def main(argv: list[str] | None = None) -> int:
                 bool(disc["ratio_med"] >= TARGET_DISC_RATIO)),
         ]
         details = {n: {k: v for k, v in m.items()} for n, m in metrics.items()}
+        for n in ("kf", "gmo", "gmo_weighted"):
+            details[n]["breakdown"] = {k: {"samples": int(v[0]), "rms_F": math.sqrt(v[1] / v[0]) if v[0] else None,
+                                           "rms_T": math.sqrt(v[2] / v[0]) if v[0] else None}
+                                       for k, v in parts[n].items()}
         Path(args.json).write_text(json.dumps({
             "summary": summary, "metrics": details, "plan": plan, "sim": SIM_KW, "trajectory": TRAJ_KW,
             "tuned": {"Q_f": Q_f, "wrench_time_constant_s": tau_f, "K_O": K_O, "contact": {n: tuned[n]["contact"] for n in ESTIMATORS}},

@@ -1,0 +1,50 @@
+"""The error breakdown of bench/kalman_vs_gmo.py: its sample classes and sums (synthetic data)."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_spec = importlib.util.spec_from_file_location(
+    "kalman_vs_gmo", Path(__file__).resolve().parents[2] / "bench" / "kalman_vs_gmo.py")
+B = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(B)
+
+
+def _data():
+    n = 3000                                        # 3 s at 1 kHz
+    t = np.arange(n) * B.DT
+    F = np.zeros((n, 6))
+    F[1000:2000, 0] = 10.0                          # a 10 N step on at 1 s, off at 2 s
+    F[2500:, 5] = np.linspace(0.0, 0.1, n - 2500)   # a slow torque ramp: no jump
+    dq = np.full((n, 7), 0.5)
+    dq[:1500, 3] = 0.0                              # joint 4 still for the first 1.5 s
+    return {"t": t, "f_true": F, "dq": dq}
+
+
+def test_classes_follow_the_definitions():
+    d = _data()
+    m = B.breakdown_masks(d, np.full(7, 0.01))
+    keep = d["t"] > B.WARMUP_S
+    after = m[B.BREAKDOWN[2]]
+    assert after[1000:1300].all() and not after[1300:2000].any()          # 0.3 s after the onset
+    assert after[2000:2300].all() and not after[2300:].any()              # … and after the release
+    assert not m["contact, settled"][1000:1300].any() and m["contact, settled"][1300:2000].all()
+    assert m["contact, settled"][2501:].all()                             # the ramp is contact, not a jump
+    assert m["free, settled"][2300:2501].all() and not m["free, settled"][~keep].any()
+    assert m["joint4 still"].sum() == np.sum(keep[:1500])
+    assert not m["joint2 still"].any() and not m["joint6 still"].any()
+    assert (m["joints 2, 4, 6 moving"] == (keep & (np.arange(3000) >= 1500))).all()
+
+
+def test_sums_are_per_class_squared_errors():
+    d = _data()
+    W = d["f_true"].copy()
+    W[:, 1] += 2.0                                   # 2 N force error everywhere
+    W[:, 3] += 0.1                                   # 0.1 N m torque error everywhere
+    s = B.breakdown_sums(d, {"W": W}, np.full(7, 0.01))
+    for k, (n, sF, sT) in s.items():
+        assert sF == pytest.approx(4.0 * n) and sT == pytest.approx(0.01 * n)
+    assert s["free, settled"][0] + s["contact, settled"][0] + s[B.BREAKDOWN[2]][0] == np.sum(d["t"] > B.WARMUP_S)
