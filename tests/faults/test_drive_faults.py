@@ -150,9 +150,8 @@ def test_daemon_as_sync_producer_with_following_drives():
     rt.start()
     try:
         deadline = time.time() + 10
-        while time.time() < deadline and rt.health()["state"] != "ok":
+        while time.time() < deadline and (h := rt.health())["state"] != "ok":
             time.sleep(0.05)
-        h = rt.health()
         assert h["state"] == "ok", h["sources"]["drives"]
         time.sleep(0.5)
         assert rt.trigger.sync_count > 200          # our own SYNCs open the cycles
