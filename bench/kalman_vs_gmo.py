@@ -45,7 +45,7 @@ Metric definitions (the first ``WARMUP_S`` of every run are left out):
   on, the wrench events with ‖F‖ ≥ 5 N during which it was ever on, and both figures for the
   bare 3σ rule without min_force (replayed offline with the same ContactDetector).
 * breakdown: the same squared errors per class of samples (free / contact away from wrench
-  jumps, the 0.3 s after a jump, joint 2, 4 or 6 below its β, all three moving), with each
+  jumps, the 0.25 s after a jump or the end of a wrench, joint 2, 4 or 6 below its β, all three moving), with each
   class's share of the run time and of the summed squared torque error (classes overlap).
 * NEES = mean_k e_kᵀ Σ_k⁻¹ e_k, e = ŵ − w (6-D), Σ the estimator's wrench covariance;
   consistent ≈ 6.  NIS = mean νᵀS⁻¹ν of the Kalman innovation; consistent ≈ N = 7.
@@ -430,15 +430,17 @@ def evaluate(data_runs: list[dict], results: list[dict]) -> dict[str, Any]:
     return m
 
 
-JUMP_S = 0.3            # breakdown: samples this long after a jump of the true wrench are "transient"
-BREAKDOWN = ("free, settled", "contact, settled", f"≤ {JUMP_S:g} s after a jump",
+BREAKDOWN = ("free, settled", "contact, settled", f"< {SETTLE_S:g} s after a jump or end",
              "joint2 still", "joint4 still", "joint6 still", "joints 2, 4, 6 moving")
 
 
 def breakdown_masks(data: dict, beta: np.ndarray) -> dict[str, np.ndarray]:
     """Sample classes of the error breakdown (all inside the kept samples).
 
-    A jump: the true wrench changes by > 2 N or > 0.2 N·m in one sample (step on- and offsets).
+    "free, settled" is settled_free_mask (zero wrench, ≥ SETTLE_S after the last non-zero one);
+    "contact, settled": a wrench acts and it did not jump (> 2 N or > 0.2 N·m in one sample, i.e.
+    a step's onset) within the last SETTLE_S; the rest is transient (after a jump or the end of a
+    wrench), so the three partition the kept samples.
     Still: |q̇| below the joint's β (the estimator's own standstill switch, eq. 16). arm7 is an
     S-R-S arm: with joint 2, 4 or 6 still, the other six joints' Jᵀ is (nearly) singular.
     """
@@ -447,11 +449,13 @@ def breakdown_masks(data: dict, beta: np.ndarray) -> dict[str, np.ndarray]:
     dj = np.abs(np.diff(F, axis=0))
     jump = np.zeros(F.shape[0], bool)
     jump[1:] = (dj[:, :3].max(axis=1) > 2.0) | (dj[:, 3:].max(axis=1) > 0.2)
-    n = int(round(JUMP_S / DT))
-    trans = np.convolve(jump, np.ones(n), mode="full")[:F.shape[0]] > 0     # jump within the last n samples
+    n = int(round(SETTLE_S / DT))
+    recent = np.convolve(jump, np.ones(n), mode="full")[:F.shape[0]] > 0    # jump within the last n samples
     contact = ~np.all(F == 0.0, axis=1)
+    free_settled = settled_free_mask(data)
+    contact_settled = contact & ~recent
     still = np.abs(data["dq"]) < beta
-    m = [~contact & ~trans, contact & ~trans, trans, still[:, 1], still[:, 3], still[:, 5],
+    m = [free_settled, contact_settled, ~free_settled & ~contact_settled, still[:, 1], still[:, 3], still[:, 5],
          ~(still[:, 1] | still[:, 3] | still[:, 5])]
     return {k: v & keep for k, v in zip(BREAKDOWN, m)}
 

@@ -57,6 +57,18 @@ def derived_config(tmp_path: Path, base: str = "arm7.yaml", *, bus: dict | None 
     return path
 
 
+def wait_health(health, pred, timeout: float, what: str, *, show=lambda h: h, poll: float = 0.02) -> dict:
+    """Poll ``health()`` until ``pred`` holds for it; return that health (the one the test then
+    asserts on, never a second snapshot). On timeout: AssertionError with ``show`` of the last."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        h = health()
+        if pred(h):
+            return h
+        time.sleep(poll)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}: {show(health())}")
+
+
 def udp_bus(mcast: tuple[str, int]) -> dict:
     group, port = mcast
     return {"interface": "udp_multicast", "channel": group, "options": {"port": port}}
@@ -150,14 +162,15 @@ class Collector:
         sample 5 ms late); a daemon that stays unhealthy still fails, with the last message shown.
         """
         since = time.time()
-        deadline = since + timeout
-        while time.time() < deadline:
-            for h in self.of("/health", since=since):
-                if part(h)["state"] == "ok":
-                    return h
-            time.sleep(0.05)
-        last = self.of("/health")
-        raise AssertionError(f"no healthy /health within {timeout} s; last: {last[-1] if last else None}")
+
+        def first_ok():
+            return next((h for h in self.of("/health", since=since) if part(h)["state"] == "ok"), None)
+
+        def last():
+            got = self.of("/health")
+            return got[-1] if got else None
+        return wait_health(first_ok, lambda h: h is not None, timeout, "a healthy /health",
+                           show=lambda _: f"last: {last()}", poll=0.05)
 
     def query(self, key: str, timeout: float = 5.0) -> dict:
         from gatewayd import codec

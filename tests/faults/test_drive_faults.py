@@ -12,7 +12,7 @@ import time
 import can
 import pytest
 
-from conftest import CONFIG
+from conftest import CONFIG, wait_health
 from gatewayd import codec
 from gatewayd.runtime import Runtime
 from gatewayd.settings import load_settings
@@ -49,15 +49,8 @@ def rig():
     r = Rig()
     r.rt, r.sim, r.emu, r.tool, r.samples = rt, sim, sim.emulators[0], tool, samples
 
-    def wait(pred, timeout, what):
-        deadline = time.time() + timeout
-        while time.time() < deadline:
-            h = rt.health()
-            if pred(h):
-                return h
-            time.sleep(0.02)
-        raise AssertionError(f"timed out waiting for {what}: {rt.health()['sources']['drives']}")
-    r.wait = wait
+    r.wait = lambda pred, timeout, what: wait_health(rt.health, pred, timeout, what,
+                                                     show=lambda h: h["sources"]["drives"])
     r.wait(lambda h: h["state"] == "ok", 10, "ok")
     yield r
     sim.stop()
@@ -149,9 +142,7 @@ def test_daemon_as_sync_producer_with_following_drives():
     sim.start()
     rt.start()
     try:
-        deadline = time.time() + 10
-        while time.time() < deadline and (h := rt.health())["state"] != "ok":
-            time.sleep(0.05)
+        h = wait_health(rt.health, lambda h: h["state"] == "ok", 10, "ok", show=lambda h: h["sources"]["drives"])
         assert h["state"] == "ok", h["sources"]["drives"]
         time.sleep(0.5)
         assert rt.trigger.sync_count > 200          # our own SYNCs open the cycles

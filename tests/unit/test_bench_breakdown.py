@@ -29,11 +29,13 @@ def test_classes_follow_the_definitions():
     m = B.breakdown_masks(d, np.full(7, 0.01))
     keep = d["t"] > B.WARMUP_S
     after = m[B.BREAKDOWN[2]]
-    assert after[1000:1300].all() and not after[1300:2000].any()          # 0.3 s after the onset
-    assert after[2000:2300].all() and not after[2300:].any()              # … and after the release
-    assert not m["contact, settled"][1000:1300].any() and m["contact, settled"][1300:2000].all()
+    n = int(round(B.SETTLE_S / B.DT))                                     # 250 samples
+    assert after[1000:1000 + n].all() and not after[1000 + n:2000].any()  # SETTLE_S after the onset
+    assert after[2000:2000 + n - 1].all() and not after[2000 + n:].any()  # … and after the release
+    assert not m["contact, settled"][1000:1000 + n].any() and m["contact, settled"][1000 + n:2000].all()
     assert m["contact, settled"][2501:].all()                             # the ramp is contact, not a jump
-    assert m["free, settled"][2300:2501].all() and not m["free, settled"][~keep].any()
+    assert m["free, settled"][2000 + n:2501].all() and not m["free, settled"][~keep].any()
+    assert (m["free, settled"] == B.settled_free_mask(d)).all()          # one notion of "settled"
     assert m["joint4 still"].sum() == np.sum(keep[:1500])
     assert not m["joint2 still"].any() and not m["joint6 still"].any()
     assert (m["joints 2, 4, 6 moving"] == (keep & (np.arange(3000) >= 1500))).all()

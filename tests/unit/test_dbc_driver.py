@@ -26,7 +26,7 @@ from gatewayd.runtime import Runtime
 from gatewayd.settings import load_settings
 from gatewayd.state import StateStore
 from gatewayd.yamlconf import ConfigError
-from conftest import FakePort
+from conftest import FakePort, wait_health
 
 DBC = "package:soft_arm.dbc"
 _chan = itertools.count()
@@ -404,15 +404,8 @@ def rig(tmp_path):
     th.start()
     r = types.SimpleNamespace(rt=rt, emu=emu, plant=plant, samples=samples)
 
-    def wait(pred, timeout, what):
-        deadline = time.time() + timeout
-        while time.time() < deadline:
-            h = rt.health()
-            if pred(h):
-                return h
-            time.sleep(0.02)
-        raise AssertionError(f"timed out waiting for {what}: {rt.health()['sources']['nodes']}")
-    r.wait = wait
+    r.wait = lambda pred, timeout, what: wait_health(rt.health, pred, timeout, what,
+                                                     show=lambda h: h["sources"]["nodes"])
     yield r
     stop.set()
     th.join(1)

@@ -23,6 +23,8 @@ from gatewayd.settings import load_settings
 from gatewayd.state import StateStore
 from gatewayd.yamlconf import ConfigError
 
+from conftest import wait_health
+
 
 # -- pure framing -----------------------------------------------------------------------------
 def test_crc_and_known_frames():
@@ -183,13 +185,7 @@ class Rig:
         self.drv.start()
 
     def wait(self, pred, timeout, what):
-        deadline = time.time() + timeout
-        while time.time() < deadline:
-            h = self.drv.health(time.time())
-            if pred(h):
-                return h
-            time.sleep(0.01)
-        raise AssertionError(f"timed out waiting for {what}: {self.drv.health(time.time())}")
+        return wait_health(lambda: self.drv.health(time.time()), pred, timeout, what, poll=0.01)
 
     def values(self):
         now = time.time()
