@@ -275,6 +275,10 @@ class MomentumParams(BaseModel):
     Q_p_correlation_standstill_s: PosPerJoint | None = None
     Q_p_correlation_moving_s: PosPerJoint | None = None
     reset_after_s: PositiveFloat = 0.5          # s, forget the state after this long invalid
+    # κ: the reported wrench covariance (and so P_C) is κ·Σ̂; the filter's own state, gain and mean
+    # are not changed. Calibrated so that the mean NEES on runs with a known wrench is n_ext
+    # (bench/kalman_vs_gmo.py); 1 reports the filter's covariance as it is. See docs/estimators.md.
+    covariance_scale: PositiveFloat = 1.0
     contact: ContactParams = Field(default_factory=ContactParams)
 
 
@@ -324,6 +328,7 @@ class MomentumEstimator(Estimator):
         self.Q_p_moving = per_joint(params.Q_p_moving, N, "Q_p_moving") * self._corr(
             params.Q_p_correlation_moving_s, N, "Q_p_correlation_moving_s")
         self.beta = per_joint(params.beta, N, "beta")
+        self.covariance_scale = float(params.covariance_scale)
         self.detector = ContactDetector.from_params(params.contact)
         # shared workspace
         self.sigma2_p = np.zeros(N)            # (16) at the current sample
@@ -432,7 +437,7 @@ class MomentumEstimator(Estimator):
         f, P_f = self._estimate()
         force = f[:3].copy()
         torque = f[3:6].copy() if self.n_ext == 6 else None
-        cov = P_f.copy()
+        cov = P_f * self.covariance_scale if self.covariance_scale != 1.0 else P_f.copy()
         wrench = GaussianWrench(t, self.frame, ON_ROBOT, force, torque, cov, valid)
         contact: ContactEstimate = self.detector.update(force, cov[:3, :3], valid)
         return EstimatorOutput(wrench, contact, extra)

@@ -16,6 +16,7 @@ from pydantic import ValidationError
 
 from gatewayd.estimators.base import ON_ROBOT, SetupContext
 from gatewayd.estimators.calibration import calibrate, correlation_time, two_level_variance
+from gatewayd.estimators.contact import p_contact_estimated
 from gatewayd.estimators.dynamics import MomentumTerms, input_index_for
 from gatewayd.estimators.friction import (FrictionModel, FrictionParams, friction_torque,
                                           speed_dependent_variance)
@@ -624,3 +625,21 @@ def test_gauss_markov_reanchor_propagates_the_wrench_model(arm, moving_sim):
     _, e, c1, _, _ = gauss_markov_coefficients(20.0, T)
     np.testing.assert_allclose(est.x[7:], e * f0)
     np.testing.assert_allclose(est.P[7:, 7:], e * e * P0 + np.diag(c1 * est.Qc_f), rtol=1e-12)
+
+
+@pytest.mark.parametrize("cls, kw", [(KalmanWrenchEstimator, {"Q_f": 1.0}), (MomentumObserverEstimator, {"K_O": 20.0})])
+def test_covariance_scale_scales_the_reported_covariance_only(arm, moving_sim, cls, kw):
+    """κ multiplies the published covariance (and so enters P_C); mean and filter state are the
+    same as without it."""
+    plain = run(make(cls, arm, **kw), moving_sim)
+    scaled = run(make(cls, arm, covariance_scale=2.5, **kw), moving_sim)
+    for a, b in zip(plain[::97], scaled[::97]):
+        np.testing.assert_array_equal(a.wrench.mean, b.wrench.mean)
+        np.testing.assert_allclose(b.wrench.cov, 2.5 * a.wrench.cov, rtol=1e-15, atol=0.0)
+    # P_C is computed from the scaled Gaussian: along the same mean, a wider one is less sure
+    f = plain[-1].wrench.force
+    S = plain[-1].wrench.cov[:3, :3]
+    assert scaled[-1].contact.p_contact == pytest.approx(p_contact_estimated(f, 2.5 * S)[0], rel=1e-12)
+    assert scaled[-1].contact.p_contact <= plain[-1].contact.p_contact
+    with pytest.raises(ValueError):
+        KalmanParams.model_validate({"covariance_scale": 0.0})
