@@ -24,14 +24,16 @@ SCENARIO_LENGTH_S = 3600.0
 #: plant name → factory(sim_settings) ; more setups register here
 PLANTS: dict[str, Callable[[Any], Any]] = {}
 #: plant name → its scenario names (checked by `gatewayd check-config`)
-SCENARIOS: dict[str, tuple[str, ...]] = {"arm7": ("default", "free", "step")}
+SCENARIOS: dict[str, tuple[str, ...]] = {"arm7": ("default", "free", "step", "paper_force", "paper_torque")}
 
 
 def _arm7(sim: Any) -> Any:
-    from .arm7 import Arm7Plant, Arm7SimParams, default_scenario, free_motion_scenario, step_scenario
-    scen = {"default": default_scenario, "free": free_motion_scenario, "step": step_scenario}.get(sim.scenario)
+    from .arm7 import (Arm7Plant, Arm7SimParams, default_scenario, free_motion_scenario, paper_force_scenario,
+                       paper_torque_scenario, step_scenario)
+    scen = {"default": default_scenario, "free": free_motion_scenario, "step": step_scenario,
+            "paper_force": paper_force_scenario, "paper_torque": paper_torque_scenario}.get(sim.scenario)
     if scen is None:
-        raise ValueError(f"arm7 has no scenario {sim.scenario!r} (default, free, step)")
+        raise ValueError(f"arm7 has no scenario {sim.scenario!r} ({', '.join(SCENARIOS['arm7'])})")
     params = Arm7SimParams(seed=sim.seed, wrench=scen(SCENARIO_LENGTH_S, sim.seed), **sim.params)
     return Arm7Plant(params)
 

@@ -667,6 +667,46 @@ def free_motion_scenario(duration_s: float, seed: int = 0) -> list[WrenchSegment
     return [WrenchSegment(0.0, float(duration_s), "free")]
 
 
+#: length (s) of one episode of the paper-protocol scenarios: free, one contact, free
+PAPER_EPISODE_S = 8.0
+
+
+def _paper_episodes(duration_s: float, seed: int, key: int, axis: int, lo: float, hi: float,
+                    signs: tuple[float, ...]) -> list[WrenchSegment]:
+    """Episodes of PAPER_EPISODE_S: free for U(2.5, 3.5) s, then ±U(lo, hi) on one base axis for
+    U(2, 3) s (0.1 s linear rise and fall, the sign drawn from ``signs``), then free to the end of
+    the episode. The segments tile [0, duration_s)."""
+    rng = np.random.default_rng([key, int(seed)])
+    segs: list[WrenchSegment] = []
+    t, end = 0.0, float(duration_s)
+    while t < end:
+        t_on = t + rng.uniform(2.5, 3.5)
+        t_off = t_on + rng.uniform(2.0, 3.0)
+        w = np.zeros(6)
+        w[axis] = float(rng.choice(signs)) * rng.uniform(lo, hi)
+        t_next = t + PAPER_EPISODE_S
+        segs.append(WrenchSegment(t, min(t_on, end), "free"))
+        if t_on < end:
+            segs.append(WrenchSegment(t_on, min(t_off, end), "ramp", w, ramp_s=0.1))
+        if t_off < end:
+            segs.append(WrenchSegment(t_off, min(t_next, end), "free"))
+        t = t_next
+    return segs
+
+
+def paper_force_scenario(duration_s: float, seed: int = 0) -> list[WrenchSegment]:
+    """Wahrburg et al. Sec. III-C, first experiment: the arm keeps moving, and after about 3 s a
+    contact force in negative base y (10–25 N) is applied for 2–3 s; repeated every
+    PAPER_EPISODE_S (one episode in an 8 s run)."""
+    return _paper_episodes(duration_s, seed, 0x57E7C5, 1, 10.0, 25.0, (-1.0,))
+
+
+def paper_torque_scenario(duration_s: float, seed: int = 0) -> list[WrenchSegment]:
+    """Wahrburg et al. Sec. III-C, second experiment: as :func:`paper_force_scenario`, with a
+    contact torque about base z of either sign (0.5–1.5 N·m) instead of the force."""
+    return _paper_episodes(duration_s, seed, 0x57E7C6, 5, 0.5, 1.5, (-1.0, 1.0))
+
+
 # --------------------------------------------------------------------------------------
 # parameters
 # --------------------------------------------------------------------------------------

@@ -12,6 +12,7 @@ import pytest
 from gatewayd.sim.arm7 import (
     ARM7_ARMATURE,
     DEFAULT_Q0,
+    PAPER_EPISODE_S,
     TCP_FRAME,
     Arm7Plant,
     Arm7SimParams,
@@ -25,6 +26,8 @@ from gatewayd.sim.arm7 import (
     free_motion_scenario,
     friction_torque,
     load_arm7_model,
+    paper_force_scenario,
+    paper_torque_scenario,
     run,
     true_friction_torque,
 )
@@ -206,6 +209,32 @@ def test_default_and_free_scenarios():
     assert np.allclose(WrenchScript(free).sample(np.linspace(0, 10, 50)), 0.0)
 
 
+@pytest.mark.parametrize("scenario, axis, lo, hi", [(paper_force_scenario, 1, 10.0, 25.0),
+                                                    (paper_torque_scenario, 5, 0.5, 1.5)])
+def test_paper_protocol_scenarios(scenario, axis, lo, hi):
+    """Sec. III-C of Wahrburg et al.: per 8 s episode, free for 2.5-3.5 s, then one contact along one
+    base axis for 2-3 s with 0.1 s ramps, then free; the segments tile the duration."""
+    segs = scenario(40.0, seed=3)
+    assert segs[0].t0 == 0.0 and segs[-1].t1 == pytest.approx(40.0)
+    for a, b in zip(segs[:-1], segs[1:]):
+        assert b.t0 == pytest.approx(a.t1)
+    contacts = [s for s in segs if s.kind != "free"]
+    assert len(contacts) == 5 and {s.kind for s in contacts} == {"ramp"}
+    signs = set()
+    for k, c in enumerate(contacts):
+        assert 2.5 <= c.t0 - k * PAPER_EPISODE_S <= 3.5 and 2.0 <= c.t1 - c.t0 <= 3.0 and c.ramp_s == 0.1
+        w = c.wrench6
+        assert np.count_nonzero(w) == 1 and lo <= abs(w[axis]) <= hi
+        signs.add(np.sign(w[axis]))
+    if axis == 1:
+        assert signs == {-1.0}                          # the paper's force is in negative y
+    assert scenario(40.0, seed=3)[3].t0 == segs[3].t0 and scenario(40.0, seed=4)[1].t0 != segs[1].t0
+    one = scenario(8.0, seed=1)                         # an 8 s run holds exactly one episode
+    assert [s.kind for s in one] == ["free", "ramp", "free"] and one[-1].t1 == pytest.approx(8.0)
+    short = scenario(4.0, seed=1)                       # cut inside the contact: still tiles
+    assert short[-1].t1 == pytest.approx(4.0)
+
+
 # ----------------------------------------------------------------------------- plant
 def test_nominal_and_true_models():
     plant = Arm7Plant(Arm7SimParams(robot_seed=2))
@@ -351,3 +380,21 @@ def test_step_with_external_torque_command():
     plant.step(tau_cmd=tau)
     assert np.allclose(plant.tau_cmd, tau) and np.allclose(plant.tau_joint_meas, tau)
     assert plant.t == pytest.approx(1e-3)
+
+
+def test_paper_scenarios_selectable_in_config():
+    """`sim: {plant: arm7, scenario: paper_torque}` builds the plant with that wrench script; an
+    unknown scenario is refused with the names that exist."""
+    from pydantic import ValidationError
+
+    from gatewayd.settings import SimSettings
+    from gatewayd.sim import SCENARIO_LENGTH_S, make_plant
+
+    sim = SimSettings.model_validate({"plant": "arm7", "scenario": "paper_torque", "seed": 4})
+    plant = make_plant(sim)
+    expect = paper_torque_scenario(SCENARIO_LENGTH_S, 4)
+    got = plant.params.wrench
+    assert len(got) == len(expect) and [s.t0 for s in got[:6]] == [s.t0 for s in expect[:6]]
+    assert np.array_equal(got[1].wrench6, expect[1].wrench6) and got[1].wrench6[5] != 0.0
+    with pytest.raises(ValidationError, match="paper_force"):
+        SimSettings.model_validate({"plant": "arm7", "scenario": "paper"})
