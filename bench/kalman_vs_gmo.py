@@ -20,12 +20,22 @@ unobservable from the currents).
    Kalman filter (force and torque level) and its wrench model (random walk, eq. 6, or
    Gauss–Markov with a tuned τ_f) and K_O of each momentum observer by a small
    coordinate grid search minimising J = RMS_F / RMS(F_true) + RMS_T / RMS(T_true) on the
-   tuning runs only.
+   tuning runs only. Then, per estimator and on the same tuning runs, the output covariance scale
+   κ (``covariance_scale``: mean NEES of the estimator's own covariance over 6, so that the
+   reported κ·Σ has mean NEES 6 there), and the contact gate (min_force) on κ·Σ.
 3. Evaluation on held-out wrench runs (other seeds): for kf (Kalman), gmo (Jᵀ⁺) and
    gmo_weighted (eq. 17) — RMS force / torque error, 90 % rise time on steps, false contacts per
    minute on zero-wrench stretches, NEES of the 6-D wrench estimate (and the Kalman NIS), the
    improvement of kf over gmo, the Kalman step time, and closed-form vs scipy expm (Van Loan)
-   discretization in the same run.
+   discretization in the same run. The mixed scenarios (``default_scenario``: random 3-D forces
+   and torques, steps, ramps and sines, 59 % of the time in contact) are harder than the paper's
+   experiments; these are evaluated too, on their own held-out seeds with the same tuned
+   estimators:
+4. The paper's protocol (Sec. III-C): ``paper_force_scenario`` (first experiment: the arm keeps
+   moving, after ~3 s a force in −y base for 2–3 s) and ``paper_torque_scenario`` (second
+   experiment: a torque about base z), 8 × 8 s each; the RMS error of that one component (the
+   figure the paper reports: 39.5 % and 64 % lower than the momentum observer) and, beside it,
+   of all three force and torque components.
 
 Metric definitions (the first ``WARMUP_S`` of every run are left out):
 
@@ -47,11 +57,11 @@ Metric definitions (the first ``WARMUP_S`` of every run are left out):
 * breakdown: the same squared errors per class of samples (free / contact away from wrench
   jumps, the 0.25 s after a jump or the end of a wrench, joint 2, 4 or 6 below its β, all three moving), with each
   class's share of the run time and of the summed squared torque error (classes overlap).
-* NEES = mean_k e_kᵀ Σ_k⁻¹ e_k, e = ŵ − w (6-D), Σ the estimator's wrench covariance;
-  consistent ≈ 6.  NIS = mean νᵀS⁻¹ν of the Kalman innovation; consistent ≈ N = 7.
+* NEES = mean_k e_kᵀ Σ_k⁻¹ e_k, e = ŵ − w (6-D), Σ the estimator's reported wrench covariance
+  (κ·its own); consistent ≈ 6; the NEES of the own covariance is κ times it.  NIS = mean νᵀS⁻¹ν of the Kalman innovation; consistent ≈ N = 7.
 
-Benchmarks print; they never assert.  Runs in about 4-5 min on the 2-core dev machine;
-``--quick`` in about 1 min.
+Benchmarks print; they never assert.  Runs in about 5-6 min on the 2-core dev machine;
+``--quick`` in about 1.5 min.
 
     .venv/bin/python bench/kalman_vs_gmo.py [--quick] [--out config/arm7_estimators.generated.yaml]
 """
@@ -91,7 +101,7 @@ from gatewayd.estimators.kalman import (KalmanWrenchEstimator,  # noqa: E402
 from gatewayd.settings import load_settings                             # noqa: E402
 from gatewayd.sim.arm7 import (ARM7_ARMATURE, Arm7Plant, Arm7SimParams, FrictionParams,  # noqa: E402
                                TrajectorySpec, default_scenario, free_motion_scenario,
-                               load_arm7_model, run)
+                               load_arm7_model, paper_force_scenario, paper_torque_scenario, run)
 from gatewayd.sim.measure import DriveArrays, drive_measurements       # noqa: E402
 
 CONFIG = ROOT / "config" / "arm7.yaml"
@@ -104,10 +114,18 @@ WARMUP_S = 0.5
 # (seeds, seconds per run) of each phase; the seed sets are disjoint
 FULL = {"calibration": (list(range(1001, 1005)), 30.0),
         "tuning": (list(range(2001, 2003)), 25.0),
-        "evaluation": (list(range(3001, 3007)), 40.0)}
+        "evaluation": (list(range(3001, 3007)), 40.0),
+        "paper_force": (list(range(4001, 4009)), 8.0),
+        "paper_torque": (list(range(5001, 5009)), 8.0)}
 QUICK = {"calibration": (list(range(1001, 1003)), 15.0),
          "tuning": ([2001], 15.0),
-         "evaluation": (list(range(3001, 3003)), 15.0)}
+         "evaluation": (list(range(3001, 3003)), 15.0),
+         "paper_force": ([4001, 4002], 8.0),
+         "paper_torque": ([5001, 5002], 8.0)}
+#: the paper's two experiments (Sec. III-C): scenario and the wrench component (index into
+#: [fx, fy, fz, mx, my, mz]) whose RMS error the experiment reports
+PROTOCOL = {"paper_force": (paper_force_scenario, 1, "f_y"),
+            "paper_torque": (paper_torque_scenario, 5, "τ_z")}
 
 # targets (SPEC §6)
 TARGET_FORCE_IMPROVEMENT = 0.40
@@ -137,10 +155,13 @@ SIM_KW: dict[str, Any] = {"robot_seed": ROBOT_SEED}   # Arm7SimParams of every r
 TRAJ_KW: dict[str, Any] = {"stagger": True}          # TrajectorySpec of every run (staggered standstills)
 
 
-def simulate(seed: int, duration_s: float, scenario, drives: DriveArrays) -> dict[str, Any]:
-    """One arm7 run through the daemon's data path (drive_measurements)."""
+def simulate(seed: int, duration_s: float, scenario, drives: DriveArrays,
+             traj_kw: dict[str, Any] | None = None) -> dict[str, Any]:
+    """One arm7 run through the daemon's data path (drive_measurements); ``traj_kw`` replaces
+    TRAJ_KW (the TrajectorySpec of the run)."""
     wrench = scenario(duration_s, seed)
-    plant = Arm7Plant(Arm7SimParams(seed=seed, dt=DT, wrench=wrench, trajectory=TrajectorySpec(**TRAJ_KW),
+    plant = Arm7Plant(Arm7SimParams(seed=seed, dt=DT, wrench=wrench,
+                                    trajectory=TrajectorySpec(**(TRAJ_KW if traj_kw is None else traj_kw)),
                                     **SIM_KW))
     r = run(plant, int(round(duration_s / DT)))
     q, dq, tau = drive_measurements(r["t"], r["q"], r["tau"], drives, DT)
@@ -398,6 +419,20 @@ def nees(data: dict, res: dict) -> np.ndarray:
     return np.einsum("ki,ki->k", e, x)
 
 
+def covariance_scale(runs: list[dict], results: list[dict], n_ext: int = 6) -> float:
+    """κ (``covariance_scale``) such that the mean NEES of κ·Σ over ``runs`` is n_ext: the mean
+    NEES of the estimator's own Σ over n_ext (NEES of κ·Σ = NEES of Σ / κ)."""
+    v = np.concatenate([nees(d, r) for d, r in zip(runs, results)])
+    return float(v.mean()) / n_ext
+
+
+def protocol_errors(data: dict, res: dict, axis: int) -> np.ndarray:
+    """[samples, Σ e_axis², Σ‖e_F‖², Σ‖e_T‖²] of one paper-protocol run (kept samples)."""
+    keep = _keep(data)
+    e = (res["W"] - data["f_true"])[keep]
+    return np.array([keep.sum(), np.sum(e[:, axis] ** 2), np.sum(e[:, :3] ** 2), np.sum(e[:, 3:] ** 2)])
+
+
 def evaluate(data_runs: list[dict], results: list[dict]) -> dict[str, Any]:
     sums = [error_sums(d, r) for d, r in zip(data_runs, results)]
     m = rms_from_sums(sums)
@@ -643,6 +678,9 @@ def main(argv: list[str] | None = None) -> int:
                       help="friction_gain_error, friction_quad_error of the truth (simulator default 0.05 0.2)")
     diag.add_argument("--synchronous-standstill", action="store_true",
                       help="old trajectory: all joints stop together (TrajectorySpec stagger=False)")
+    ap.add_argument("--continuous-protocol", action="store_true",
+                    help="paper-protocol runs on a trajectory without standstill stretches (pure multi-sine) "
+                         "instead of the bench's trajectory; calibration, tuning and the config are unchanged")
     args = ap.parse_args(argv)
     plan = QUICK if args.quick else FULL
     SIM_KW["robot_seed"] = args.robot_seed
@@ -705,9 +743,16 @@ def main(argv: list[str] | None = None) -> int:
     tau_f = tuned["kf"].get("wrench_time_constant_s")    # the rounded values that are used and written
     Q_f = tuned["kf"]["Q_f"]
     K_O = {n: tuned[n]["K_O"] for n in ("gmo", "gmo_weighted")}
+    kappa_raw: dict[str, float] = {}
     for name, (kind, _) in ESTIMATORS.items():
-        log(f"  {name}: contact min_force (3σ rule and μ_C ≥ min_force; release below half of it)")
         results = [run_estimator(make_estimator(name, kind, tuned[name], setup), d) for d in tune_runs]
+        kappa_raw[name] = covariance_scale(tune_runs, results)
+        tuned[name]["covariance_scale"] = kappa = rounded(kappa_raw[name], 4)
+        log(f"  {name}: covariance_scale κ = {kappa:g} (mean NEES of its own covariance on the tuning runs "
+            f"{6 * kappa_raw[name]:.3g}, over 6)")
+        for r in results:
+            r["C"] *= kappa                                   # what the estimator with κ reports
+        log(f"  {name}: contact min_force (3σ rule and μ_C ≥ min_force; release below half of it)")
         tuned[name]["contact"] = tune_contact(results, tune_runs, log)
         del results
     log(f"tuned: kf Q_f = {[float(f'{v:.4g}') for v in Q_f]}, "
@@ -736,6 +781,22 @@ def main(argv: list[str] | None = None) -> int:
         metrics[name] = evaluate(eval_runs, results)
         del results
         log(f"  {name}: RMS F {metrics[name]['rms_F']:.3f} N, T {metrics[name]['rms_T']:.3f} N·m")
+    n_all = sum(d["t"][_keep(d)].size for d in eval_runs)
+    del eval_runs
+
+    # 3b. the paper's protocol (Sec. III-C): one contact along one base axis, held-out seeds ----------
+    proto: dict[str, dict[str, np.ndarray]] = {}
+    proto_traj = dict(TRAJ_KW, standstill_s=0.0, transition_s=0.0) if args.continuous_protocol else None
+    for exp, (scenario, axis, _) in PROTOCOL.items():
+        seeds, dur = plan[exp]
+        runs = [simulate(s, dur, scenario, drives, proto_traj) for s in seeds]
+        proto[exp] = {n: np.zeros(4) for n in ESTIMATORS}
+        for name, (kind, _) in ESTIMATORS.items():
+            for d in runs:
+                proto[exp][name] += protocol_errors(d, run_estimator(make_estimator(name, kind, tuned[name], setup), d),
+                                                    axis)
+        log(f"  {exp}: {len(runs)} held-out run(s) × {dur:g} s done")
+        del runs
     kt = np.concatenate(kf_times) * 1e6
     disc = discretization_timing(model)
 
@@ -772,7 +833,10 @@ def main(argv: list[str] | None = None) -> int:
         ("  on, % of settled free time", *(f"{m['contact']['false_on'] * 100:.1f} %" for m in (kf, gmo, gw))),
         ("  bare 3σ rule: false/min, on %", *(f"{m['contact_3sigma']['false_per_min']:.1f}, "
                                               f"{m['contact_3sigma']['false_on'] * 100:.0f} %" for m in (kf, gmo, gw))),
+        ("covariance_scale κ (tuning runs)", *(f"{tuned[n]['covariance_scale']:.4g}" for n in ESTIMATORS)),
         ("NEES mean (6-D; ideal 6)", *(f"{m['nees']:.3g}" for m in (kf, gmo, gw))),
+        ("NEES mean of the own Σ (κ = 1)", *(f"{m['nees'] * tuned[n]['covariance_scale']:.3g}"
+                                             for n, m in zip(ESTIMATORS, (kf, gmo, gw)))),
         ("NEES median (χ²₆ median 5.35)", *(f"{m['nees_median']:.3g}" for m in (kf, gmo, gw))),
         ("NEES mean, zero-wrench stretches", *(f"{m['nees_free']:.3g}" for m in (kf, gmo, gw))),
         ("NIS mean (ideal 7) all / free", f"{kf['nis']:.3g} / {kf['nis_free']:.3g}", "—", "—"),
@@ -780,7 +844,6 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"{r[0]:34s} {r[1]:>16s} {r[2]:>16s} {r[3]:>16s}")
     print()
-    n_all = sum(d["t"][_keep(d)].size for d in eval_runs)
     print("where the errors are (held-out; classes overlap): share of time, RMS per class, kf's improvement "
           "over gmo,\nand each class's share of the summed squared torque error")
     hdr = (f"{'class':26s} {'time':>5s} | {'kf F':>6s} {'gmo F':>6s} {'kf T':>6s} {'gmo T':>6s} | "
@@ -797,13 +860,39 @@ def main(argv: list[str] | None = None) -> int:
               f"{1 - math.sqrt(kT / gT):6.0%} | {kT / (kf['rms_T'] ** 2 * n_all):7.0%} "
               f"{gT / (gmo['rms_T'] ** 2 * n_all):8.0%}")
     print()
+    print("the paper's protocol (Wahrburg et al. Sec. III-C: the arm moving, free ~3 s, then one contact along one "
+          "base axis;\nRMS error of that component, and of all three force / torque components), held-out runs, "
+          + ("trajectory without standstills (--continuous-protocol)" if args.continuous_protocol
+             else "the bench's trajectory"))
+    hdr = f"{'experiment':34s} {'kf':>16s} {'gmo (Jᵀ⁺)':>16s} {'gmo_weighted':>16s} {'kf lower':>9s}"
+    print(hdr)
+    print("-" * len(hdr))
+    prot_imp: dict[str, float] = {}
+    for exp, (_, axis, label) in PROTOCOL.items():
+        seeds, dur = plan[exp]
+        r = {n: proto[exp][n] for n in ESTIMATORS}
+        unit = "N" if axis < 3 else "N·m"
+        for i, what in ((1, f"{label} ({unit})"), (2, "‖F‖ all axes (N)"), (3, "‖T‖ all axes (N·m)")):
+            vals = {n: math.sqrt(v[i] / v[0]) for n, v in r.items()}
+            imp = 1.0 - vals["kf"] / vals["gmo"]
+            if i == 1:
+                prot_imp[exp] = imp
+            print(f"{(exp + ' ' + str(len(seeds)) + '×' + f'{dur:g} s: ' if i == 1 else '  ') + what:34s} "
+                  + " ".join(f"{vals[n]:16.4f}" for n in ESTIMATORS) + f" {imp:9.0%}")
+    print()
     print("targets (SPEC §6)")
     checks = [
-        (f"RMS force error kf vs gmo: {imp_F * 100:+.1f} % lower (kf vs gmo_weighted {imp_Fw * 100:+.1f} %)",
+        (f"paper protocol, force experiment: RMS f_y error kf vs gmo {prot_imp['paper_force'] * 100:+.1f} % lower",
+         f"≥ {TARGET_FORCE_IMPROVEMENT * 100:.0f} %", prot_imp["paper_force"] >= TARGET_FORCE_IMPROVEMENT),
+        (f"paper protocol, torque experiment: RMS τ_z error kf vs gmo {prot_imp['paper_torque'] * 100:+.1f} % lower",
+         f"≥ {TARGET_TORQUE_IMPROVEMENT * 100:.0f} %", prot_imp["paper_torque"] >= TARGET_TORQUE_IMPROVEMENT),
+        (f"mixed scenarios, RMS force error kf vs gmo: {imp_F * 100:+.1f} % lower (kf vs gmo_weighted {imp_Fw * 100:+.1f} %)",
          f"≥ {TARGET_FORCE_IMPROVEMENT * 100:.0f} %", imp_F >= TARGET_FORCE_IMPROVEMENT),
-        (f"RMS torque error kf vs gmo: {imp_T * 100:+.1f} % lower (kf vs gmo_weighted {imp_Tw * 100:+.1f} %)",
+        (f"mixed scenarios, RMS torque error kf vs gmo: {imp_T * 100:+.1f} % lower (kf vs gmo_weighted {imp_Tw * 100:+.1f} %)",
          f"≥ {TARGET_TORQUE_IMPROVEMENT * 100:.0f} %", imp_T >= TARGET_TORQUE_IMPROVEMENT),
-        (f"kf NEES mean {kf['nees']:.3g}", f"{nees_lo:.1f}–{nees_hi:.1f}", nees_lo <= kf["nees"] <= nees_hi),
+        (f"mixed scenarios, kf NEES mean {kf['nees']:.3g} (κ = {tuned['kf']['covariance_scale']:.4g} from the tuning "
+         f"runs; its own Σ: {kf['nees'] * tuned['kf']['covariance_scale']:.3g})",
+         f"{nees_lo:.1f}–{nees_hi:.1f}", nees_lo <= kf["nees"] <= nees_hi),
         (f"kf step: mean {kt.mean():.1f} µs, median {np.median(kt):.1f} µs, 10th pct {np.percentile(kt, 10):.1f} µs "
          f"(over {kt.size} evaluation steps)",
          f"≤ {TARGET_STEP_US:.0f} µs (median)", float(np.median(kt)) <= TARGET_STEP_US),
@@ -825,16 +914,22 @@ def main(argv: list[str] | None = None) -> int:
             return float(np.median(a)) * 1e3 if a.size else None
 
         summary = [
-            row("RMS force error kf / gmo", f"{kf['rms_F']:.3f} / {gmo['rms_F']:.3f}", "N"),
-            row("RMS force error, kf lower than gmo by", imp_F * 100, "%", f"≥ {TARGET_FORCE_IMPROVEMENT * 100:.0f} %",
+            row("mixed scenarios: RMS force error kf / gmo", f"{kf['rms_F']:.3f} / {gmo['rms_F']:.3f}", "N"),
+            row("mixed scenarios: RMS force error, kf lower than gmo by", imp_F * 100, "%", f"≥ {TARGET_FORCE_IMPROVEMENT * 100:.0f} %",
                 bool(imp_F >= TARGET_FORCE_IMPROVEMENT)),
-            row("RMS torque error kf / gmo", f"{kf['rms_T']:.4f} / {gmo['rms_T']:.4f}", "N·m"),
-            row("RMS torque error, kf lower than gmo by", imp_T * 100, "%", f"≥ {TARGET_TORQUE_IMPROVEMENT * 100:.0f} %",
+            row("mixed scenarios: RMS torque error kf / gmo", f"{kf['rms_T']:.4f} / {gmo['rms_T']:.4f}", "N·m"),
+            row("mixed scenarios: RMS torque error, kf lower than gmo by", imp_T * 100, "%", f"≥ {TARGET_TORQUE_IMPROVEMENT * 100:.0f} %",
                 bool(imp_T >= TARGET_TORQUE_IMPROVEMENT)),
             row("RMS force / torque error, kf lower than gmo_weighted by",
                 f"{imp_Fw * 100:.1f} / {imp_Tw * 100:.1f}", "%"),
-            row("kf NEES mean (6-D)", kf["nees"], "", f"{nees_lo:.1f}–{nees_hi:.1f}",
+            row("paper protocol: RMS f_y error, kf lower than gmo by", prot_imp["paper_force"] * 100, "%",
+                f"≥ {TARGET_FORCE_IMPROVEMENT * 100:.0f} %", bool(prot_imp["paper_force"] >= TARGET_FORCE_IMPROVEMENT)),
+            row("paper protocol: RMS τ_z error, kf lower than gmo by", prot_imp["paper_torque"] * 100, "%",
+                f"≥ {TARGET_TORQUE_IMPROVEMENT * 100:.0f} %",
+                bool(prot_imp["paper_torque"] >= TARGET_TORQUE_IMPROVEMENT)),
+            row("mixed scenarios: kf NEES mean (6-D)", kf["nees"], "", f"{nees_lo:.1f}–{nees_hi:.1f}",
                 bool(nees_lo <= kf["nees"] <= nees_hi)),
+            row("kf NEES mean of its own covariance (κ = 1)", kf["nees"] * tuned["kf"]["covariance_scale"], ""),
             row("kf NIS mean (7-D)", kf["nis"], ""),
             row("90 % rise force steps, kf / gmo (median)", f"{med(kf['rise_F'])} / {med(gmo['rise_F'])}", "ms"),
             row("false contacts kf / gmo / gmo_weighted",
@@ -851,7 +946,11 @@ def main(argv: list[str] | None = None) -> int:
                                        for k, v in parts[n].items()}
         Path(args.json).write_text(json.dumps({
             "summary": summary, "metrics": details, "plan": plan, "sim": SIM_KW, "trajectory": TRAJ_KW,
-            "tuned": {"Q_f": Q_f, "wrench_time_constant_s": tau_f, "K_O": K_O, "contact": {n: tuned[n]["contact"] for n in ESTIMATORS}},
+            "tuned": {"Q_f": Q_f, "wrench_time_constant_s": tau_f, "K_O": K_O, "contact": {n: tuned[n]["contact"] for n in ESTIMATORS},
+                      "covariance_scale": {n: tuned[n]["covariance_scale"] for n in ESTIMATORS}},
+            "paper_protocol": {exp: {n: {"samples": int(v[0]), "rms_axis": math.sqrt(v[1] / v[0]),
+                                         "rms_F": math.sqrt(v[2] / v[0]), "rms_T": math.sqrt(v[3] / v[0])}
+                                     for n, v in proto[exp].items()} for exp in PROTOCOL},
             "kf_step_us": {"mean": float(kt.mean()), "median": float(np.median(kt)),
                            "p10": float(np.percentile(kt, 10))},
             "discretization": disc}, indent=2, default=float))
@@ -860,8 +959,8 @@ def main(argv: list[str] | None = None) -> int:
         entries = [{"name": n, "type": ESTIMATORS[n][0], **tuned[n]} for n in ESTIMATORS]
         header = (f"# Generated by bench/kalman_vs_gmo.py{' --quick' if args.quick else ''}: arm7 estimators, "
                   f"noise calibrated on free-motion runs\n# (robot_seed {SIM_KW['robot_seed']}, seeds "
-                  f"{plan['calibration'][0]}), Q_f / K_O tuned on wrench runs (seeds {plan['tuning'][0]});\n"
-                  f"# trajectory: {'staggered' if TRAJ_KW['stagger'] else 'synchronous'} standstills.\n"
+                  f"{plan['calibration'][0]}), Q_f / K_O tuned, covariance_scale and contact gates calibrated on wrench runs\n"
+                  f"# (seeds {plan['tuning'][0]}); trajectory: {'staggered' if TRAJ_KW['stagger'] else 'synchronous'} standstills.\n"
                   "# The `estimators:` list of a config (paste under `estimators:`). Do not edit by hand.\n")
         write_config(args.out, entries, header)
         ok = validate_config(args.out, setup, tuned)

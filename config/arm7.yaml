@@ -40,8 +40,9 @@ sources:
 # Contact-wrench estimators (docs/estimators.md). The wrench acts ON the robot at the TCP origin,
 # in base axes. The noise model comes from `gatewayd calibrate` on free-motion data (here: from
 # bench/kalman_vs_gmo.py's calibration runs of the simulated arm, config/arm7_estimators.generated.yaml);
-# Q_f and K_O are the tuning knobs. The contact gates (min_force) are kept above the bench's tuned
-# 6 / 8 N, which gave 5 false contacts/min on held-out runs.
+# Q_f and K_O are the tuning knobs; covariance_scale κ (the published covariance is κ·Σ) is calibrated
+# on the bench's tuning runs so that the mean NEES is 6 there. The contact gates (min_force) are kept
+# above the bench's tuned ones (kf 6 N: 0.65 false contacts/min on held-out runs).
 estimators:
   - name: kf                    # Wahrburg et al.: Kalman filter on x = [p; f]
     type: kalman
@@ -62,16 +63,19 @@ estimators:
       Q_p_correlation_standstill_s: [0.047321, 0.0398167, 0.067312, 0.0275286, 0.0486387, 0.0418074, 0.0344749]  # s
     Q_f: [31.62, 31.62, 31.62, 1.0, 1.0, 1.0]            # N²/s, (N·m)²/s
     wrench_time_constant_s: 0.3162                       # s, Gauss–Markov wrench (tuned against the random walk)
+    covariance_scale: 1.853                              # κ: mean NEES of the own Σ on the tuning runs / 6
     contact: {threshold: 0.9973, force_level: 5.0, min_force: 10.0, release_force: 5.0}  # P_C = P(F_C > 5 N)
   - name: gmo                   # baseline: momentum observer, f = (Jᵀ)⁺ r
     type: gmo
     <<: *arm7_model
     K_O: 31.62                  # 1/s
+    covariance_scale: 18.92     # κ
     contact: {threshold: 0.9973, force_level: 6.0, min_force: 12.0, release_force: 6.0}
   - name: gmo_weighted          # baseline: momentum observer, weighted pseudo-inverse (eq. 17)
     type: gmo_weighted
     <<: *arm7_model
     K_O: 31.62
+    covariance_scale: 26.93
     contact: {threshold: 0.9973, force_level: 6.0, min_force: 12.0, release_force: 6.0}
 
 zenoh:

@@ -50,3 +50,28 @@ def test_sums_are_per_class_squared_errors():
     for k, (n, sF, sT) in s.items():
         assert sF == pytest.approx(4.0 * n) and sT == pytest.approx(0.01 * n)
     assert s["free, settled"][0] + s["contact, settled"][0] + s[B.BREAKDOWN[2]][0] == np.sum(d["t"] > B.WARMUP_S)
+
+
+def test_covariance_scale_makes_the_mean_nees_the_dimension():
+    d = _data()
+    rng = np.random.default_rng(3)
+    n = d["t"].size
+    sigma = np.array([1.0, 2.0, 0.5, 0.1, 0.2, 0.05])
+    e = rng.standard_normal((n, 6)) * sigma * 2.0                  # errors twice the reported σ
+    res = {"W": d["f_true"] + e, "C": np.broadcast_to(np.diag(sigma ** 2), (n, 6, 6)).copy()}
+    kappa = B.covariance_scale([d], [res])
+    assert kappa == pytest.approx(4.0, rel=0.05)
+    res["C"] *= kappa
+    assert B.nees(d, res).mean() == pytest.approx(6.0, rel=1e-9)
+
+
+def test_protocol_errors_sum_one_axis_and_all_axes():
+    d = _data()
+    W = d["f_true"].copy()
+    W[:, 1] += 2.0
+    W[:, 0] += 1.0
+    W[:, 5] += 0.3
+    n, s_axis, sF, sT = B.protocol_errors(d, {"W": W}, 1)
+    assert n == np.sum(d["t"] > B.WARMUP_S)
+    assert s_axis == pytest.approx(4.0 * n) and sF == pytest.approx(5.0 * n) and sT == pytest.approx(0.09 * n)
+    assert B.protocol_errors(d, {"W": W}, 5)[1] == pytest.approx(0.09 * n)
