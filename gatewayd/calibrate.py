@@ -87,6 +87,10 @@ def cmd_calibrate(settings: Any, log_path: str, estimator: str | None, out: str 
     print(cal.report(), file=sys.stderr)
     params = est.params.model_dump(mode="json", exclude_none=True)
     params.update(cal.to_config())
+    if params.get("covariance_scale", 1.0) != 1.0:
+        print(f"note: covariance_scale {params['covariance_scale']:g} is kept from the config; it was calibrated "
+              "with the previous noise model: recalibrate it on runs with a known wrench (docs/estimators.md)",
+              file=sys.stderr)
     fragment = {"estimators": [{"name": est.name, "type": est.type, **params}]}
     text = (f"# gatewayd calibrate: {len(data['t'])} free-motion samples of {log_path}\n"
             + yaml.safe_dump(fragment, sort_keys=False, default_flow_style=None))

@@ -65,3 +65,6 @@ def test_calibrate_writes_a_valid_fragment(tmp_path):
     ref = load_settings(CONFIG / "arm7.yaml").estimators[0].params
     ratio = np.asarray(params.Q_qdot) / np.asarray(ref.Q_qdot)
     assert np.all((ratio > 0.3) & (ratio < 3.0)), ratio
+    # κ is not identifiable from free motion (docs/estimators.md): kept, and said so
+    assert params.covariance_scale == ref.covariance_scale == 1.853
+    assert "covariance_scale 1.853 is kept from the config" in r.stderr
