@@ -786,15 +786,17 @@ def main(argv: list[str] | None = None) -> int:
 
     # 3b. the paper's protocol (Sec. III-C): one contact along one base axis, held-out seeds ----------
     proto: dict[str, dict[str, np.ndarray]] = {}
+    proto_runs: dict[str, dict[str, list[np.ndarray]]] = {}     # per run, for the spread
     proto_traj = dict(TRAJ_KW, standstill_s=0.0, transition_s=0.0) if args.continuous_protocol else None
     for exp, (scenario, axis, _) in PROTOCOL.items():
         seeds, dur = plan[exp]
         runs = [simulate(s, dur, scenario, drives, proto_traj) for s in seeds]
-        proto[exp] = {n: np.zeros(4) for n in ESTIMATORS}
+        proto_runs[exp] = {n: [] for n in ESTIMATORS}
         for name, (kind, _) in ESTIMATORS.items():
             for d in runs:
-                proto[exp][name] += protocol_errors(d, run_estimator(make_estimator(name, kind, tuned[name], setup), d),
-                                                    axis)
+                proto_runs[exp][name].append(
+                    protocol_errors(d, run_estimator(make_estimator(name, kind, tuned[name], setup), d), axis))
+        proto[exp] = {n: np.sum(v, axis=0) for n, v in proto_runs[exp].items()}
         log(f"  {exp}: {len(runs)} held-out run(s) × {dur:g} s done")
         del runs
     kt = np.concatenate(kf_times) * 1e6
@@ -868,6 +870,7 @@ def main(argv: list[str] | None = None) -> int:
     print(hdr)
     print("-" * len(hdr))
     prot_imp: dict[str, float] = {}
+    prot_spread: dict[str, list[float]] = {}
     for exp, (_, axis, label) in PROTOCOL.items():
         seeds, dur = plan[exp]
         r = {n: proto[exp][n] for n in ESTIMATORS}
@@ -877,8 +880,14 @@ def main(argv: list[str] | None = None) -> int:
             imp = 1.0 - vals["kf"] / vals["gmo"]
             if i == 1:
                 prot_imp[exp] = imp
+                prot_spread[exp] = [1.0 - math.sqrt(k[1] / g[1]) for k, g in zip(proto_runs[exp]["kf"],
+                                                                                proto_runs[exp]["gmo"])]
             print(f"{(exp + ' ' + str(len(seeds)) + '×' + f'{dur:g} s: ' if i == 1 else '  ') + what:34s} "
                   + " ".join(f"{vals[n]:16.4f}" for n in ESTIMATORS) + f" {imp:9.0%}")
+        sp = prot_spread[exp]
+        goal = TARGET_FORCE_IMPROVEMENT if axis < 3 else TARGET_TORQUE_IMPROVEMENT
+        print(f"  {label}, kf lower per run: min {min(sp):.0%}, median {float(np.median(sp)):.0%}, max {max(sp):.0%}; "
+              f"{sum(v >= goal for v in sp)} of {len(sp)} runs ≥ {goal:.0%}")
     print()
     print("targets (SPEC §6)")
     checks = [
@@ -948,9 +957,10 @@ def main(argv: list[str] | None = None) -> int:
             "summary": summary, "metrics": details, "plan": plan, "sim": SIM_KW, "trajectory": TRAJ_KW,
             "tuned": {"Q_f": Q_f, "wrench_time_constant_s": tau_f, "K_O": K_O, "contact": {n: tuned[n]["contact"] for n in ESTIMATORS},
                       "covariance_scale": {n: tuned[n]["covariance_scale"] for n in ESTIMATORS}},
-            "paper_protocol": {exp: {n: {"samples": int(v[0]), "rms_axis": math.sqrt(v[1] / v[0]),
-                                         "rms_F": math.sqrt(v[2] / v[0]), "rms_T": math.sqrt(v[3] / v[0])}
-                                     for n, v in proto[exp].items()} for exp in PROTOCOL},
+            "paper_protocol": {exp: {**{n: {"samples": int(v[0]), "rms_axis": math.sqrt(v[1] / v[0]),
+                                            "rms_F": math.sqrt(v[2] / v[0]), "rms_T": math.sqrt(v[3] / v[0])}
+                                        for n, v in proto[exp].items()},
+                                     "kf_lower_per_run": prot_spread[exp]} for exp in PROTOCOL},
             "kf_step_us": {"mean": float(kt.mean()), "median": float(np.median(kt)),
                            "p10": float(np.percentile(kt, 10))},
             "discretization": disc}, indent=2, default=float))
