@@ -58,10 +58,11 @@ Metric definitions (the first ``WARMUP_S`` of every run are left out):
   jumps, the 0.25 s after a jump or the end of a wrench, joint 2, 4 or 6 below its β, all three moving), with each
   class's share of the run time and of the summed squared torque error (classes overlap).
 * NEES = mean_k e_kᵀ Σ_k⁻¹ e_k, e = ŵ − w (6-D), Σ the estimator's reported wrench covariance
-  (κ·its own); consistent ≈ 6; the NEES of the own covariance is κ times it.  NIS = mean νᵀS⁻¹ν of the Kalman innovation; consistent ≈ N = 7.
+  (κ·its own); consistent ≈ 6; the NEES of the own covariance is κ times it.  NIS = mean νᵀS⁻¹ν
+  of the Kalman innovation; consistent ≈ N = 7.
 
-Benchmarks print; they never assert.  Runs in about 5-6 min on the 2-core dev machine;
-``--quick`` in about 1.5 min.
+Benchmarks print; they never assert.  Runs in about 3 min on the 2-core dev machine;
+``--quick`` in about 1 min.
 
     .venv/bin/python bench/kalman_vs_gmo.py [--quick] [--out config/arm7_estimators.generated.yaml]
 """
