@@ -12,12 +12,12 @@ import sys
 from typing import Any
 
 import numpy as np
-import yaml
 
 from .estimators.calibration import calibrate
 from .estimators.model import load_model
 from .replay import _LogClock, feed_log
 from .runtime import Runtime
+from .yamlconf import write_estimators_fragment
 
 
 def record_joints(settings: Any, path: str) -> dict[str, np.ndarray]:
@@ -91,13 +91,6 @@ def cmd_calibrate(settings: Any, log_path: str, estimator: str | None, out: str 
         print(f"note: covariance_scale {params['covariance_scale']:g} is kept from the config; it was calibrated "
               "with the previous noise model: recalibrate it on runs with a known wrench (docs/estimators.md)",
               file=sys.stderr)
-    fragment = {"estimators": [{"name": est.name, "type": est.type, **params}]}
-    text = (f"# gatewayd calibrate: {len(data['t'])} free-motion samples of {log_path}\n"
-            + yaml.safe_dump(fragment, sort_keys=False, default_flow_style=None))
-    if out:
-        with open(out, "w") as fh:
-            fh.write(text)
-        print(f"wrote {out}", file=sys.stderr)
-    else:
-        sys.stdout.write(text)
+    write_estimators_fragment([{"name": est.name, "type": est.type, **params}],
+                              f"# gatewayd calibrate: {len(data['t'])} free-motion samples of {log_path}\n", out)
     return 0

@@ -16,7 +16,8 @@ import sys
 from typing import Any
 
 import numpy as np
-import yaml
+
+from .yamlconf import write_estimators_fragment
 
 FBG_TYPES = ("fbg_rigid", "fbg_cosserat")
 
@@ -61,12 +62,5 @@ def cmd_fbg_calibrate(settings: Any, what: str, data_path: str, out: str | None)
         params = e.params.model_dump(mode="json", exclude_none=True)
         params.update(per_type.get(e.type, {}))
         entries.append({"name": e.name, "type": e.type, **params})
-    text = (f"# gatewayd fbg-calibrate {what}: {data_path}\n"
-            + yaml.safe_dump({"estimators": entries}, sort_keys=False, default_flow_style=None))
-    if out:
-        with open(out, "w") as fh:
-            fh.write(text)
-        print(f"wrote {out}", file=sys.stderr)
-    else:
-        sys.stdout.write(text)
+    write_estimators_fragment(entries, f"# gatewayd fbg-calibrate {what}: {data_path}\n", out)
     return 0

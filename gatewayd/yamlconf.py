@@ -380,3 +380,16 @@ def load_model_text(
     """Like :func:`load_model`, from a string shown as ``filename``."""
     data, lines = load_text(text, filename)
     return validate_model(data, lines, model_cls, filename=filename, context=context)
+
+
+def write_estimators_fragment(entries: list[dict[str, Any]], header: str, out: str | None) -> None:
+    """A config fragment ``estimators: [entries]`` after the comment line(s) ``header``: to the file
+    ``out`` (saying so on stderr), or to stdout when ``out`` is None (the calibration commands)."""
+    import sys
+    text = header + yaml.safe_dump({"estimators": entries}, sort_keys=False, default_flow_style=None)
+    if out:
+        with open(out, "w") as fh:
+            fh.write(text)
+        print(f"wrote {out}", file=sys.stderr)
+    else:
+        sys.stdout.write(text)
