@@ -421,12 +421,18 @@ class Trajectory:
         return self.joint_phase(t)[1] == 0.0
 
     def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Fill and return (q_d, qd_d, qdd_d) at time t (views of internal buffers)."""
-        if self.staggered:
-            return self._evaluate_staggered(t)
-        s, r, rd = self.phase(t)
+        """Fill and return (q_d, qd_d, qdd_d) at time t (views of internal buffers).
+
+        With the phase s (one value, or one per joint repeated over its harmonics), rate r and
+        rdot: q_d = q0 + B_q·sin, qd_d = r·q'(s), qdd_d = r²·q''(s) + rdot·q'(s)."""
         n, nk = self.n, self._w.size
-        arg, sc, res = self._arg, self._sc, self._res
+        if self.staggered:
+            s_j, r, rd = self.joint_phase(t)
+            self._s_rep.reshape(n, self.k)[:] = s_j[:, None]
+            s = self._s_rep
+        else:
+            s, r, rd = self.phase(t)
+        arg, sc, res, tmp = self._arg, self._sc, self._res, self._tmp
         np.multiply(self._w, s, out=arg)
         arg += self._phi
         np.sin(arg, out=sc[:nk])
@@ -434,28 +440,10 @@ class Trajectory:
         np.dot(self._B, sc, out=res)
         np.add(res[:n], self.q0, out=self.q)
         np.multiply(res[n:2 * n], r, out=self.dq)
-        np.multiply(res[2 * n:], r * r, out=self.ddq)
-        if rd != 0.0:
-            np.multiply(res[n:2 * n], rd, out=self._tmp)
-            self.ddq += self._tmp
-        return self.q, self.dq, self.ddq
-
-    def _evaluate_staggered(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        s, r, rd = self.joint_phase(t)
-        n, nk = self.n, self._w.size
-        arg, sc, res = self._arg, self._sc, self._res
-        self._s_rep.reshape(n, self.k)[:] = s[:, None]
-        np.multiply(self._w, self._s_rep, out=arg)
-        arg += self._phi
-        np.sin(arg, out=sc[:nk])
-        np.cos(arg, out=sc[nk:])
-        np.dot(self._B, sc, out=res)
-        np.add(res[:n], self.q0, out=self.q)
-        np.multiply(res[n:2 * n], r, out=self.dq)
-        np.multiply(r, r, out=self._tmp)
-        np.multiply(res[2 * n:], self._tmp, out=self.ddq)
-        np.multiply(res[n:2 * n], rd, out=self._tmp)
-        self.ddq += self._tmp
+        np.multiply(r, r, out=tmp)
+        np.multiply(res[2 * n:], tmp, out=self.ddq)
+        np.multiply(res[n:2 * n], rd, out=tmp)
+        self.ddq += tmp
         return self.q, self.dq, self.ddq
 
 
