@@ -286,7 +286,40 @@ class RequestDecoder:
         return out
 
 
-class PeakStreamDecoder:
+class _ResyncingDecoder:
+    """Bookkeeping of an incremental decoder of a stream without sync word (the Hyperion peak
+    stream, sm130 replies): the byte buffer, ``bytes`` fed, ``garbage_bytes`` dropped and
+    ``resyncs`` (losses of synchronisation, each counted once). A subclass finds the next
+    candidate frame start in ``_next_start`` and calls ``_synced()`` on every accepted frame."""
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self.garbage_bytes = 0
+        self.resyncs = 0
+        self.bytes = 0
+        self._lost = False
+
+    @property
+    def buffered(self) -> int:
+        return len(self._buf)
+
+    def _next_start(self, buf: bytearray, pos: int) -> int:
+        raise NotImplementedError
+
+    def _skip(self, buf: bytearray, pos: int) -> int:
+        """Drop the bytes from ``pos`` up to the next possible frame start; returns it."""
+        nxt = self._next_start(buf, pos)
+        self.garbage_bytes += nxt - pos
+        if not self._lost:
+            self._lost = True
+            self.resyncs += 1
+        return nxt
+
+    def _synced(self) -> None:
+        self._lost = False
+
+
+class PeakStreamDecoder(_ResyncingDecoder):
     """Incremental decoder of the Hyperion peak stream: ``feed(bytes) → list[Scan]``.
 
     Handles frames split over any number of reads. A frame is accepted only if its header and
@@ -301,32 +334,18 @@ class PeakStreamDecoder:
 
     def __init__(self, channels: int | None = None, *, max_content: int = 1 << 20,
                  max_message: int = 4096, max_channels: int = 256):
+        super().__init__()
         self.channels = channels
         self.max_content = max_content
         self.max_message = max_message
         self.max_channels = max_channels
-        self._buf = bytearray()
         self.frames = 0
         self.frame_bytes = 0
-        self.garbage_bytes = 0
-        self.resyncs = 0
-        self.bytes = 0
-        self._lost = False
 
-    @property
-    def buffered(self) -> int:
-        return len(self._buf)
-
-    def _skip(self, buf: bytearray, pos: int) -> int:
-        """Drop bytes up to the next possible frame start (a 0 status byte)."""
+    def _next_start(self, buf: bytearray, pos: int) -> int:
+        """The next possible frame start: a 0 status byte."""
         nxt = buf.find(b"\x00", pos + 1)
-        if nxt < 0:
-            nxt = len(buf)
-        self.garbage_bytes += nxt - pos
-        if not self._lost:
-            self._lost = True
-            self.resyncs += 1
-        return nxt
+        return len(buf) if nxt < 0 else nxt
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Scan]:
         buf = self._buf
@@ -363,7 +382,7 @@ class PeakStreamDecoder:
             out.append(scan)
             self.frames += 1
             self.frame_bytes += end - pos
-            self._lost = False
+            self._synced()
             pos = end
         if pos:
             del buf[:pos]
@@ -459,7 +478,7 @@ def parse_reply(buf: bytes | bytearray | memoryview) -> bytes:
     return bytes(buf[SM130_LENGTH_SIZE:])
 
 
-class ReplyDecoder:
+class ReplyDecoder(_ResyncingDecoder):
     """Incremental decoder of sm130 replies: ``feed(bytes) → list[payload]``.
 
     A length prefix must be ten ASCII digits (or digits padded with spaces) giving at most
@@ -469,28 +488,16 @@ class ReplyDecoder:
     """
 
     def __init__(self, max_payload: int = 1 << 20):
+        super().__init__()
         self.max_payload = max_payload
-        self._buf = bytearray()
         self.replies = 0
         self.reply_bytes = 0
-        self.garbage_bytes = 0
-        self.resyncs = 0
-        self.bytes = 0
-        self._lost = False
 
-    @property
-    def buffered(self) -> int:
-        return len(self._buf)
-
-    def _skip(self, buf: bytearray, pos: int) -> int:
-        nxt = pos + 1
-        n = len(buf)
+    def _next_start(self, buf: bytearray, pos: int) -> int:
+        """The next possible length prefix: a digit or a space."""
+        nxt, n = pos + 1, len(buf)
         while nxt < n and buf[nxt] not in _LEN_CHARS:
             nxt += 1
-        self.garbage_bytes += nxt - pos
-        if not self._lost:
-            self._lost = True
-            self.resyncs += 1
         return nxt
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[bytes]:
@@ -510,7 +517,7 @@ class ReplyDecoder:
             out.append(bytes(buf[pos + L:end]))
             self.replies += 1
             self.reply_bytes += end - pos
-            self._lost = False
+            self._synced()
             pos = end
         if pos:
             del buf[:pos]
