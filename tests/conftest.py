@@ -57,16 +57,27 @@ def derived_config(tmp_path: Path, base: str = "arm7.yaml", *, bus: dict | None 
     return path
 
 
+def wait_until(cond, what: str, timeout: float = 15.0, *, info=None, poll: float = 0.005):
+    """Poll ``cond()`` until it returns something true; return that. On timeout: AssertionError
+    naming ``what`` (and ``info()`` if given)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        v = cond()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}"
+                                 + (f": {info()}" if info is not None else ""))
+        time.sleep(poll)
+
+
 def wait_health(health, pred, timeout: float, what: str, *, show=lambda h: h, poll: float = 0.02) -> dict:
     """Poll ``health()`` until ``pred`` holds for it; return that health (the one the test then
     asserts on, never a second snapshot). On timeout: AssertionError with ``show`` of the last."""
-    deadline = time.time() + timeout
-    while time.time() < deadline:
+    def ok():
         h = health()
-        if pred(h):
-            return h
-        time.sleep(poll)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}: {show(health())}")
+        return (h,) if pred(h) else None
+    return wait_until(ok, what, timeout, info=lambda: show(health()), poll=poll)[0]
 
 
 def udp_bus(mcast: tuple[str, int]) -> dict:
@@ -147,13 +158,7 @@ class Collector:
             return [b for rx, k, b in self.samples if k.endswith(key_suffix) and rx >= since]
 
     def wait_for(self, pred, timeout: float, what: str = "condition"):
-        deadline = time.time() + timeout
-        while time.time() < deadline:
-            r = pred()
-            if r:
-                return r
-            time.sleep(0.05)
-        raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        return wait_until(pred, what, timeout, poll=0.05)
 
     def healthy(self, timeout: float = 3.0, part=lambda h: h) -> dict:
         """The first ``/health`` (or the ``part`` of it) in state ok received from now on.

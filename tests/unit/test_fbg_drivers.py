@@ -11,11 +11,12 @@ import math
 import textwrap
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pytest
 
+from conftest import wait_until
 from gatewayd import codec
 from gatewayd.drivers.base import DriverContext
 from gatewayd.drivers.fbg_emulator import DEFAULT_GARBAGE, HyperionEmulator, Sm130Emulator
@@ -37,16 +38,6 @@ class FakePlant:
 
     def __init__(self) -> None:
         self.wavelengths_nm = NOMINAL + np.linspace(-0.6, 0.6, len(NOMINAL))
-
-
-def wait_for(cond: Callable[[], Any], what: str, timeout: float = 15.0, info: Callable[[], Any] = None):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.005)
-    raise AssertionError(f"timed out waiting for {what}" + (f": {info()}" if info else ""))
 
 
 @dataclass
@@ -72,7 +63,7 @@ class Pair:
         return self.store.groups["gratings"]
 
     def scans_after(self, n: int, more: int = 3) -> None:
-        wait_for(lambda: self.c["scans"] >= n + more, f"{more} more scans", info=self.health)
+        wait_until(lambda: self.c["scans"] >= n + more, f"{more} more scans", info=self.health)
 
     def health(self, now: float | None = None) -> dict:
         return self.drv.health(time.time() if now is None else now)
@@ -129,7 +120,7 @@ def expected_peaks(wl: np.ndarray, channels: int) -> list[list[float]]:
 # -------------------------------------------------------------------------------------------
 
 def test_wavelengths_arrive_per_grating(pair):
-    wait_for(pair.drv.has_data, "first scan", info=pair.health)
+    wait_until(pair.drv.has_data, "first scan", info=pair.health)
     pair.scans_after(0, 5)
     now = time.time()
     pair.drv.update([pair.blk], now)
@@ -155,7 +146,7 @@ def test_wavelengths_arrive_per_grating(pair):
     def follows():
         pair.drv.update([pair.blk], time.time())
         return np.all(np.abs(pair.blk.field("wavelength") - target) <= pair.tol)
-    wait_for(follows, "new wavelengths", info=pair.health)
+    wait_until(follows, "new wavelengths", info=pair.health)
     h = pair.health(pair.drv._latest.stamp)
     assert h["state"] == "ok", h
     c = h["counters"]
@@ -164,7 +155,7 @@ def test_wavelengths_arrive_per_grating(pair):
 
 
 def test_peaks_stream_values(pair):
-    wait_for(pair.drv.has_data, "first scan", info=pair.health)
+    wait_until(pair.drv.has_data, "first scan", info=pair.health)
     assert list(pair.drv.streams()) == ["fbg/peaks"]
     lt = pair.drv._latest
     kw = pair.drv.stream_values(lt.stamp)["fbg/peaks"]
@@ -178,7 +169,7 @@ def test_peaks_stream_values(pair):
     # peaks_stream: scan (default): each scan once
     if pair.drv._latest is lt:
         assert pair.drv.stream_values(lt.stamp) == {}
-    wait_for(lambda: pair.drv._latest is not lt, "next scan")
+    wait_until(lambda: pair.drv._latest is not lt, "next scan")
     nxt = pair.drv.stream_values(time.time())["fbg/peaks"]
     assert nxt["serial"] > lt.serial
 
@@ -186,7 +177,7 @@ def test_peaks_stream_values(pair):
 def test_peaks_stream_every_cycle():
     p = start_pair("hyperion", peaks_stream="cycle")
     try:
-        wait_for(p.drv.has_data, "first scan", info=p.health)
+        wait_until(p.drv.has_data, "first scan", info=p.health)
         p.emu.pause()
         time.sleep(0.05)
         lt = p.drv._latest
@@ -200,7 +191,7 @@ def test_peaks_stream_every_cycle():
 
 
 def test_setup_queries_answered(pair):
-    wait_for(pair.drv.has_data, "first scan", info=pair.health)
+    wait_until(pair.drv.has_data, "first scan", info=pair.health)
     h = pair.health(pair.drv._latest.stamp)
     if pair.kind == "hyperion":
         cmds = [c for c, _ in pair.emu.commands]
@@ -220,7 +211,7 @@ def test_serial_gap_counted_as_dropped(pair):
     assert pair.c["dropped"] == 0
     n = pair.c["scans"]
     pair.emu.drop_scans(2)
-    wait_for(lambda: pair.c["dropped"] >= 2, "dropped scans", info=pair.health)
+    wait_until(lambda: pair.c["dropped"] >= 2, "dropped scans", info=pair.health)
     pair.scans_after(n, 5)
     assert pair.c["dropped"] == 2
     assert pair.c["malformed"] == 0 and pair.c["reconnects"] == 0
@@ -229,7 +220,7 @@ def test_serial_gap_counted_as_dropped(pair):
 def test_garbage_counted_and_stream_recovers(pair):
     pair.scans_after(0, 3)
     pair.emu.inject_garbage()
-    wait_for(lambda: pair.c["malformed"] >= 1, "malformed", info=pair.health)
+    wait_until(lambda: pair.c["malformed"] >= 1, "malformed", info=pair.health)
     n = pair.c["scans"]
     pair.scans_after(n, 5)
     assert pair.c["malformed"] == 1
@@ -243,10 +234,10 @@ def test_disconnect_error_stale_then_reconnect(pair):
     pair.scans_after(0, 3)
     pair.emu.set_accepting(False)
     pair.emu.disconnect_all()
-    wait_for(lambda: not pair.drv.connected, "disconnect seen", info=pair.health)
+    wait_until(lambda: not pair.drv.connected, "disconnect seen", info=pair.health)
     h = pair.health()
     assert h["state"] == "error" and h["problems"][0].startswith("disconnected")
-    wait_for(lambda: pair.c["connect_failures"] >= 1, "a refused reconnection", info=pair.health)
+    wait_until(lambda: pair.c["connect_failures"] >= 1, "a refused reconnection", info=pair.health)
     t_last = pair.drv._latest.stamp
     pair.drv.update([pair.blk], time.time())
     assert np.all(pair.blk.stamp == t_last)             # no newer sample while the link is down
@@ -255,8 +246,8 @@ def test_disconnect_error_stale_then_reconnect(pair):
     assert pair.health(t_last + 2 * T + 1e-6)["state"] == "error"
     assert pair.c["reconnects"] == 0
     pair.emu.set_accepting(True)
-    wait_for(lambda: pair.c["reconnects"] == 1 and pair.drv.connected, "reconnection", info=pair.health)
-    wait_for(lambda: pair.drv._latest.stamp > t_last, "a new scan", info=pair.health)
+    wait_until(lambda: pair.c["reconnects"] == 1 and pair.drv.connected, "reconnection", info=pair.health)
+    wait_until(lambda: pair.drv._latest.stamp > t_last, "a new scan", info=pair.health)
     pair.drv.update([pair.blk], time.time())
     stamp = pair.blk.stamp.max()
     assert stamp > t_last and pair.group.fresh(stamp).all()
@@ -271,10 +262,10 @@ def test_pause_goes_stale_and_recovers(pair):
     time.sleep(0.05)
     t_last = pair.drv._latest.stamp
     assert pair.health(t_last + 2 * T + 1e-6)["state"] == "error"
-    wait_for(lambda: pair.health()["state"] == "error", "stale health", info=pair.health)
+    wait_until(lambda: pair.health()["state"] == "error", "stale health", info=pair.health)
     pair.emu.resume()
     pair.scans_after(n, 3)
-    wait_for(lambda: pair.health(pair.drv._latest.stamp)["state"] == "ok", "ok again", info=pair.health)
+    wait_until(lambda: pair.health(pair.drv._latest.stamp)["state"] == "ok", "ok again", info=pair.health)
 
 
 def test_missing_grating(pair):
@@ -282,7 +273,7 @@ def test_missing_grating(pair):
     wl = pair.plant.wavelengths_nm.copy()
     wl[5] = math.nan                                    # the plant hides grating 6
     pair.plant.wavelengths_nm = wl
-    wait_for(lambda: pair.drv._latest.missing == 1, "a missing grating", info=pair.health)
+    wait_until(lambda: pair.drv._latest.missing == 1, "a missing grating", info=pair.health)
     pair.drv.update([pair.blk], time.time())
     assert math.isnan(pair.blk.field("wavelength")[5])
     assert pair.blk.ok.tolist() == [i != 5 for i in range(24)]
@@ -296,7 +287,7 @@ def test_missing_grating(pair):
 def test_device_clock_far_off_uses_receive_time(kind):
     p = start_pair(kind, emu_kw={"clock_offset_s": -3600.0})
     try:
-        wait_for(lambda: p.c["scans"] >= 3, "scans", info=p.health)
+        wait_until(lambda: p.c["scans"] >= 3, "scans", info=p.health)
         lt = p.drv._latest
         assert p.drv.time_source == "receive" and p.c["clock_fallbacks"] >= 3
         assert lt.stamp == lt.t_rx
@@ -318,7 +309,7 @@ def test_nothing_listening_keeps_retrying(kind):
                           DriverContext(bus=lambda n: None, cycle_period_s=0.001, clock=time.time))
     drv.start()
     try:
-        wait_for(lambda: drv.counters["connect_failures"] >= 3, "retries")
+        wait_until(lambda: drv.counters["connect_failures"] >= 3, "retries")
         h = drv.health(time.time())
         assert h["state"] == "error" and not drv.has_data() and drv.stream_values(time.time()) == {}
         assert "no data" in h["problems"] and h["last_error"]
@@ -330,7 +321,7 @@ def test_nothing_listening_keeps_retrying(kind):
 def test_hyperion_set_scan_speed_refused():
     p = start_pair("hyperion", scan_rate_hz=50000)          # the emulator accepts ≤ 10 kHz
     try:
-        wait_for(p.drv.has_data, "first scan", info=p.health)
+        wait_until(p.drv.has_data, "first scan", info=p.health)
         h = p.health(p.drv._latest.stamp)
         assert h["state"] == "degraded"
         assert any("#SetLaserScanSpeed 50000 refused" in x for x in h["problems"])
@@ -460,7 +451,7 @@ sources:
     rt = Runtime(load_settings(path), live=True, sink=lambda k, enc, b: got.append((k, enc, b)))
     rt.start()
     try:
-        wait_for(lambda: sum(k.endswith("/fbg/peaks") for k, _, _ in got) >= 10, "published peaks")
+        wait_until(lambda: sum(k.endswith("/fbg/peaks") for k, _, _ in got) >= 10, "published peaks")
         peaks = [codec.decode(enc, b) for k, enc, b in list(got) if k == "gatewayd/tendon/fbg/peaks"]
         serials = [p["serial"] for p in peaks]
         assert serials == sorted(serials)
@@ -469,10 +460,10 @@ sources:
         assert np.allclose(sorted(x for c in last["peaks"] for x in c), sorted(plant.wavelengths_nm))
         g = rt.state.groups["gratings"]
         assert g.names == [x["name"] for x in GRATINGS]
-        wait_for(lambda: rt.trigger.cycles > 0, "cycles")
+        wait_until(lambda: rt.trigger.cycles > 0, "cycles")
         assert np.array_equal(g.values["wavelength"], plant.wavelengths_nm)
         assert np.isfinite(g.stamp).all()
-        wait_for(lambda: rt.health()["sources"]["fbg"]["counters"]["scans"] > 0, "health")
+        wait_until(lambda: rt.health()["sources"]["fbg"]["counters"]["scans"] > 0, "health")
         assert rt.cycle_input_names == ["fbg/scan"]
     finally:
         rt.stop()

@@ -20,6 +20,7 @@ import uuid
 
 import pytest
 
+from conftest import wait_until
 from gatewayd.notify import (
     LoopHeartbeat,
     Notifier,
@@ -323,14 +324,6 @@ def test_heartbeat_alive():
 # --- Watchdog thread -----------------------------------------------------------------------
 
 
-def _wait_until(pred, timeout=TIMEOUT, what="condition"):
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout}s waiting for {what}")
-        time.sleep(0.005)
-
-
 class FakeLoop:
     """Stands in for the cycle loop: ticks a heartbeat from its own thread while running."""
 
@@ -379,13 +372,13 @@ def test_watchdog_pings_only_while_loop_ticks(notifier, fake_systemd):
             #    check has been sent by then (the thread is sequential), so drain and assert
             #    silence over further checks.
             loop.ticking.clear()
-            _wait_until(lambda: not hb.alive(max_silence), what="heartbeat to go stale")
+            wait_until(lambda: not hb.alive(max_silence), "heartbeat to go stale", TIMEOUT)
             skipped0 = wd.skipped
-            _wait_until(lambda: wd.skipped >= skipped0 + 2, what="stale checks")
+            wait_until(lambda: wd.skipped >= skipped0 + 2, "stale checks", TIMEOUT)
             fake_systemd.drain()
             pings_stalled = wd.pings
             skipped1 = wd.skipped
-            _wait_until(lambda: wd.skipped >= skipped1 + 5, what="more stale checks")
+            wait_until(lambda: wd.skipped >= skipped1 + 5, "more stale checks", TIMEOUT)
             assert fake_systemd.drain() == []
             assert wd.pings == pings_stalled
 
@@ -406,7 +399,7 @@ def test_watchdog_is_alive_exception_counts_as_dead(notifier, fake_systemd):
         raise RuntimeError("broken check")
 
     with Watchdog(notifier, 0.02, boom) as wd:
-        _wait_until(lambda: wd.skipped >= 3, what="skipped checks")
+        wait_until(lambda: wd.skipped >= 3, "skipped checks", TIMEOUT)
         assert wd.running
     assert fake_systemd.drain() == []
     assert wd.pings == 0
@@ -434,5 +427,5 @@ def test_watchdog_stop_start_idempotent(notifier, fake_systemd):
 def test_watchdog_with_disabled_notifier_is_harmless():
     n = Notifier.from_env({})
     with Watchdog(n, 0.01, lambda: True) as wd:
-        _wait_until(lambda: wd.pings >= 3, what="pings")
+        wait_until(lambda: wd.pings >= 3, "pings", TIMEOUT)
     assert n.sent == 0 and n.errors == 0
