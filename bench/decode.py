@@ -100,7 +100,7 @@ def build_driver(settings, src, mark):
     drv = Cia402Driver(src.name, src.params, ctx)
     drv.bind(mark, 0)
     store = StateStore()
-    blocks = [store.block(sp.group, sp.fields, sp.names, sp.max_age_s) for sp in drv.signals()]
+    blocks = store.blocks_for(drv.signals())
     store.freeze()
     return drv, port, blocks
 

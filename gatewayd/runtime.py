@@ -112,8 +112,7 @@ class Runtime:
             cls = plugins.driver(src.driver)
             drv = cls(src.name, src.params, ctx)
             self.drivers.append(drv)
-            self.blocks.append([self.state.block(sp.group, sp.fields, sp.names, sp.max_age_s)
-                                for sp in drv.signals()])
+            self.blocks.append(self.state.blocks_for(drv.signals()))
         self.state.freeze()
         # cycle ---------------------------------------------------------------------------
         inputs = [(d, d.cycle_inputs()) for d in self.drivers]

@@ -8,7 +8,9 @@ source time is younger than its max age at the time of the cycle.
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -93,6 +95,10 @@ class StateStore:
             raise ValueError(f"group {group!r} has fields {g.fields}, a driver asked for {fields}")
         start, stop = g.add(names, max_age_s)
         return Block(g, start, stop)
+
+    def blocks_for(self, signals: Iterable[Any]) -> list[Block]:
+        """One block per SignalSpec of a driver's ``signals()``, in that order."""
+        return [self.block(sp.group, sp.fields, sp.names, sp.max_age_s) for sp in signals]
 
     def freeze(self) -> None:
         for g in self.groups.values():

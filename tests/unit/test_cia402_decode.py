@@ -24,7 +24,7 @@ def make(nodes, **kw):
     port = FakePort()
     drv = Cia402Driver("drives", p, DriverContext(bus=lambda n: port, cycle_period_s=1e-3, clock=lambda: 0.0))
     store = StateStore()
-    blocks = [store.block(sp.group, sp.fields, sp.names, sp.max_age_s) for sp in drv.signals()]
+    blocks = store.blocks_for(drv.signals())
     store.freeze()
     marks = []
     drv.bind(lambda bit, t: marks.append((bit, t)), 0)

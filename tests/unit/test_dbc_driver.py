@@ -52,7 +52,7 @@ def make(params: dict, config_dir: str = "."):
     drv = DbcDriver("nodes", p, DriverContext(bus=lambda n: port, cycle_period_s=5e-3,
                                               clock=time.time, config_dir=config_dir))
     store = StateStore()
-    blocks = [store.block(sp.group, sp.fields, sp.names, sp.max_age_s) for sp in drv.signals()]
+    blocks = store.blocks_for(drv.signals())
     store.freeze()
     marks = []
     drv.bind(lambda bit, t: marks.append((bit, t)), 0)
@@ -134,7 +134,7 @@ def test_units_and_byte_orders_convert_to_si(tmp_path):
     port = FakePort("can1")
     drv = DbcDriver("u", p, DriverContext(bus=lambda n: port, cycle_period_s=1e-3, clock=time.time))
     store = StateStore()
-    bp, bj = [store.block(sp.group, sp.fields, sp.names, sp.max_age_s) for sp in drv.signals()]
+    bp, bj = store.blocks_for(drv.signals())
     store.freeze()
     drv.bind(lambda b, t: None, 0)
     db = cantools.database.load_string(UNITS_DBC, database_format="dbc")

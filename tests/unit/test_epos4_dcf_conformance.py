@@ -123,7 +123,7 @@ class DcfRig:
         self.drv = Cia402Driver("drives", self.params,
                                 DriverContext(bus=lambda n: self.runner, cycle_period_s=1e-3, clock=time.time))
         store = StateStore()
-        self.blocks = [store.block(sp.group, sp.fields, sp.names, sp.max_age_s) for sp in self.drv.signals()]
+        self.blocks = store.blocks_for(self.drv.signals())
         store.freeze()
         self.drv.bind(lambda bit, t: None, 0)
         self.runner.open()

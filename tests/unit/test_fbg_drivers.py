@@ -87,8 +87,7 @@ def start_pair(kind: str, plant: FakePlant | None = None, emu_kw: dict | None = 
         cls = Sm130Driver
     drv = cls("fbg", p, DriverContext(bus=lambda name: None, cycle_period_s=0.001, clock=time.time))
     store = StateStore()
-    (sp,) = drv.signals()
-    blk = store.block(sp.group, sp.fields, sp.names, sp.max_age_s)
+    (blk,) = store.blocks_for(drv.signals())
     store.freeze()
     pair = Pair(kind, emu, drv, plant, store, blk)
     drv.bind(lambda bit, t: pair.marks.append((bit, t)), 3)

@@ -32,7 +32,7 @@ def daemon_path(nodes, t, q, tau, sync_counter):
     drv = Cia402Driver("drives", params, DriverContext(bus=lambda n: port, cycle_period_s=PERIOD,
                                                         clock=lambda: 0.0))
     store = StateStore()
-    blocks = [store.block(sp.group, sp.fields, sp.names, sp.max_age_s) for sp in drv.signals()]
+    blocks = store.blocks_for(drv.signals())
     store.freeze()
     drv.bind(lambda bit, ts: None, 0)
     (blk,) = blocks
