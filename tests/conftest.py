@@ -80,6 +80,26 @@ def wait_health(health, pred, timeout: float, what: str, *, show=lambda h: h, po
     return wait_until(ok, what, timeout, info=lambda: show(health()), poll=poll)[0]
 
 
+def cia402_on_virtual(channel: str, params):
+    """The daemon side of a CiA 402 rig, as the runtime builds it: a BusRunner on the python-can
+    virtual ``channel``, a Cia402Driver ``drives`` with ``params`` (Cia402Params) at 1 kHz, its
+    state blocks, bound to no cycle. Returns (runner, driver, blocks); the caller starts them
+    (``runner.open(); drv.start(); runner.start()``) when its device side is ready."""
+    import can
+
+    from gatewayd.drivers.base import DriverContext
+    from gatewayd.drivers.canbus import BusRunner
+    from gatewayd.drivers.cia402 import Cia402Driver
+    from gatewayd.state import StateStore
+    runner = BusRunner("can0", lambda: can.Bus(interface="virtual", channel=channel))
+    drv = Cia402Driver("drives", params, DriverContext(bus=lambda n: runner, cycle_period_s=1e-3, clock=time.time))
+    store = StateStore()
+    blocks = store.blocks_for(drv.signals())
+    store.freeze()
+    drv.bind(lambda bit, t: None, 0)
+    return runner, drv, blocks
+
+
 def udp_bus(mcast: tuple[str, int]) -> dict:
     group, port = mcast
     return {"interface": "udp_multicast", "channel": group, "options": {"port": port}}

@@ -16,7 +16,7 @@ import pytest
 from canopen.sdo import SdoAbortedError
 from pydantic import ValidationError
 
-from conftest import CONFIG, derived_config
+from conftest import CONFIG, cia402_on_virtual, derived_config
 from gatewayd.drivers.base import DriverContext
 from gatewayd.drivers.canbus import BusRunner
 from gatewayd.drivers.cia402 import Cia402Driver, Cia402Params, NodeParams
@@ -27,7 +27,6 @@ from gatewayd.drivers.cia402_frames import (
     HB_OPERATIONAL, HB_PREOPERATIONAL, PDO_COB_INVALID, PDO_COB_NO_RTR, PROFILES, emcy_description,
 )
 from gatewayd.drivers.cia402_setup import MotorData, device_motor_data, reconcile
-from gatewayd.state import StateStore
 from gatewayd.yamlconf import LocatedError
 
 _chan = itertools.count()
@@ -59,13 +58,7 @@ class Rig:
         params.setdefault("max_age_ms", 100)      # health "stale" only on a real stall (shared CI)
         self.params = Cia402Params.model_validate({"bus": "can0", "configure": configure,
                                                    "nodes": nodes, **params})
-        self.runner = BusRunner("can0", lambda: can.Bus(interface="virtual", channel=self.channel))
-        self.drv = Cia402Driver("drives", self.params,
-                                DriverContext(bus=lambda n: self.runner, cycle_period_s=1e-3, clock=time.time))
-        store = StateStore()
-        self.blocks = store.blocks_for(self.drv.signals())
-        store.freeze()
-        self.drv.bind(lambda bit, t: None, 0)
+        self.runner, self.drv, self.blocks = cia402_on_virtual(self.channel, self.params)
         en = [NodeParams.model_validate(n) for n in (emu_nodes or nodes)]
         self.plant = ConstPlant(np.linspace(0.7, -0.5, len(en)), np.linspace(3.0, -1.2, len(en)))
         self.emu_bus = can.Bus(interface="virtual", channel=self.channel)

@@ -14,17 +14,14 @@ import math
 import time
 from pathlib import Path
 
-import can
 import canopen
 import pytest
 from canopen.objectdictionary import ODVariable, import_od
 
-from gatewayd.drivers.base import DriverContext
-from gatewayd.drivers.canbus import BusRunner
-from gatewayd.drivers.cia402 import Cia402Driver, Cia402Params
+from conftest import cia402_on_virtual
+from gatewayd.drivers.cia402 import Cia402Params
 from gatewayd.drivers.cia402_emulator import make_local_node, od_get, od_put, pdo_mapping_guard
 from gatewayd.drivers.cia402_frames import PDO_COB_INVALID, PROFILES
-from gatewayd.state import StateStore
 
 DCF = (Path(__file__).resolve().parents[2].parent / "shared" / "devices" / "maxon-epos4-50-15"
        / "epos4_50_15_node1.dcf")
@@ -119,13 +116,7 @@ class DcfRig:
         # the daemon
         self.params = Cia402Params.model_validate({"bus": "can0", "configure": True, "nodes": [node],
                                                    **params})
-        self.runner = BusRunner("can0", lambda: can.Bus(interface="virtual", channel=self.channel))
-        self.drv = Cia402Driver("drives", self.params,
-                                DriverContext(bus=lambda n: self.runner, cycle_period_s=1e-3, clock=time.time))
-        store = StateStore()
-        self.blocks = store.blocks_for(self.drv.signals())
-        store.freeze()
-        self.drv.bind(lambda bit, t: None, 0)
+        self.runner, self.drv, self.blocks = cia402_on_virtual(self.channel, self.params)
         self.runner.open()
         self.drv.start()
         self.runner.start()
