@@ -49,6 +49,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from bench.report import TargetTable  # noqa: E402
 from gatewayd.estimators.fbg_calibration import calibrate_stiffness  # noqa: E402
 from gatewayd.estimators.fbg_force import (CosseratForceEstimator, RigidLinkForceEstimator,  # noqa: E402
                                            measure_step_time)
@@ -210,10 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"stiffness calibration on {len(lam)} samples of the first {N_CAL_TRIALS} experiments "
           f"(seed {SEED_CAL}, {t_cal:.1f} s):")
     print("  " + cal.report().replace("\n", "\n  "))
-    rows: list[dict] = []
-
-    def row(metric, value, unit, target, met, fmt="{:.2f}"):
-        rows.append({"metric": metric, "value": value, "unit": unit, "target": target, "met": met, "_fmt": fmt})
+    table = TargetTable()
+    row = table.row
 
     print(f"\n{'model':10s} {'α_ft':>6s} {'ē (mN)':>16s} {'re (%)':>8s} {'‖F̂−F‖ (mN)':>12s}")
     for mod in ("rigid", "cosserat"):
@@ -256,17 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     row("step time rigid link with covariance: full (best / median)",
         f"{step_full_rigid.min():.1f} / {np.median(step_full_rigid):.1f}", "µs", "", None, "{}")
 
-    w = max(len(r["metric"]) for r in rows)
-    print(f"\n{'metric':{w}s} {'value':>14s}  {'unit':7s} {'target':24s} verdict")
-    for r in rows:
-        v = r["value"]
-        vs = r["_fmt"].format(v) if not isinstance(v, str) else v
-        verdict = "" if r["met"] is None else ("PASS" if r["met"] else "MISS")
-        print(f"{r['metric']:{w}s} {vs:>14s}  {r['unit']:7s} {r['target']:24s} {verdict}")
+    table.print(7)
     if args.json:
-        summary = [{k: (float(v) if isinstance(v, (np.floating, float, int)) and not isinstance(v, bool) else
-                        (bool(v) if isinstance(v, (bool, np.bool_)) else v))
-                    for k, v in r.items() if k != "_fmt"} for r in rows]
+        summary = table.summary()
         Path(args.json).write_text(json.dumps({"summary": summary, "metrics": m, "robustness": rob,
                                                "calibration": cfg}, indent=1, default=float))
     return 0

@@ -53,6 +53,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from bench.report import TargetTable  # noqa: E402
 from gatewayd.estimators.quasi_static import QuasiStaticEstimator, measure_step_time  # noqa: E402
 from gatewayd.sim.soft_arm import SoftArmPlant, SoftArmSimParams  # noqa: E402
 
@@ -206,11 +207,8 @@ def main(argv: list[str] | None = None) -> int:
           f"≥ {F_CONTACT:.0f} N ({m['n_push']} pushes), moving {100 * m['moving_share']:.0f} % of the time, "
           f"free static {m['free_minutes']:.1f} min; simulated in {sim_s:.0f} s; pressure saturations "
           f"{m['saturated']}; estimator/plant motion state agree on {100 * m['mode_agree']:.2f} % of samples")
-    rows: list[dict] = []
-
-    def row(metric, value, unit, target, met, fmt="{:.2f}"):
-        rows.append({"metric": metric, "value": value, "unit": unit, "target": target, "met": met,
-                     "_fmt": fmt})
+    table = TargetTable()
+    row = table.row
 
     row("mean force error ‖F̂−F‖, contact (‖F‖ ≥ 2 N)", m["err_contact"], "N", "paper hw: 1.68", None)
     row("mean force error ‖F̂−F‖, all samples", m["err_all"], "N", "paper hw: 2.06", None)
@@ -244,16 +242,9 @@ def main(argv: list[str] | None = None) -> int:
     row("  … with ctrl_direction, publish: ctrl (best / median)",
         f"{step_c.min():.1f} / {np.median(step_c):.1f}", "µs", "", None, "{}")
 
-    w = max(len(r["metric"]) for r in rows)
-    print(f"\n{'metric':{w}s} {'value':>14s}  {'unit':6s} {'target':24s} verdict")
-    for r in rows:
-        v = r["value"]
-        vs = r["_fmt"].format(v) if not isinstance(v, str) else v
-        verdict = "" if r["met"] is None else ("PASS" if r["met"] else "MISS")
-        print(f"{r['metric']:{w}s} {vs:>14s}  {r['unit']:6s} {r['target']:24s} {verdict}")
+    table.print(6)
     if args.json:
-        summary = [{k: (float(v) if isinstance(v, (np.floating, float, int)) and not isinstance(v, bool) else v)
-                    for k, v in r.items() if k != "_fmt"} for r in rows]
+        summary = table.summary()
         Path(args.json).write_text(json.dumps({"summary": summary, "metrics": m}, indent=1, default=float))
     return 0
 
