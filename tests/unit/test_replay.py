@@ -14,7 +14,7 @@ import sys
 
 import numpy as np
 
-from conftest import CONFIG, ROOT
+from conftest import CONFIG, ROOT, derived_config
 
 DATA = ROOT / "tests" / "data"
 
@@ -62,3 +62,29 @@ def test_replay_of_garbage_log_fails_cleanly(tmp_path):
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary["bad_records"] == 2 and summary["records"] == 1
     assert summary["sources"]["drives"]["malformed"] == 1     # the 2-byte TPDO
+
+
+def test_covariance_scale_is_what_the_daemon_publishes(tmp_path):
+    """`covariance_scale` as a user sets it in the config: replaying the same log, the published
+    `wrench/kf` has the same mean and κ times the covariance, and its P_C comes from that wider
+    Gaussian: less sure either way, i.e. nearer ½ (arm7.yaml's kf has P_C = P(F_C > 5 N), so
+    below 5 N a wider Gaussian raises it, above lowers it)."""
+    def published(kappa: float) -> list[dict]:
+        def patch(d):
+            d["estimators"] = [e for e in d["estimators"] if e["name"] == "kf"]
+            d["estimators"][0]["covariance_scale"] = kappa
+        cfg = derived_config(tmp_path, patch=patch, name=f"k{kappa:g}.yaml")
+        out = tmp_path / f"k{kappa:g}.jsonl"
+        r = subprocess.run([sys.executable, "-m", "gatewayd.cli", "replay", str(DATA / "arm7_short.log"),
+                            "-c", str(cfg), "--no-zenoh", "--out", str(out)],
+                           cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stdout + r.stderr
+        return [s for s in map(json.loads, out.read_text().splitlines()) if s["key"] == "gatewayd/arm7/wrench/kf"]
+
+    one, four = published(1.0), published(4.0)
+    assert len(one) == len(four) > 100
+    for a, b in zip(one, four):
+        assert a["force"] == b["force"] and a["torque"] == b["torque"] and a["valid"] == b["valid"]
+        np.testing.assert_allclose(np.array(b["cov"]), 4.0 * np.array(a["cov"]), rtol=1e-12)
+        assert abs(b["p_contact"] - 0.5) <= abs(a["p_contact"] - 0.5) + 1e-12
+    assert any(abs(b["p_contact"] - a["p_contact"]) > 1e-3 for a, b in zip(one, four) if a["valid"])
