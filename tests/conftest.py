@@ -80,6 +80,19 @@ def wait_health(health, pred, timeout: float, what: str, *, show=lambda h: h, po
     return wait_until(ok, what, timeout, info=lambda: show(health()), poll=poll)[0]
 
 
+def bound(drv, first_bit: int = 0):
+    """A driver wired as the runtime wires it, without the runtime: its state blocks in a frozen
+    StateStore, and ``bind`` to a cycle that records the (bit, time) marks. Returns
+    (blocks, store, marks)."""
+    from gatewayd.state import StateStore
+    store = StateStore()
+    blocks = store.blocks_for(drv.signals())
+    store.freeze()
+    marks: list[tuple[int, float]] = []
+    drv.bind(lambda bit, t: marks.append((bit, t)), first_bit)
+    return blocks, store, marks
+
+
 def cia402_on_virtual(channel: str, params):
     """The daemon side of a CiA 402 rig, as the runtime builds it: a BusRunner on the python-can
     virtual ``channel``, a Cia402Driver ``drives`` with ``params`` (Cia402Params) at 1 kHz, its
@@ -90,13 +103,9 @@ def cia402_on_virtual(channel: str, params):
     from gatewayd.drivers.base import DriverContext
     from gatewayd.drivers.canbus import BusRunner
     from gatewayd.drivers.cia402 import Cia402Driver
-    from gatewayd.state import StateStore
     runner = BusRunner("can0", lambda: can.Bus(interface="virtual", channel=channel))
     drv = Cia402Driver("drives", params, DriverContext(bus=lambda n: runner, cycle_period_s=1e-3, clock=time.time))
-    store = StateStore()
-    blocks = store.blocks_for(drv.signals())
-    store.freeze()
-    drv.bind(lambda bit, t: None, 0)
+    blocks, _, _ = bound(drv)
     return runner, drv, blocks
 
 

@@ -13,9 +13,8 @@ from gatewayd.drivers.cia402 import Cia402Driver, Cia402Params
 from gatewayd.drivers.cia402_emulator import EmulatedDrive
 from gatewayd.drivers.cia402_frames import (compile_layout, lookup_object, parse_emcy,
                                             statusword_state, tpdo_cob_id)
-from gatewayd.state import StateStore
 
-from conftest import FakePort
+from conftest import FakePort, bound
 
 
 
@@ -23,11 +22,7 @@ def make(nodes, **kw):
     p = Cia402Params.model_validate({"bus": "can0", "heartbeat_timeout_ms": None, "nodes": nodes, **kw})
     port = FakePort()
     drv = Cia402Driver("drives", p, DriverContext(bus=lambda n: port, cycle_period_s=1e-3, clock=lambda: 0.0))
-    store = StateStore()
-    blocks = store.blocks_for(drv.signals())
-    store.freeze()
-    marks = []
-    drv.bind(lambda bit, t: marks.append((bit, t)), 0)
+    blocks, store, marks = bound(drv)
     return drv, port, blocks, store, marks
 
 

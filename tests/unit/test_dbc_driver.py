@@ -24,9 +24,8 @@ from gatewayd.drivers.dbc_frames import checksum, crc8_sae_j1850, load_dbc, mess
 from gatewayd.drivers.sensor_units import PRESSURE_UNITS, pressure_factor
 from gatewayd.runtime import Runtime
 from gatewayd.settings import load_settings
-from gatewayd.state import StateStore
 from gatewayd.yamlconf import ConfigError
-from conftest import FakePort, wait_health
+from conftest import FakePort, bound, wait_health
 
 DBC = "package:soft_arm.dbc"
 _chan = itertools.count()
@@ -51,11 +50,7 @@ def make(params: dict, config_dir: str = "."):
     port = FakePort("can1")
     drv = DbcDriver("nodes", p, DriverContext(bus=lambda n: port, cycle_period_s=5e-3,
                                               clock=time.time, config_dir=config_dir))
-    store = StateStore()
-    blocks = store.blocks_for(drv.signals())
-    store.freeze()
-    marks = []
-    drv.bind(lambda bit, t: marks.append((bit, t)), 0)
+    blocks, store, marks = bound(drv)
     return drv, port, blocks, store, marks
 
 
@@ -133,10 +128,7 @@ def test_units_and_byte_orders_convert_to_si(tmp_path):
         "joints": [{"name": "j", "message": "ANGLES", "signal": "A_deg", "sign": -1, "offset": 0.5}]})
     port = FakePort("can1")
     drv = DbcDriver("u", p, DriverContext(bus=lambda n: port, cycle_period_s=1e-3, clock=time.time))
-    store = StateStore()
-    bp, bj = store.blocks_for(drv.signals())
-    store.freeze()
-    drv.bind(lambda b, t: None, 0)
+    (bp, bj), _, _ = bound(drv)
     db = cantools.database.load_string(UNITS_DBC, database_format="dbc")
     m = db.get_message_by_name("UNITS")
     port.feed(512, m.encode({"P_Pa": 1234, "P_kPa": 101.32, "P_bar": 2.5, "P_psi": 14.5}), 1.0)

@@ -11,9 +11,8 @@ from gatewayd.drivers.cia402 import Cia402Driver, Cia402Params
 from gatewayd.drivers.cia402_emulator import EmulatedDrive
 from gatewayd.settings import load_settings
 from gatewayd.sim.measure import drive_measurements
-from gatewayd.state import StateStore
 from gatewayd.units import drive_scales
-from conftest import FakePort
+from conftest import FakePort, bound
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "arm7.yaml"
 PERIOD = 1e-3
@@ -31,11 +30,7 @@ def daemon_path(nodes, t, q, tau, sync_counter):
     port = FakePort()
     drv = Cia402Driver("drives", params, DriverContext(bus=lambda n: port, cycle_period_s=PERIOD,
                                                         clock=lambda: 0.0))
-    store = StateStore()
-    blocks = store.blocks_for(drv.signals())
-    store.freeze()
-    drv.bind(lambda bit, ts: None, 0)
-    (blk,) = blocks
+    (blk,), _, _ = bound(drv)
     emus = [EmulatedDrive(n) for n in drv.params.nodes]
     K, N = q.shape
     out = {k: np.empty((K, N)) for k in ("q", "dq", "tau")}
