@@ -92,7 +92,7 @@ def load_drives_source(config: Path):
 
 def build_driver(settings, src, mark):
     from gatewayd.drivers.base import DriverContext
-    from gatewayd.drivers.cia402 import Cia402Driver
+    from gatewayd.drivers.cia402.driver import Cia402Driver
     from gatewayd.state import StateStore
     port = FakeBusPort(src.params.bus)
     ctx = DriverContext(bus=lambda name: port, cycle_period_s=settings.cycle.period_s,
@@ -107,7 +107,7 @@ def build_driver(settings, src, mark):
 
 def build_frames(src, n_cycles: int, t0: float, period: float) -> list[list[can.Message]]:
     """n_cycles × the synchronous TPDOs of every node, from a smooth joint trajectory."""
-    from gatewayd.drivers.cia402_emulator import EmulatedDrive
+    from gatewayd.drivers.cia402.emulator import EmulatedDrive
     drives = [EmulatedDrive(nd) for nd in src.params.nodes]
     sync_cobs = {lay.cob_id for d in drives for t, lay in d.tpdos if t.synchronous}
     cycles = []
@@ -138,7 +138,7 @@ def build_canopen(src, scale_of):
     the mapped objects; TPDO1 mapped like gatewayd's layout; all nodes on one Network."""
     import canopen
     from canopen import objectdictionary as od
-    from gatewayd.drivers.cia402_frames import compile_layout, lookup_object, tpdo_cob_id
+    from gatewayd.drivers.cia402.frames import compile_layout, lookup_object, tpdo_cob_id
 
     net = canopen.Network()
     maps = {}
@@ -221,8 +221,8 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
     from gatewayd.cycle import CycleTrigger
-    from gatewayd.drivers.canbus import BusRunner
-    from gatewayd.drivers.cia402_frames import HEARTBEAT_BASE
+    from gatewayd.canbus import BusRunner
+    from gatewayd.drivers.cia402.frames import HEARTBEAT_BASE
 
     settings, src = load_drives_source(Path(args.config))
     period = settings.cycle.period_s

@@ -118,7 +118,7 @@ class TimerThread:
         self._thread.join(timeout=1.0)
 
     def _loop(self) -> None:
-        from .drivers.canbus import set_realtime
+        from .realtime import set_realtime
         set_realtime(self.rt_priority)
         trig = self.trigger
         while not self._stop.is_set():

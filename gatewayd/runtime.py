@@ -22,8 +22,7 @@ import numpy as np
 from . import __version__, codec, plugins
 from .cycle import CycleTrigger, TimerThread
 from .drivers.base import DriverContext
-from .drivers.canbus import BusRunner, open_bus
-from .drivers.cia402_frames import SYNC_ID
+from .canbus import SYNC_ID, BusRunner, open_bus
 from .estimators.base import SetupContext
 from .notify import LoopHeartbeat
 from .settings import BusConfig, Settings

@@ -101,8 +101,8 @@ def cia402_on_virtual(channel: str, params):
     import can
 
     from gatewayd.drivers.base import DriverContext
-    from gatewayd.drivers.canbus import BusRunner
-    from gatewayd.drivers.cia402 import Cia402Driver
+    from gatewayd.canbus import BusRunner
+    from gatewayd.drivers.cia402.driver import Cia402Driver
     runner = BusRunner("can0", lambda: can.Bus(interface="virtual", channel=channel))
     drv = Cia402Driver("drives", params, DriverContext(bus=lambda n: runner, cycle_period_s=1e-3, clock=time.time))
     blocks, _, _ = bound(drv)

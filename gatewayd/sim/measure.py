@@ -1,7 +1,7 @@
 """What the daemon's data path makes of a simulated run: drive quantization and differentiation.
 
 ``gatewayd sim`` puts an :class:`~gatewayd.sim.arm7.Arm7Plant` behind emulated CiA 402 drives
-(``drivers/cia402_emulator.py``); the daemon's :class:`~gatewayd.drivers.cia402.Cia402Driver`
+(``drivers/cia402/emulator.py``); the daemon's :class:`~gatewayd.drivers.cia402.Cia402Driver`
 decodes their TPDOs.  On that path, per joint and per SYNC period:
 
 * the emulator encodes the position in encoder increments, ``round((q − offset) / k_pos)``
@@ -41,7 +41,7 @@ class DriveArrays:
     """Per-joint scale factors and integer limits of a list of drives (NodeParams)."""
 
     def __init__(self, nodes: Sequence) -> None:
-        from gatewayd.drivers.cia402_frames import CURRENT_UNIT, VELOCITY_UNIT, lookup_object
+        from gatewayd.drivers.cia402.frames import CURRENT_UNIT, VELOCITY_UNIT, lookup_object
 
         sc = [drive_scales(counts_per_turn=nd.counts_per_turn, gear_ratio=nd.gear_ratio,
                            velocity_unit=nd.velocity_unit or VELOCITY_UNIT[nd.profile],

@@ -110,7 +110,7 @@ def test_malformed_frames_are_counted_and_skipped(rig):
 
 
 def test_emcy_and_drive_fault_in_health(rig):
-    from gatewayd.drivers.cia402_frames import encode_emcy
+    from gatewayd.drivers.cia402.frames import encode_emcy
     rig.tool.send(can.Message(arbitration_id=0x085, data=encode_emcy(0x2310, 0x03), is_extended_id=False))
     h = rig.wait(lambda h: "emcy" in _node(h, "joint5"), 1, "emcy")
     e = _node(h, "joint5")["emcy"]

@@ -13,7 +13,7 @@ import numpy as np
 import yaml
 
 from conftest import CONFIG, ROOT
-from gatewayd.drivers.cia402_emulator import EmulatedDrive
+from gatewayd.drivers.cia402.emulator import EmulatedDrive
 from gatewayd.estimators.kalman import KalmanParams
 from gatewayd.settings import load_settings
 from gatewayd.sim.arm7 import Arm7Plant, Arm7SimParams, free_motion_scenario

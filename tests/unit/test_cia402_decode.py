@@ -10,8 +10,8 @@ import pytest
 from gatewayd import units
 from gatewayd.drivers.base import DriverContext
 from gatewayd.drivers.cia402 import Cia402Driver, Cia402Params
-from gatewayd.drivers.cia402_emulator import EmulatedDrive
-from gatewayd.drivers.cia402_frames import (compile_layout, lookup_object, parse_emcy,
+from gatewayd.drivers.cia402.emulator import EmulatedDrive
+from gatewayd.drivers.cia402.frames import (compile_layout, lookup_object, parse_emcy,
                                             statusword_state, tpdo_cob_id)
 
 from conftest import FakePort, bound

@@ -18,15 +18,15 @@ from pydantic import ValidationError
 
 from conftest import CONFIG, cia402_on_virtual, derived_config
 from gatewayd.drivers.base import DriverContext
-from gatewayd.drivers.canbus import BusRunner
+from gatewayd.canbus import BusRunner
 from gatewayd.drivers.cia402 import Cia402Driver, Cia402Params, NodeParams
-from gatewayd.drivers.cia402_emulator import (
+from gatewayd.drivers.cia402.emulator import (
     Cia402Emulator, EmulatedDrive, make_local_node, od_get, od_put, pdo_mapping_guard,
 )
-from gatewayd.drivers.cia402_frames import (
+from gatewayd.drivers.cia402.frames import (
     HB_OPERATIONAL, HB_PREOPERATIONAL, PDO_COB_INVALID, PDO_COB_NO_RTR, PROFILES, emcy_description,
 )
-from gatewayd.drivers.cia402_setup import MotorData, device_motor_data, reconcile
+from gatewayd.drivers.cia402.setup import MotorData, device_motor_data, reconcile
 from gatewayd.yamlconf import LocatedError
 
 _chan = itertools.count()

@@ -19,8 +19,8 @@ from hypothesis import given, settings as hsettings, strategies as st
 
 from gatewayd import codec
 from gatewayd.drivers.base import DriverContext
-from gatewayd.drivers.dbc import DbcDriver, DbcParams
-from gatewayd.drivers.dbc_frames import checksum, crc8_sae_j1850, load_dbc, message_spec
+from gatewayd.drivers.dbc.driver import DbcDriver, DbcParams
+from gatewayd.drivers.dbc.frames import checksum, crc8_sae_j1850, load_dbc, message_spec
 from gatewayd.drivers.sensor_units import PRESSURE_UNITS, pressure_factor
 from gatewayd.runtime import Runtime
 from gatewayd.settings import load_settings

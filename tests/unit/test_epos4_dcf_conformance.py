@@ -20,8 +20,8 @@ from canopen.objectdictionary import ODVariable, import_od
 
 from conftest import cia402_on_virtual
 from gatewayd.drivers.cia402 import Cia402Params
-from gatewayd.drivers.cia402_emulator import make_local_node, od_get, od_put, pdo_mapping_guard
-from gatewayd.drivers.cia402_frames import PDO_COB_INVALID, PROFILES
+from gatewayd.drivers.cia402.emulator import make_local_node, od_get, od_put, pdo_mapping_guard
+from gatewayd.drivers.cia402.frames import PDO_COB_INVALID, PROFILES
 
 DCF = (Path(__file__).resolve().parents[2].parent / "shared" / "devices" / "maxon-epos4-50-15"
        / "epos4_50_15_node1.dcf")

@@ -19,10 +19,10 @@ import pytest
 from conftest import wait_until
 from gatewayd import codec
 from gatewayd.drivers.base import DriverContext
-from gatewayd.drivers.fbg_emulator import DEFAULT_GARBAGE, HyperionEmulator, Sm130Emulator
-from gatewayd.drivers.fbg_frames import SM130_DEFAULT_GRANULARITY
-from gatewayd.drivers.hyperion import HyperionDriver, HyperionParams
-from gatewayd.drivers.sm130 import Sm130Driver, Sm130Params
+from gatewayd.drivers.fbg.emulator import DEFAULT_GARBAGE, HyperionEmulator, Sm130Emulator
+from gatewayd.drivers.fbg.frames import SM130_DEFAULT_GRANULARITY
+from gatewayd.drivers.hyperion.driver import HyperionDriver, HyperionParams
+from gatewayd.drivers.sm130.driver import Sm130Driver, Sm130Params
 from gatewayd.state import StateStore
 
 RATE = 200                     # scans/s of the emulators and the sm130 polling

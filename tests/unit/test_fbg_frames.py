@@ -11,9 +11,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from gatewayd.drivers import fbg_frames as f
-from gatewayd.drivers.fbg_emulator import DEFAULT_GARBAGE
-from gatewayd.drivers.fbg_frames import ParseError
+from gatewayd.drivers.fbg import frames as f
+from gatewayd.drivers.fbg.emulator import DEFAULT_GARBAGE
+from gatewayd.drivers.fbg.frames import ParseError
 
 T0 = 1_700_000_000.0
 FUZZ = settings(max_examples=int(os.environ.get("FBG_FUZZ_EXAMPLES", "150")), deadline=None,

@@ -8,7 +8,7 @@ import pytest
 
 from gatewayd.drivers.base import DriverContext
 from gatewayd.drivers.cia402 import Cia402Driver, Cia402Params
-from gatewayd.drivers.cia402_emulator import EmulatedDrive
+from gatewayd.drivers.cia402.emulator import EmulatedDrive
 from gatewayd.settings import load_settings
 from gatewayd.sim.measure import drive_measurements
 from gatewayd.units import drive_scales

@@ -14,10 +14,10 @@ import pytest
 from hypothesis import given, settings as hsettings, strategies as st
 
 from gatewayd import codec
-from gatewayd.drivers import serial_pressure_frames as mb
+from gatewayd.drivers.modbus import frames as mb
 from gatewayd.drivers.base import DriverContext
-from gatewayd.drivers.serial_pressure import SerialPressureDriver, SerialPressureParams, plan_reads
-from gatewayd.drivers.serial_pressure_emulator import SerialPressureEmulator, open_pty
+from gatewayd.drivers.modbus.driver import SerialPressureDriver, SerialPressureParams, plan_reads
+from gatewayd.drivers.modbus.emulator import SerialPressureEmulator, open_pty
 from gatewayd.runtime import Runtime
 from gatewayd.settings import load_settings
 from gatewayd.state import StateStore

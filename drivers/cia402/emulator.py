@@ -40,8 +40,8 @@ from canopen.sdo import SdoAbortedError
 
 from gatewayd.units import drive_scales
 
-from .cia402 import NodeParams
-from .cia402_frames import (
+from .params import NodeParams
+from .frames import (
     CURRENT_UNIT, EMCY_BASE, HB_BOOTUP, HB_OPERATIONAL, HB_PREOPERATIONAL, HB_STOPPED,
     HEARTBEAT_BASE, HEARTBEAT_PRODUCER, NMT_ID, NMT_PREOP, NMT_RESET_COMM, NMT_RESET_NODE,
     NMT_START, NMT_STOP, PDO_COB_INVALID, PDO_COB_NO_RTR, PROFILES, RATED_TORQUE_UNIT,

@@ -36,9 +36,9 @@ from typing import Any
 
 import numpy as np
 
-from . import serial_pressure_frames as mb
-from .emulator_util import plant_indices
-from .sensor_units import pressure_factor
+from . import frames as mb
+from ..emulator_util import plant_indices
+from ..sensor_units import pressure_factor
 
 log = logging.getLogger("gatewayd.sim.serial_pressure")
 

@@ -32,8 +32,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .fbg_base import close_socket
-from .fbg_frames import (
+from .driver import close_socket
+from .frames import (
     HYPERION_COMMAND_PORT, HYPERION_PEAKS_PORT, SM130_CHANNELS, SM130_DEFAULT_GRANULARITY,
     SM130_PORT, STATUS_ERROR, CommandDecoder, ParseError, RequestDecoder, encode_frame,
     encode_peaks, encode_reply, encode_sm130_peaks, parse_command,

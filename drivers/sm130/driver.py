@@ -18,9 +18,9 @@ from typing import Any, ClassVar, Literal
 
 from pydantic import Field
 
-from .base import DriverContext
-from .fbg_base import FbgDriver, FbgParams, LinkDown
-from .fbg_frames import (
+from ..base import DriverContext
+from ..fbg.driver import FbgDriver, FbgParams, LinkDown
+from ..fbg.frames import (
     SM130_CHANNELS, SM130_PORT, ParseError, ReplyDecoder, encode_command, parse_sm130_peaks,
 )
 
@@ -52,7 +52,7 @@ class Sm130Driver(FbgDriver):
                       cycle_period_s: float, *, joint_offset: int = 0, may_step: bool = True):
         """An sm130 on params.host:port scanning ``plant.wavelengths_nm`` at ``scan_rate_hz``;
         never steps the plant."""
-        from .fbg_emulator import Sm130Emulator
+        from ..fbg.emulator import Sm130Emulator
         return Sm130Emulator([g.channel for g in params.gratings], plant, host=params.host,
                              port=params.port, scan_rate_hz=params.scan_rate_hz)
 

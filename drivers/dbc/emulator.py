@@ -30,9 +30,9 @@ from typing import Any
 
 import can
 
-from .dbc_frames import MessageSpec, load_dbc, message_spec
-from .emulator_util import plant_indices
-from .sensor_units import angle_factor, pressure_factor
+from .frames import MessageSpec, load_dbc, message_spec
+from ..emulator_util import plant_indices
+from ..sensor_units import angle_factor, pressure_factor
 
 log = logging.getLogger("gatewayd.sim.dbc")
 

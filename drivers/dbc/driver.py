@@ -47,9 +47,9 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationInfo, 
 
 from gatewayd.yamlconf import LocatedError
 
-from .base import Driver, DriverContext, SignalSpec
-from .dbc_frames import MessageSpec, load_dbc, message_spec, resolve_dbc
-from .sensor_units import angle_factor, pressure_factor
+from ..base import Driver, DriverContext, SignalSpec
+from .frames import MessageSpec, load_dbc, message_spec, resolve_dbc
+from ..sensor_units import angle_factor, pressure_factor
 
 log = logging.getLogger("gatewayd.dbc")
 
@@ -258,7 +258,7 @@ class DbcDriver(Driver):
     @classmethod
     def make_emulator(cls, params: DbcParams, bus: Any, plant: Any, sim: Any, cycle_period_s: float,
                       *, joint_offset: int = 0, may_step: bool = True, **_: Any):
-        from .dbc_emulator import DbcEmulator
+        from .emulator import DbcEmulator
         rate = getattr(sim, "rate_hz", None) if sim is not None else None
         step_s = 1.0 / rate if rate else cycle_period_s
         return DbcEmulator(params, bus, plant, step_period_s=step_s, joint_offset=joint_offset)

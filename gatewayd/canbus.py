@@ -14,14 +14,18 @@ from __future__ import annotations
 
 import errno
 import logging
-import os
 import socket
 import threading
 from typing import Any, Callable
 
 import can
 
+from .realtime import set_realtime
+
 log = logging.getLogger("gatewayd.can")
+
+#: CiA 301 SYNC: the cycle clock that the core produces (sync_producer) and listens to
+SYNC_ID = 0x080
 
 Handler = Callable[[can.Message], None]
 
@@ -71,16 +75,6 @@ def _keep_multicast_on_loopback(bus: can.BusABC) -> None:
 
 #: python-can buses whose set_filters() would only filter in Python
 _PYTHON_FILTERED = {"VirtualBus", "UdpMulticastBus"}
-
-
-def set_realtime(priority: int | None) -> None:
-    """SCHED_FIFO for the calling thread (Linux: pid 0 is the thread); needs LimitRTPRIO=."""
-    if not priority:
-        return
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError) as e:
-        log.warning("realtime priority %s not set: %s (LimitRTPRIO= in the unit?)", priority, e)
 
 
 class BusRunner:

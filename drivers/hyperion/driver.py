@@ -17,9 +17,9 @@ from typing import Any, ClassVar
 
 from pydantic import Field
 
-from .base import DriverContext
-from .fbg_base import DeviceError, FbgDriver, FbgParams, LinkDown, recv_exact
-from .fbg_frames import (
+from ..base import DriverContext
+from ..fbg.driver import DeviceError, FbgDriver, FbgParams, LinkDown, recv_exact
+from ..fbg.frames import (
     HYPERION_COMMAND_PORT, HYPERION_HEADER, HYPERION_PEAKS_HEADER, HYPERION_PEAKS_PORT,
     MAX_COMMAND_CONTENT, STATUS_OK, HyperionFrame, ParseError, PeakStreamDecoder, encode_request,
     parse_frame, parse_header,
@@ -57,7 +57,7 @@ class HyperionDriver(FbgDriver):
                       cycle_period_s: float, *, joint_offset: int = 0, may_step: bool = True):
         """A Hyperion on params.host:command_port/stream_port, scanning ``plant.wavelengths_nm``
         at ``scan_rate_hz`` (1000 Hz when not set); never steps the plant."""
-        from .fbg_emulator import HyperionEmulator
+        from ..fbg.emulator import HyperionEmulator
         return HyperionEmulator([g.channel for g in params.gratings], plant, host=params.host,
                                 command_port=params.command_port, stream_port=params.stream_port,
                                 scan_rate_hz=float(params.nominal_rate_hz))

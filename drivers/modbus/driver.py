@@ -45,9 +45,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from gatewayd.yamlconf import LocatedError
 
-from . import serial_pressure_frames as mb
-from .base import Driver, DriverContext, SignalSpec
-from .sensor_units import pressure_factor
+from . import frames as mb
+from ..base import Driver, DriverContext, SignalSpec
+from ..sensor_units import pressure_factor
 
 log = logging.getLogger("gatewayd.serial_pressure")
 
@@ -219,7 +219,7 @@ class SerialPressureDriver(Driver):
     @classmethod
     def make_emulator(cls, params: SerialPressureParams, bus: Any, plant: Any, sim: Any,
                       cycle_period_s: float, **_: Any):
-        from .serial_pressure_emulator import SerialPressureEmulator
+        from .emulator import SerialPressureEmulator
         return SerialPressureEmulator(params, plant, link=params.port, announce=True)
 
     # -- set-up ----------------------------------------------------------------------------

@@ -17,144 +17,24 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from typing import Any, Callable, Literal
+from typing import Any, Callable
 
 import can
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from gatewayd.units import drive_scales, rated_torque_from_object  # noqa: F401  (re-exported)
-from gatewayd.yamlconf import LocatedError
+from gatewayd.units import drive_scales
 
-from .base import Driver, DriverContext, SignalSpec
-from .cia402_frames import (
+from ..base import Driver, DriverContext, SignalSpec
+from .params import Cia402Params, NodeParams
+from .frames import (
     CURRENT_UNIT, EMCY_BASE, HB_OPERATIONAL, HB_STATE_NAMES, HEARTBEAT_BASE, SDO_RESPONSE_BASE,
-    TRANSMISSION_TYPES, VELOCITY_UNIT, PdoLayout, compile_layout, emcy_description,
+    VELOCITY_UNIT, PdoLayout, compile_layout, emcy_description,
     error_register_names, lookup_object, statusword_state, tpdo_cob_id,
 )
 
 log = logging.getLogger("gatewayd.cia402")
 
 JOINT_FIELDS = ("q", "dq", "tau", "current")
-
-
-class TpdoParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    number: int = Field(ge=1, le=4, description="TPDO number 1..4")
-    objects: list[str] = Field(min_length=1, max_length=8,
-                               description="mapped objects, by name or 0xINDEX[:SUB]")
-    cob_id: int | None = Field(None, ge=1, le=0x7FF, description="default 0x180/0x280/… + node id")
-    transmission: int = Field(1, ge=0, le=255, description="1..240 every n-th SYNC, 254/255 event")
-    cycle: bool | None = Field(None, description="part of the cycle's inputs (default: synchronous)")
-    inhibit_ms: float | None = Field(None, ge=0, le=6553.5,
-                                     description="configure: 0x18xx:03 inhibit time (default 0 for "
-                                                 "synchronous, 1 ms for event TPDOs)")
-
-    @property
-    def synchronous(self) -> bool:
-        return 1 <= self.transmission <= 240
-
-
-class NodeParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    name: str = Field(description="joint name")
-    node_id: int = Field(ge=1, le=127)
-    profile: Literal["epos4", "elmo", "generic"] = "generic"
-    counts_per_turn: float = Field(gt=0, description="position increments per motor turn (quadrature)")
-    gear_ratio: float = Field(1.0, gt=0)
-    torque_constant: float = Field(gt=0, description="k_t, N·m/A at the motor")
-    rated_current_ma: float | None = Field(None, gt=0, description="0x6075, mA (Elmo per-thousand base)")
-    rated_torque: float | None = Field(None, gt=0, description="0x6076 as N·m at the motor")
-    velocity_unit: Literal["rpm", "milli_rpm", "counts_per_s"] | None = None
-    direction: Literal[1, -1] = 1
-    offset: float = Field(0.0, description="rad added to the joint angle")
-    tpdos: list[TpdoParams] | None = None
-    trust_device: bool = Field(False, description="configure: use the motor data read from the "
-                                                  "drive when it differs from this config by > 1 %")
-
-    def effective_tpdos(self) -> list[TpdoParams]:
-        if self.tpdos is not None:
-            return self.tpdos
-        if self.profile == "epos4":   # EPOS4: i32 current leaves no room for the statusword
-            return [TpdoParams(number=1, objects=["position_actual", "current_actual"]),
-                    TpdoParams(number=2, objects=["statusword", "modes_display"], transmission=255)]
-        return [TpdoParams(number=1, objects=["position_actual", "current_actual", "statusword"])]
-
-    @model_validator(mode="after")
-    def _check(self) -> "NodeParams":
-        quantities = set()
-        for k, t in enumerate(self.effective_tpdos()):
-            objs = []
-            for j, name in enumerate(t.objects):
-                try:
-                    objs.append(lookup_object(self.profile, name))
-                except KeyError as e:
-                    raise LocatedError(("tpdos", k, "objects", j), str(e.args[0])) from None
-            try:
-                compile_layout(t.cob_id or tpdo_cob_id(t.number, self.node_id), objs)
-            except ValueError as e:
-                raise LocatedError(("tpdos", k, "objects"), str(e)) from None
-            quantities |= {o.quantity for o in objs}
-        if "position" not in quantities:
-            raise LocatedError(("tpdos",), "no TPDO maps the position (position_actual)")
-        if "current" in quantities and CURRENT_UNIT[self.profile] == "per_thousand" \
-                and not self.rated_current_ma:
-            raise LocatedError((), f"profile {self.profile} maps current per-thousand of the rated "
-                                   "current: set rated_current_ma (0x6075)")
-        if "torque" in quantities and not self.rated_torque:
-            raise LocatedError((), "torque_actual is per-thousand of the rated torque: set rated_torque")
-        return self
-
-
-class Cia402Params(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    bus: str = Field(description="name of a bus in `buses`")
-    max_age_ms: float = Field(5.0, gt=0, description="samples older than this are invalid")
-    heartbeat_timeout_ms: float | None = Field(350.0, gt=0, description="null: no heartbeat consumer")
-    configure: bool = Field(False, description="start-up over SDO/NMT: read motor data, remap the "
-                                               "TPDOs, set 0x1017, NMT start (docs/canopen.md)")
-    heartbeat_producer_ms: int | None = Field(100, ge=0, le=65535,
-                                              description="configure: 0x1017 written to every node "
-                                                          "(null: left as it is)")
-    sdo_timeout_ms: float = Field(100.0, gt=0, le=5000, description="configure: per SDO request")
-    setup_timeout_s: float = Field(5.0, gt=0, le=120, description="configure: whole start-up")
-    nodes: list[NodeParams] = Field(min_length=1)
-
-    @model_validator(mode="after")
-    def _unique(self) -> "Cia402Params":
-        seen_id: dict[int, int] = {}
-        seen_name: dict[str, int] = {}
-        seen_cob: dict[int, int] = {}
-        for i, n in enumerate(self.nodes):
-            if n.node_id in seen_id:
-                raise LocatedError(("nodes", i, "node_id"),
-                                   f"node id {n.node_id} already used by nodes[{seen_id[n.node_id]}]")
-            seen_id[n.node_id] = i
-            if n.name in seen_name:
-                raise LocatedError(("nodes", i, "name"), f"joint name {n.name!r} used twice")
-            seen_name[n.name] = i
-            for t in n.effective_tpdos():
-                cob = t.cob_id or tpdo_cob_id(t.number, n.node_id)
-                if cob in seen_cob:
-                    raise LocatedError(("nodes", i, "tpdos"), f"COB-ID 0x{cob:03X} used twice")
-                seen_cob[cob] = i
-        if self.configure:
-            for i, n in enumerate(self.nodes):
-                allowed = TRANSMISSION_TYPES.get(n.profile)
-                for k, t in enumerate(n.effective_tpdos()):
-                    if allowed is not None and t.transmission not in allowed:
-                        raise LocatedError(("nodes", i, "tpdos", k, "transmission"),
-                                           f"profile {n.profile} accepts transmission types "
-                                           f"{', '.join(map(str, allowed))} only")
-            if self.heartbeat_producer_ms and self.heartbeat_timeout_ms is not None \
-                    and self.heartbeat_timeout_ms <= self.heartbeat_producer_ms:
-                raise LocatedError(("heartbeat_timeout_ms",),
-                                   "heartbeat_timeout_ms must be longer than heartbeat_producer_ms")
-            if self.heartbeat_producer_ms == 0 and self.heartbeat_timeout_ms is not None:
-                raise LocatedError(("heartbeat_producer_ms",),
-                                   "heartbeat_producer_ms 0 switches the drives' heartbeat off: "
-                                   "set heartbeat_timeout_ms: null too")
-        return self
 
 
 class _Node:
@@ -258,7 +138,7 @@ class Cia402Driver(Driver):
     @classmethod
     def make_emulator(cls, params: Cia402Params, bus: Any, plant: Any, sim: Any, cycle_period_s: float,
                       *, joint_offset: int = 0, may_step: bool = True):
-        from .cia402_emulator import Cia402Emulator
+        from .emulator import Cia402Emulator
         return Cia402Emulator(bus, params.nodes, plant, period_s=cycle_period_s, sync=sim.sync,
                               heartbeat_s=sim.heartbeat_ms * 1e-3, joint_offset=joint_offset,
                               steps_plant=may_step,
@@ -293,7 +173,7 @@ class Cia402Driver(Driver):
             bus.register(HEARTBEAT_BASE + nd.node_id, self._hb_handler(nd))
             bus.register(EMCY_BASE + nd.node_id, self._emcy_handler(nd))
         if self.params.configure:
-            from .cia402_setup import Cia402Setup
+            from .setup import Cia402Setup
             p = self.params
             self.setup = Cia402Setup(bus, p.nodes, sdo_timeout_s=p.sdo_timeout_ms * 1e-3,
                                      heartbeat_producer_ms=p.heartbeat_producer_ms,

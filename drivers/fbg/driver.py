@@ -25,8 +25,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from gatewayd import codec
 from gatewayd.yamlconf import LocatedError
 
-from .base import Driver, DriverContext, SignalSpec
-from .fbg_frames import ParseError, PeakAssigner, Scan
+from ..base import Driver, DriverContext, SignalSpec
+from .frames import ParseError, PeakAssigner, Scan
 
 log = logging.getLogger("gatewayd.fbg")
 

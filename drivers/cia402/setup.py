@@ -35,7 +35,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from gatewayd.units import rated_torque_from_object
 
-from .cia402_frames import (
+from .frames import (
     HEARTBEAT_PRODUCER, NMT_PREOP, NMT_START, PDO_COB_INVALID, PDO_COB_NO_RTR, RATED_TORQUE_UNIT,
     SDO_RESPONSE_BASE, TPDO_COMM_BASE, TPDO_MAP_BASE, lookup_object, tpdo_cob_id,
 )

@@ -1,0 +1,10 @@
+"""CAN sensor nodes described by a DBC file (cantools).
+
+One room per protocol, the same file names in each: ``params`` (config model), ``frames``
+(wire format: pure encode/decode shared by driver and emulator), ``driver`` (the plugin),
+``emulator`` (the simulated device), ``setup`` (start-up, where there is one).
+"""
+
+from .driver import DbcDriver
+
+__all__ = ["DbcDriver"]

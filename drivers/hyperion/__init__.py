@@ -1,0 +1,10 @@
+"""Luna / Micron Optics Hyperion (si155, x55) peak stream.
+
+One room per protocol, the same file names in each: ``params`` (config model), ``frames``
+(wire format: pure encode/decode shared by driver and emulator), ``driver`` (the plugin),
+``emulator`` (the simulated device), ``setup`` (start-up, where there is one).
+"""
+
+from .driver import HyperionDriver
+
+__all__ = ["HyperionDriver"]

@@ -1,0 +1,10 @@
+"""Micron Optics sm130 interrogator.
+
+One room per protocol, the same file names in each: ``params`` (config model), ``frames``
+(wire format: pure encode/decode shared by driver and emulator), ``driver`` (the plugin),
+``emulator`` (the simulated device), ``setup`` (start-up, where there is one).
+"""
+
+from .driver import Sm130Driver
+
+__all__ = ["Sm130Driver"]
