@@ -20,6 +20,7 @@ from typing import Any, Callable
 
 import can
 
+from .canio import FrameIO, frame_io
 from .realtime import set_realtime
 
 log = logging.getLogger("gatewayd.can")
@@ -71,6 +72,12 @@ def _keep_multicast_on_loopback(bus: can.BusABC) -> None:
     except OSError:
         pass
     sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, group + lo)
+    # the socket is bound to INADDR_ANY on the shared port: without this Linux delivers every
+    # group's datagrams on that port to it, and two HIL pairs on one host would mix their buses
+    try:
+        sock.setsockopt(socket.IPPROTO_IP, getattr(socket, "IP_MULTICAST_ALL", 49), 0)
+    except OSError:   # pragma: no cover - not Linux
+        pass
 
 
 #: python-can buses whose set_filters() would only filter in Python
@@ -96,7 +103,9 @@ class BusRunner:
         self.error_frames = 0
         self.bus_errors = 0
         self.reconnects = 0
+        self.malformed = 0             # datagrams that were not CAN frames (udp_multicast)
         self.last_error = ""
+        self.io: FrameIO | None = None     # batch receive of the open bus
         self.tap: Handler | None = None    # sees every received frame (recording)
         self.on_open: list[Callable[[can.BusABC], None]] = []   # e.g. (re)arm a periodic SYNC
         self._send_lock = threading.Lock()
@@ -117,6 +126,7 @@ class BusRunner:
     # lifecycle -----------------------------------------------------------------------------
     def open(self) -> None:
         self.bus = self._opener()
+        self.io = frame_io(self.bus)
         self._apply_filters()
         self.state = "up"
         for hook in self.on_open:
@@ -151,6 +161,10 @@ class BusRunner:
 
     def _close(self) -> None:
         bus, self.bus = self.bus, None
+        io, self.io = self.io, None
+        if io is not None:
+            self.malformed += io.malformed
+            io.close()
         if bus is not None:
             try:
                 bus.shutdown()
@@ -194,7 +208,7 @@ class BusRunner:
                     continue
                 bus = self.bus
             try:
-                msg = bus.recv(0.05)
+                batch = self.io.read(0.05)
             except can.CanOperationError as e:
                 self.bus_errors += 1
                 self.last_error = str(e)
@@ -215,12 +229,34 @@ class BusRunner:
                 self.state = "reconnecting"
                 self._stop.wait(backoff)
                 continue
-            if msg is None:
+            if batch:
+                self.state = "up"
+                self.dispatch_batch(batch)
+
+    def dispatch_batch(self, frames: list[Any]) -> None:
+        """:meth:`dispatch` of each frame, with the lookups hoisted out of the loop (hot path)."""
+        if self.tap is not None:
+            for f in frames:
+                self.dispatch(f)
+            return
+        handlers = self.handlers
+        self.frames += len(frames)
+        for f in frames:
+            h = handlers.get(f.arbitration_id)
+            if h is None or f.is_extended_id or f.is_error_frame:
+                if f.is_error_frame:
+                    self.error_frames += 1
+                else:
+                    self.unhandled += 1
                 continue
-            self.state = "up"
-            self.dispatch(msg)
+            try:
+                h(f)
+            except Exception:      # a handler bug must not kill the bus
+                self.bus_errors += 1
+                log.exception("handler for 0x%03X failed", f.arbitration_id)
 
     def health(self) -> dict[str, Any]:
         return {"state": self.state, "frames": self.frames, "unhandled": self.unhandled,
                 "error_frames": self.error_frames, "bus_errors": self.bus_errors,
+                "malformed": self.malformed + (self.io.malformed if self.io is not None else 0),
                 "reconnects": self.reconnects, "last_error": self.last_error}

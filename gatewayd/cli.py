@@ -8,6 +8,7 @@ import signal
 import sys
 import threading
 import time
+from typing import Any
 from importlib.resources import files
 from pathlib import Path
 
@@ -51,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("check-config", parents=[z], help="validate config files and exit (0 ok, 2 invalid)")
     p.add_argument("configs", nargs="+", metavar="CONFIG")
 
-    p = sub.add_parser("demo", parents=[z], help="daemon + simulator in one process over virtual buses")
+    p = sub.add_parser("demo", parents=[z], help="daemon + simulator (a second process) over virtual CAN on loopback")
     p.add_argument("setup", nargs="?", default="arm7", choices=SETUPS)
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("-c", "--config", help="use this config instead of the shipped one")
@@ -183,31 +184,69 @@ def cmd_sim(args) -> int:
     return 0
 
 
+def demo_buses(settings, rng=None) -> list[str]:
+    """``--bus`` overrides that move every CAN bus of ``settings`` to its own private
+    udp_multicast group on loopback (239.74.x.y, drawn at random), for one demo's HIL pair."""
+    import random
+    rng = rng or random.SystemRandom()
+    out, used = [], set()
+    for name in settings.buses:
+        while True:
+            group = f"239.74.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}"
+            if group not in used:
+                used.add(group)
+                break
+        out.append(f"{name}=udp_multicast:{group}")
+    return out
+
+
+def _spawn_sim(config: str, buses: list[str], args) -> Any:
+    """``gatewayd sim`` for the demo, in its own interpreter: it dies with this process
+    (PR_SET_PDEATHSIG) and connects to the demo daemon's Zenoh endpoints."""
+    import ctypes
+    import signal
+    import subprocess
+
+    def die_with_parent() -> None:
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
+        except OSError:
+            pass
+    cmd = [sys.executable, "-m", "gatewayd.cli", "sim", "-c", config]
+    for b in buses:
+        cmd += ["--bus", b]
+    for ep in args.listen or []:
+        cmd += ["--listen", ep]
+    for ep in args.connect or []:
+        cmd += ["--connect", ep]
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            preexec_fn=die_with_parent)
+
+
 def cmd_demo(args) -> int:
+    """The embedded default: the daemon in this process, the setup's simulator (emulators,
+    plant, ground truth) in a second one, over the same virtual transports as the HIL pair
+    (CAN on private udp_multicast groups on loopback). Two interpreters, because one cannot
+    hold emulators, plant and daemon at 1 kHz; the user still types one command, and Ctrl-C
+    (or ``--duration``) stops both."""
     import zenoh
 
     from .daemon import status_line
     from .runtime import Runtime
-    from .sim import Simulator
     from .zenohio import build_config, close_session
-    s = _load_or_exit(args.config or str(setup_path(args.setup)))
+    config = args.config or str(setup_path(args.setup))
+    s = _load_or_exit(config)
     if s.sim is None:
         print(f"{s.path}: no `sim` section: the demo needs a simulator")
         return 2
-    channel = f"gatewayd-demo-{os.getpid()}"
-
-    def virtual(name, cfg):
-        import can
-        return can.Bus(interface="virtual", channel=f"{channel}-{name}")
-
+    buses = demo_buses(s)
+    s = _load_or_exit(config, buses)
     session = zenoh.open(build_config(s.zenoh, listen=args.listen, connect=args.connect,
                                       config_dir=s.config_dir))
-    rt = Runtime(s, session=session, bus_factory=virtual)
-    truth = _truth_publisher(session, s)
-    sim = Simulator(s, virtual, on_step=truth.on_step)
+    rt = Runtime(s, session=session)
     stop = _StopOn(args.duration)
     rt.start()
-    sim.start()
+    sim = _spawn_sim(config, buses, args)
     if s.runtime.gc_freeze:                # as the daemon does: start-up objects out of the GC's way
         import gc
         gc.collect()
@@ -216,21 +255,32 @@ def cmd_demo(args) -> int:
     print(f"gatewayd demo {s.robot}: publishing on {s.prefix}/** at {', '.join(endpoints)}; "
           f"try: gatewayd echo '{s.prefix}/joints'  (Ctrl-C to stop)", flush=True)
     tty = sys.stdout.isatty()
-    while not stop.wait(0.5 if tty else 1.0):
-        line = status_line(rt.health())
+    rc = 0
+    try:
+        while not stop.wait(0.5 if tty else 1.0):
+            if sim.poll() is not None:
+                print(f"\ngatewayd demo: the simulator exited ({sim.returncode})", flush=True)
+                rc = 1
+                break
+            line = status_line(rt.health())
+            if tty:
+                print("\r\x1b[2K" + line[:os.get_terminal_size().columns - 1], end="", flush=True)
+            else:
+                print(line, flush=True)
+    finally:
         if tty:
-            print("\r\x1b[2K" + line[:os.get_terminal_size().columns - 1], end="", flush=True)
-        else:
-            print(line, flush=True)
-    if tty:
-        print()
-    final = status_line(rt.health())
-    sim.stop()
-    rt.stop()
-    truth.close()
-    close_session(session)
+            print()
+        final = status_line(rt.health())
+        if sim.poll() is None:
+            sim.terminate()
+            try:
+                sim.wait(3.0)
+            except Exception:
+                sim.kill()
+        rt.stop()
+        close_session(session)
     print(f"final: {final}", flush=True)
-    return 0
+    return rc
 
 
 def cmd_echo(args) -> int:

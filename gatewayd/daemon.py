@@ -12,6 +12,8 @@ from typing import Any
 
 import can
 
+from .canio import as_message
+
 from .notify import Notifier, Watchdog, watchdog_interval
 from .runtime import Runtime
 from .settings import Settings, apply_bus_overrides, load_settings
@@ -37,7 +39,7 @@ class Recorder:
             msg = self._q.get()
             if msg is None:
                 break
-            self._writer.on_message_received(msg)
+            self._writer.on_message_received(as_message(msg))
 
     def close(self) -> None:
         self._q.put(None)

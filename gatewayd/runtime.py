@@ -138,8 +138,7 @@ class Runtime:
         # each estimator's input views, built once: they hold the state's arrays, updated in place
         self._est_inputs = [{g: GroupView(self.state.groups[g].values, names=self.state.groups[g].names)
                              for g in e.inputs if g in self.state.groups} for e in self.estimators]
-        self.est_stats = {e.name: {"steps": 0, "invalid": 0, "errors": 0, "step_us": 0.0,
-                                   "p_contact": None, "contact": False, "force_norm": None}
+        self.est_stats = {e.name: {"steps": 0, "invalid": 0, "errors": 0, "step_us": 0.0}
                           for e in self.estimators}
         # publishing ----------------------------------------------------------------------
         self.prefix = s.prefix
@@ -164,7 +163,7 @@ class Runtime:
                 self._add_stream(sname, c)
         self.encodings["health"] = codec.JSON_ENCODING
         self.seq: dict[str, int] = {k: 0 for k in self.encodings}
-        self._weights = [1 << i for i in range(64)]
+        self._weights = np.array([1 << i for i in range(64)], dtype=np.uint64)
         self._src_rates = [_Rate() for _ in self.drivers]
         self._cycle_rate = _Rate()
         self.ros2 = s.publish.ros2
@@ -176,6 +175,7 @@ class Runtime:
         self.token = None
         self.cycle_errors = 0
         self.last_cycle_t = -math.inf
+        self._plan_cycle()
 
     def _add_stream(self, name: str, c: Any, kind: str | None = None) -> None:
         enc = self.settings.encoding_of(kind or name)
@@ -283,41 +283,37 @@ class Runtime:
         self.heartbeat.tick()
 
     def _publish_cycle(self, now: float) -> None:
-        fresh_all: dict[str, bool] = {}
-        for gname, g in self.state.groups.items():
+        """Validity, estimators and every cycle-rate stream of one cycle (the hot path: the
+        per-stream encoders, keyword sets and input lists are built once, in _plan_cycle)."""
+        seq, put = self.seq, self._put
+        fresh_all, newest = self._fresh_all, self._newest
+        for gname, g, stream, enc, kw, weights in self._group_plan:
             fresh = g.fresh(now)
             fresh_all[gname] = valid = bool(fresh.all())
-            spec = GROUP_CODECS.get(gname)
-            if spec is None:
-                continue
             t = g.newest()
-            if not math.isfinite(t):
+            if t != t or t == -math.inf:
                 t = now                    # never measured: the sample is invalid and says so
-            mask = 0
-            w = self._weights
-            for i in np.flatnonzero(fresh[:64]):
-                mask |= w[i]
-            enc = self.codecs[spec[0]]
-            kw = {f: g.values[f] for f in spec[2]}
-            self._emit(spec[0], seq_payload=lambda seq: enc(seq=seq, t=t, valid=valid, **kw,
-                                                             **({"valid_mask": mask} if spec[3] else {})))
-        for d, names in zip(self.drivers, self._driver_streams):
-            if names:
-                values = d.stream_values(now)
-                for sname in names:
-                    kw = values.get(sname)
-                    if kw is not None:
-                        enc = self.codecs[sname]
-                        self._emit(sname, seq_payload=lambda seq: enc(seq=seq, **kw))
-        if not self.estimators:
-            return
-        groups = self.state.groups
-        for e, inputs in zip(self.estimators, self._est_inputs):
-            st = self.est_stats[e.name]
-            valid = len(inputs) == len(e.inputs) and all(fresh_all[g] for g in e.inputs)
-            t = max((groups[g].newest() for g in inputs), default=now)
-            if not math.isfinite(t):
-                t = now
+            newest[gname] = t
+            if stream is None:
+                continue
+            s = seq[stream]
+            seq[stream] = s + 1
+            if weights is not None:             # valid_mask: bit i = signal i fresh
+                mask = int(np.dot(fresh[:64], weights))
+                put(stream, enc(seq=s, t=t, valid=valid, valid_mask=mask, **kw))
+            else:
+                put(stream, enc(seq=s, t=t, valid=valid, **kw))
+        for d, names in self._driver_plan:
+            values = d.stream_values(now)
+            for sname in names:
+                kw = values.get(sname)
+                if kw is not None:
+                    s = seq[sname]
+                    seq[sname] = s + 1
+                    put(sname, self.codecs[sname](seq=s, **kw))
+        for e, inputs, groups_ok, st, w_name, w_enc, c_name, c_enc in self._est_plan:
+            valid = groups_ok and all([fresh_all[g] for g in e.inputs])
+            t = max([newest[g] for g in e.inputs]) if groups_ok else now
             t0 = time.perf_counter()
             try:
                 out = e.step(t, inputs, valid)
@@ -331,21 +327,47 @@ class Runtime:
             ok = bool(w_.valid and valid)
             if not ok:
                 st["invalid"] += 1
-            st["p_contact"], st["contact"] = float(c_.p_contact), bool(c_.contact)
-            st["force_norm"] = float(np.linalg.norm(w_.force))
             st["valid"] = ok
-            self._emit(f"wrench/{e.name}", seq_payload=lambda seq: self.codecs[f"wrench/{e.name}"](
-                seq=seq, t=w_.t, force=w_.force, torque=w_.torque, cov=w_.cov,
-                p_contact=c_.p_contact, contact=c_.contact, valid=ok))
+            self._last_out[e.name] = out        # health reads p_contact, contact, |F| from it
+            s = seq[w_name]
+            seq[w_name] = s + 1
+            put(w_name, w_enc(seq=s, t=w_.t, force=w_.force, torque=w_.torque, cov=w_.cov,
+                              p_contact=c_.p_contact, contact=c_.contact, valid=ok))
             if self._ros2_pubs:
                 self._mirror_ros2(e.name, w_)
-            self._emit(f"contact/{e.name}", seq_payload=lambda seq: self.codecs[f"contact/{e.name}"](
-                seq=seq, t=w_.t, p_contact=c_.p_contact, contact=c_.contact, threshold=c_.threshold,
-                direction=c_.direction, valid=ok and c_.valid))
-            for sname, kw in out.extra.get("streams", {}).items():
-                enc = self.codecs.get(sname)
-                if enc is not None:
-                    self._emit(sname, seq_payload=lambda seq: enc(seq=seq, **kw))
+            s = seq[c_name]
+            seq[c_name] = s + 1
+            put(c_name, c_enc(seq=s, t=w_.t, p_contact=c_.p_contact, contact=c_.contact,
+                              threshold=c_.threshold, direction=c_.direction, valid=ok and c_.valid))
+            extra = out.extra.get("streams") if out.extra else None
+            if extra:
+                for sname, kw in extra.items():
+                    enc = self.codecs.get(sname)
+                    if enc is not None:
+                        s = seq[sname]
+                        seq[sname] = s + 1
+                        put(sname, enc(seq=s, **kw))
+
+    def _plan_cycle(self) -> None:
+        """What _publish_cycle walks each cycle, resolved once."""
+        self._fresh_all: dict[str, bool] = {}
+        self._newest: dict[str, float] = {}
+        self._group_plan = []
+        for gname, g in self.state.groups.items():
+            spec = GROUP_CODECS.get(gname)
+            if spec is None:
+                self._group_plan.append((gname, g, None, None, None, None))
+                continue
+            kw = {f: g.values[f] for f in spec[2]}          # the state's arrays, updated in place
+            weights = self._weights[:min(len(g), 64)] if spec[3] else None
+            self._group_plan.append((gname, g, spec[0], self.codecs[spec[0]], kw, weights))
+        self._driver_plan = [(d, names) for d, names in zip(self.drivers, self._driver_streams) if names]
+        self._last_out: dict[str, Any] = {}
+        self._est_plan = []
+        for e, inputs in zip(self.estimators, self._est_inputs):
+            w_name, c_name = f"wrench/{e.name}", f"contact/{e.name}"
+            self._est_plan.append((e, inputs, len(inputs) == len(e.inputs), self.est_stats[e.name],
+                                   w_name, self.codecs[w_name], c_name, self.codecs[c_name]))
 
     def ros2_key(self, estimator: str) -> str:
         """rmw_zenoh key of an estimator's WrenchStamped mirror (docs/topics.md)."""
@@ -365,10 +387,14 @@ class Runtime:
         except Exception as e:
             log.debug("ros2 mirror: %s", e)
 
-    def _emit(self, name: str, *, seq_payload: Callable[[int], bytes]) -> None:
+    def publish(self, name: str, payload_of_seq: Callable[[int], bytes]) -> None:
+        """Put one sample on ``<prefix>/<name>``, the payload built from the stream's next seq
+        (health, replay; the cycle's own streams go the same way, inlined)."""
         seq = self.seq[name]
         self.seq[name] = seq + 1
-        payload = seq_payload(seq)
+        self._put(name, payload_of_seq(seq))
+
+    def _put(self, name: str, payload: bytes) -> None:
         if self.streams is not None:
             self.streams.put(name, payload)
         if self.sink is not None:
@@ -408,13 +434,21 @@ class Runtime:
         for e in self.estimators:
             st = self.est_stats[e.name]
             est_state = "ok" if st["steps"] and not st["errors"] else ("error" if st["errors"] else "degraded")
-            ests[e.name] = {"state": est_state, **st}
+            ests[e.name] = {"state": est_state, **st, **self._output_summary(e.name)}
             worst = _worse(worst, est_state)
         return {"t": now, "state": worst, "uptime_s": now - self.started_at,
                 "cycle": {"rate_hz": round(self._cycle_rate.update(self.trigger.cycles, now), 2),
                           "cycles": self.trigger.cycles, "missed": self.trigger.missed,
                           "idle": self.trigger.idle, "errors": self.cycle_errors},
                 "sources": sources, "estimators": ests}
+
+    def _output_summary(self, name: str) -> dict[str, Any]:
+        """p_contact, contact and |F| of an estimator's last output (computed here, not per cycle)."""
+        out = self._last_out.get(name)
+        if out is None:
+            return {"p_contact": None, "contact": False, "force_norm": None}
+        return {"p_contact": float(out.contact.p_contact), "contact": bool(out.contact.contact),
+                "force_norm": float(np.linalg.norm(out.wrench.force))}
 
     def _health_loop(self) -> None:
         period = 1.0 / self.settings.publish.health_rate_hz
@@ -423,7 +457,7 @@ class Runtime:
             next_t += period
             try:
                 h = self.health()
-                self._emit("health", seq_payload=lambda seq: codec.encode_json({**h, "seq": seq}))
+                self.publish("health", lambda seq: codec.encode_json({**h, "seq": seq}))
                 if not self.ready and all(d.has_data() for d in self.drivers):
                     self.ready = True
                     if self.on_ready:

@@ -26,6 +26,7 @@ import functools
 import importlib.resources
 import io
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -34,10 +35,10 @@ from typing import Any, Callable
 
 import can
 import canopen
-import numpy as np
 from canopen.objectdictionary import eds as _eds
 from canopen.sdo import SdoAbortedError
 
+from gatewayd.canio import MAX_BATCH, Frame, frame_io
 from gatewayd.units import drive_scales
 
 from .params import NodeParams
@@ -201,6 +202,7 @@ class EmulatedDrive:
         self._sync_n = 0
         self._last_event: dict[int, tuple[bytes, float]] = {}
         self._last_vals: dict[str, float] = {}
+        self._plans: dict[int, tuple] = {}          # layout → its encode plan (quantity, lo, hi)
         self._fault_announced = False
         self._vocab = {(o.index, o.sub): o for o in PROFILES[p.profile].values()}
         self.node.add_write_callback(pdo_mapping_guard(
@@ -292,6 +294,8 @@ class EmulatedDrive:
                 continue
             tpdos.append((EmulatedTpdo(number, od_get(n, comm, 2)), lay))
         self.tpdos = tpdos
+        self._sched = [(lay, t.synchronous, t.every, t.transmission) for t, lay in tpdos]
+        self._plans.clear()
         self._last_event.clear()
 
     # -- plant → frames ---------------------------------------------------------------------
@@ -300,17 +304,18 @@ class EmulatedDrive:
         current = tau / sc.current_to_torque
         return {"position": (q - sc.offset) / sc.position, "velocity": dq / sc.velocity,
                 "current": current / sc.current,
-                "torque": tau / sc.torque if np.isfinite(sc.torque) else 0.0,
+                "torque": tau / sc.torque if math.isfinite(sc.torque) else 0.0,
                 "statusword": self.statusword, "mode": 10, "other": 0}
 
     def encode(self, layout, values: dict[str, float]) -> bytes:
-        out = []
-        for o in layout.objects:
-            lo, hi = _LIMITS[o.fmt]
-            out.append(min(hi, max(lo, int(round(values[o.quantity])))))
-        return layout.struct.pack(*out)
+        """The layout's frame of ``values`` (raw units), each object rounded and saturated."""
+        plan = self._plans.get(id(layout))
+        if plan is None or plan[0] is not layout:
+            plan = self._plans[id(layout)] = (layout, tuple((o.quantity, *_LIMITS[o.fmt])
+                                                            for o in layout.objects))
+        return layout.struct.pack(*[min(hi, max(lo, int(round(values[k])))) for k, lo, hi in plan[1]])
 
-    def frames(self, q: float, dq: float, tau: float, now: float, *, sync: bool) -> list[can.Message]:
+    def frames(self, q: float, dq: float, tau: float, now: float, *, sync: bool) -> list[Frame]:
         """Frames due now: synchronous TPDOs on (every n-th) SYNC, event TPDOs on change or every
         100 ms."""
         if self._mapping_changed:
@@ -322,22 +327,22 @@ class EmulatedDrive:
         if self.nmt != HB_OPERATIONAL:
             return []
         msgs = []
-        for t, lay in self.tpdos:
-            if t.synchronous:
-                if sync and self._sync_n % t.every == 0:
+        for lay, synchronous, every, transmission in self._sched:
+            if synchronous:
+                if sync and self._sync_n % every == 0:
                     data = self.encode(lay, vals)
-                    if t.transmission == 0:          # acyclic synchronous: on change only
+                    if transmission == 0:            # acyclic synchronous: on change only
                         last = self._last_event.get(lay.cob_id)
                         if last is not None and last[0] == data:
                             continue
                         self._last_event[lay.cob_id] = (data, now)
-                    msgs.append(can.Message(arbitration_id=lay.cob_id, data=data, is_extended_id=False))
+                    msgs.append(Frame(lay.cob_id, data))
             else:
                 data = self.encode(lay, vals)
                 last = self._last_event.get(lay.cob_id)
                 if last is None or last[0] != data or now - last[1] >= 0.1:
                     self._last_event[lay.cob_id] = (data, now)
-                    msgs.append(can.Message(arbitration_id=lay.cob_id, data=data, is_extended_id=False))
+                    msgs.append(Frame(lay.cob_id, data))
         return msgs
 
     # -- NMT, faults --------------------------------------------------------------------------
@@ -440,6 +445,7 @@ class Cia402Emulator:
         self.heartbeat_enabled = True
         self._lock = threading.Lock()
         # the CANopen side: one Network (no Notifier) holding every node's LocalNode
+        self.io = frame_io(bus)              # batch receive, cheap send (gatewayd.canio)
         self.network = canopen.Network(_EmulatorBus(self._send))
         for d in self.drives:
             self.network[d.node_id] = d.node
@@ -454,9 +460,13 @@ class Cia402Emulator:
             for d in self.drives:
                 self._send(can.Message(arbitration_id=HEARTBEAT_BASE + d.node_id, data=[HB_BOOTUP],
                                        is_extended_id=False))
-        self._threads.append(threading.Thread(target=self._rx_loop, name="emu-rx", daemon=True))
+        # one thread holds the GIL on the hot path: the SYNC producer also reads the bus between
+        # cycles (NMT, SDO, and our own frames that multicast loops back); a follower reads in
+        # its receive thread and runs its cycles there
         if self.sync_mode == "produce":
             self._threads.append(threading.Thread(target=self._sync_loop, name="emu-sync", daemon=True))
+        else:
+            self._threads.append(threading.Thread(target=self._rx_loop, name="emu-rx", daemon=True))
         for t in self._threads:
             t.start()
 
@@ -464,10 +474,11 @@ class Cia402Emulator:
         self._stop.set()
         for t in self._threads:
             t.join(timeout=1.0)
+        self.io.close()
 
-    def _send(self, msg: can.Message) -> None:
+    def _send(self, msg: Any) -> None:
         try:
-            self.bus.send(msg, timeout=0.01)
+            self.io.send_frame(msg)
         except can.CanError:
             self.send_errors += 1
 
@@ -486,8 +497,13 @@ class Cia402Emulator:
         self._send(msg)
 
     # -- cycle ----------------------------------------------------------------------------------
-    def cycle(self, now: float, *, sync_sent: bool) -> None:
-        """One SYNC period: step the plant, send the TPDOs, EMCYs and heartbeats when due."""
+    def cycle(self, now: float, *, sync_sent: bool, sync_frame: Any = None) -> None:
+        """One SYNC period: step the plant, send the TPDOs, EMCYs and heartbeats when due.
+
+        With ``sync_frame`` (this emulator produces SYNC) the SYNC goes out right before the
+        TPDOs it triggers, after the plant step: the daemon sees SYNC and TPDOs as one burst,
+        as on a real bus where the drives answer within microseconds."""
+        out: list[Any] = []
         with self._lock:
             if self.steps_plant:
                 self.plant.step()
@@ -495,18 +511,20 @@ class Cia402Emulator:
             for j, d in enumerate(self.drives, start=self.joint_offset):
                 em = d.emcy_due()
                 if em is not None:
-                    self._send(em)
-                for m in d.frames(float(q[j]), float(dq[j]), float(tau[j]), now, sync=sync_sent):
-                    self._send(m)
+                    out.append(em)
+                out += d.frames(float(q[j]), float(dq[j]), float(tau[j]), now, sync=sync_sent)
             self.cycles += 1
-            if self.steps_plant and self.after_step is not None:
-                self.after_step(now, self.plant)
+        if sync_frame is not None:
+            self._send(sync_frame)
+        for m in out:
+            self._send(m)
         if self.heartbeat_enabled:
             for d in self.drives:
                 if d.heartbeat_s > 0 and now >= d.next_hb:
                     d.next_hb = now + d.heartbeat_s
-                    self._send(can.Message(arbitration_id=HEARTBEAT_BASE + d.node_id, data=[d.nmt],
-                                           is_extended_id=False))
+                    self._send(Frame(HEARTBEAT_BASE + d.node_id, bytes((d.nmt,))))
+        if self.steps_plant and self.after_step is not None:
+            self.after_step(now, self.plant)
 
     def on_step(self, t: float, plant: Any) -> None:
         """Nothing to do between SYNCs: TPDOs go out when a SYNC comes."""
@@ -514,16 +532,28 @@ class Cia402Emulator:
     def _sync_loop(self) -> None:
         period_ns = int(self.period_s * 1e9)
         next_ns = time.perf_counter_ns()
-        sync = can.Message(arbitration_id=SYNC_ID, data=b"", is_extended_id=False)
+        sync = Frame(SYNC_ID, b"")
         while not self._stop.is_set():
             next_ns += period_ns
-            self._send(sync)
-            self.cycle(time.time(), sync_sent=True)
+            self.cycle(time.time(), sync_sent=True, sync_frame=sync)
+            self._drain()
             delay = next_ns - time.perf_counter_ns()
             if delay > 0:
                 time.sleep(delay * 1e-9)
             elif delay < -10 * period_ns:      # far behind (machine stalled): do not burst
                 next_ns = time.perf_counter_ns()
+
+    def _drain(self) -> None:
+        """Handle every frame queued on the bus, without waiting."""
+        try:
+            while True:
+                batch = self.io.read(0.0)
+                for msg in batch:
+                    self._on_frame(msg)
+                if len(batch) < MAX_BATCH:
+                    return
+        except can.CanError:
+            return
 
     def _on_sdo(self, msg: can.Message) -> None:
         d = self._by_id.get(msg.arbitration_id - SDO_REQUEST_BASE)
@@ -536,23 +566,27 @@ class Cia402Emulator:
     def _rx_loop(self) -> None:
         while not self._stop.is_set():
             try:
-                msg = self.bus.recv(0.05)
+                batch = self.io.read(0.05)
             except can.CanError:
                 time.sleep(0.05)
                 continue
-            if msg is None or msg.is_extended_id or msg.is_remote_frame:
-                continue
-            aid = msg.arbitration_id
-            if aid == NMT_ID and len(msg.data) == 2:
-                cmd, node = msg.data[0], msg.data[1]
-                out = []
-                with self._lock:
-                    for d in self.drives:
-                        if node in (0, d.node_id):
-                            out += d.on_nmt(cmd)
-                for m in out:
-                    self._send(m)
-            elif aid == SYNC_ID and self.sync_mode == "follow":
-                self.cycle(time.time(), sync_sent=True)
-            elif SDO_REQUEST_BASE < aid <= SDO_REQUEST_BASE + 0x7F:
-                self._on_sdo(msg)
+            for msg in batch:
+                self._on_frame(msg)
+
+    def _on_frame(self, msg: Any) -> None:
+        if msg.is_extended_id or msg.is_remote_frame:
+            return
+        aid = msg.arbitration_id
+        if aid == NMT_ID and len(msg.data) == 2:
+            cmd, node = msg.data[0], msg.data[1]
+            out = []
+            with self._lock:
+                for d in self.drives:
+                    if node in (0, d.node_id):
+                        out += d.on_nmt(cmd)
+            for m in out:
+                self._send(m)
+        elif aid == SYNC_ID and self.sync_mode == "follow":
+            self.cycle(time.time(), sync_sent=True)
+        elif SDO_REQUEST_BASE < aid <= SDO_REQUEST_BASE + 0x7F:
+            self._on_sdo(msg)

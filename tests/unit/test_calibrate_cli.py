@@ -34,7 +34,7 @@ def write_free_motion_log(path, seconds: float, seed: int = 11) -> None:
             for m in d.frames(float(plant.q_meas[j]), float(plant.dq_meas[j]),
                               float(plant.tau_joint_meas[j]), t, sync=True):
                 m.timestamp, m.channel = t + 2e-5 * (j + 1), "can0"
-                writer.on_message_received(m)
+                writer.on_message_received(m.to_message())
             if k % 100 == 0:
                 writer.on_message_received(can.Message(timestamp=t + 3e-4, arbitration_id=0x700 + d.node_id,
                                                        data=[5], is_extended_id=False, channel="can0"))

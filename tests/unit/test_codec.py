@@ -463,8 +463,8 @@ def test_time_to_ns_is_exact_and_round_trips(t):
     assert tb == tj
     if abs(t) >= 2**23:        # float spacing > 1 ns (every epoch time): exact round trip
         assert tb == t
-    else:
-        assert abs(tb - t) <= 0.5e-9 + 1e-15
+    else:                      # ns rounding, then the float nearest to ns / 1e9 (half an ulp)
+        assert abs(tb - t) <= 0.5e-9 + math.ulp(t) / 2 + 1e-15
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,110 @@
+"""gatewayd.canio: python-can's udp_multicast wire format read and written in batches.
+
+Checked against python-can itself (its pack_message / unpack_message and a real
+UdpMulticastBus on loopback), with garbage datagrams and a second group on the same port.
+"""
+from __future__ import annotations
+
+import os
+import socket
+import time
+
+import can
+import msgpack
+import pytest
+from can.interfaces.udp_multicast.utils import pack_message, unpack_message
+
+from conftest import wait_until
+from gatewayd.canbus import BusRunner, open_bus
+from gatewayd.canio import Frame, UdpMulticastIO, frame_io, pack_datagram, unpack_datagram
+
+
+def _bus(group: str, port: int) -> can.BusABC:
+    return open_bus("udp_multicast", group, options={"port": port})
+
+
+def test_datagram_round_trips_through_python_can():
+    msg = can.Message(timestamp=12.5, arbitration_id=0x181, data=bytes(range(8)), is_extended_id=False)
+    f = unpack_datagram(pack_message(msg), 99.0)
+    assert (f.arbitration_id, bytes(f.data), f.timestamp, f.is_extended_id, f.is_remote_frame,
+            f.is_error_frame, f.dlc) == (0x181, bytes(range(8)), 99.0, False, False, False, 8)
+    back = unpack_message(pack_datagram(msgpack.Packer(use_bin_type=True), 0x701, b"\x05"), check=True)
+    assert (back.arbitration_id, bytes(back.data), back.is_extended_id, back.dlc) == (0x701, b"\x05", False, 1)
+    assert f.to_message().equals(can.Message(timestamp=99.0, arbitration_id=0x181, data=bytes(range(8)),
+                                             is_extended_id=False))
+
+
+@pytest.mark.parametrize("raw", [b"", os.urandom(24), b"\x93\x01\x02\x03", msgpack.packb({"x": 1}),
+                                 msgpack.packb({"arbitration_id": 0x800, "is_extended_id": False, "data": b""}),
+                                 msgpack.packb({"arbitration_id": 1, "data": b"\0" * 9}),
+                                 msgpack.packb({"arbitration_id": "1", "data": b""}),
+                                 msgpack.packb({"arbitration_id": 1, "data": "text"})])
+def test_a_datagram_that_is_no_frame_is_none(raw):
+    assert unpack_datagram(raw, 0.0) is None
+
+
+def test_read_drains_a_burst_with_kernel_timestamps(mcast):
+    group, port = mcast
+    rx, tx = _bus(group, port), _bus(group, port)
+    io = frame_io(rx)
+    assert isinstance(io, UdpMulticastIO)
+    try:
+        t0 = time.time()
+        for k in range(20):
+            tx.send(can.Message(arbitration_id=0x180 + k, data=[k] * 4, is_extended_id=False))
+        time.sleep(0.05)
+        got = io.read(0.5)
+        assert [f.arbitration_id for f in got] == [0x180 + k for k in range(20)]
+        assert [bytes(f.data) for f in got] == [bytes([k] * 4) for k in range(20)]
+        ts = [f.timestamp for f in got]
+        assert ts == sorted(ts) and t0 - 0.01 <= ts[0] <= ts[-1] <= time.time()
+        assert io.read(0.01) == []
+        io.send(0x080, b"")                          # and python-can hears what we send
+        m = tx.recv(1.0)
+        while m is not None and m.arbitration_id != 0x080:
+            m = tx.recv(1.0)
+        assert m is not None and m.dlc == 0 and not m.is_extended_id
+    finally:
+        io.close()
+        rx.shutdown()
+        tx.shutdown()
+
+
+def test_garbage_datagrams_are_counted_and_the_bus_stays_up(mcast):
+    """100 non-CAN datagrams to the group: counted as malformed, no reconnect, frames still flow."""
+    group, port = mcast
+    runner = BusRunner("can0", lambda: _bus(group, port))
+    got: list[Frame] = []
+    runner.register(0x181, got.append)
+    runner.open()
+    runner.start()
+    tx = _bus(group, port)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+    try:
+        for _ in range(100):
+            raw.sendto(os.urandom(24), (group, port))
+        tx.send(can.Message(arbitration_id=0x181, data=b"\1\2", is_extended_id=False))
+        wait_until(lambda: got and runner.health()["malformed"] >= 100, "garbage counted, frame received", 5.0)
+        h = runner.health()
+        assert h["malformed"] == 100 and h["reconnects"] == 0 and h["bus_errors"] == 0 and h["state"] == "up"
+        assert bytes(got[0].data) == b"\1\2"
+    finally:
+        raw.close()
+        tx.shutdown()
+        runner.stop()
+
+
+def test_two_groups_on_one_port_do_not_mix(mcast):
+    group, port = mcast
+    other = group.rsplit(".", 1)[0] + f".{(int(group.rsplit('.', 1)[1]) % 254) + 1}"
+    a, b, tx = _bus(group, port), _bus(other, port), _bus(other, port)
+    io_a = frame_io(a)
+    try:
+        tx.send(can.Message(arbitration_id=0x181, data=b"\1", is_extended_id=False))
+        assert b.recv(1.0) is not None              # the other group's own member hears it
+        assert io_a.read(0.2) == []                 # a member of our group does not
+    finally:
+        io_a.close()
+        for x in (a, b, tx):
+            x.shutdown()
