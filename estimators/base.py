@@ -99,3 +99,7 @@ class SetupContext:
     joint_names: tuple[str, ...] = ()
     cycle_period_s: float = 1e-3
     extra: dict[str, Any] = field(default_factory=dict)
+    #: a cache handed to every estimator of one configuration, so that estimators of the same
+    #: robot model share one workspace computed once per sample (the runtime passes one; None:
+    #: nothing is shared, every estimator computes its own)
+    shared: dict[str, Any] | None = None

@@ -34,6 +34,8 @@ error, which is what a filter that averages over ≫ τ sees; None keeps τ = T�
 """
 from __future__ import annotations
 
+import json
+
 from abc import abstractmethod
 from collections.abc import Mapping
 from typing import Any, ClassVar, Sequence
@@ -124,6 +126,11 @@ class MomentumTerms:
                 input_index = None
         self.input_index = input_index
         self._setup_configuration()
+        # shared by several estimators (SetupContext.shared): a sample is loaded and computed
+        # once, by the first estimator that steps on it; the others read the same arrays
+        self.shared = False
+        self._loaded_key: Any = None
+        self._computed_key: Any = None
         # workspace (some vectors are rows of a stack so that one product combines them)
         self.q = np.zeros(N)
         self._fric_in = np.zeros(3 * N)     # [q̇, sgn q̇, sgn q̇ · exp(−(q̇/v_S)²)] for the friction model
@@ -208,6 +215,19 @@ class MomentumTerms:
         self._load(self.q, q, "q")
         self._load(self.dq, dq, "dq")
         self._load(self.tau, tau, "tau")
+
+    def load_sample(self, joints: Any, key: Any) -> None:
+        """:meth:`load_joints`, skipped when the same ``key`` was loaded last (None: always load)."""
+        if key is None or key != self._loaded_key:
+            self.load_joints(joints)
+            self._loaded_key = key
+            self._computed_key = None
+
+    def compute_sample(self, key: Any) -> None:
+        """:meth:`compute`, skipped when the same ``key`` was computed last (None: always)."""
+        if key is None or key != self._computed_key:
+            self.compute()
+            self._computed_key = key
 
     def compute(self) -> None:
         """All terms at the loaded (q, q̇, τ_joint)."""
@@ -306,6 +326,7 @@ class MomentumEstimator(Estimator):
         params: MomentumParams,
         cycle_period_s: float = 1e-3,
         input_index: np.ndarray | None = None,
+        terms: MomentumTerms | None = None,
     ):
         super().__init__(name)
         self.params = params
@@ -319,8 +340,12 @@ class MomentumEstimator(Estimator):
         self.T_min, self.T_max = T_CLAMP[0] * self.T_nom, T_CLAMP[1] * self.T_nom
         self.T0 = float(params.noise_sample_period_s or self.T_nom)
         self.reset_after_s = float(params.reset_after_s)
-        friction = FrictionModel.from_params(params.friction, N)
-        self.terms = MomentumTerms(model, params.tcp_frame, n_ext, friction, input_index)
+        if terms is None:
+            friction = FrictionModel.from_params(params.friction, N)
+            terms = MomentumTerms(model, params.tcp_frame, n_ext, friction, input_index)
+        elif (terms.N, terms.n_ext, terms.frame) != (N, n_ext, params.tcp_frame):
+            raise ValueError("shared terms of another robot model, contact model or frame")
+        self.terms = terms
         self.Q_qdot = per_joint(params.Q_qdot, N, "Q_qdot")
         # σ² scaled by τ/T₀, so that T₀·σ² (the PSD the filters use) is σ²·τ
         self.Q_p_standstill = per_joint(params.Q_p_standstill, N, "Q_p_standstill") * self._corr(
@@ -356,7 +381,18 @@ class MomentumEstimator(Estimator):
         if params.armature is not None:
             model.armature = per_joint(params.armature, model.nv, "armature")
         index = input_index_for(model, setup.joint_names)
-        return cls(name, model, params, cycle_period_s=setup.cycle_period_s, input_index=index)
+        key, terms = None, None
+        if setup.shared is not None:            # one terms workspace per identical robot model
+            key = ("momentum_terms", setup.config_dir, tuple(setup.joint_names), json.dumps(
+                params.model_dump(mode="json", include={"urdf", "tcp_frame", "armature", "point_contact",
+                                                        "friction"}), sort_keys=True))
+            terms = setup.shared.get(key)
+        est = cls(name, model, params, cycle_period_s=setup.cycle_period_s, input_index=index,
+                  terms=terms)
+        if key is not None:
+            setup.shared.setdefault(key, est.terms)
+            est.terms.shared = True
+        return est
 
     # -- to implement ------------------------------------------------------------------------------
     @abstractmethod
@@ -401,11 +437,14 @@ class MomentumEstimator(Estimator):
             return self._output(t, False, {})
         self._invalid_since = None
         terms = self.terms
-        terms.load_joints(inputs["joints"])
+        joints = inputs["joints"]
+        # shared terms: this sample (time, source arrays) may be loaded and computed already
+        key = (t, id(joints["q"] if isinstance(joints, Mapping) else joints.q)) if terms.shared else None
+        terms.load_sample(joints, key)
         if self.initialised and t <= self.t_prev:        # repeated/out-of-order sample: no update
             self.n_repeated += 1
             return self._output(t, True, {"repeated": True})
-        terms.compute()
+        terms.compute_sample(key)
         sigma2, mask = self.sigma2_p, self._mask                # (16), as speed_dependent_variance
         np.abs(terms.dq, sigma2)
         np.less(sigma2, self.beta, mask)                        # |q̇_i| < β_i

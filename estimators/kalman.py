@@ -41,7 +41,7 @@ import scipy.linalg
 from pydantic import Field, PositiveFloat
 from scipy.linalg.lapack import dposv as _dposv
 
-from .dynamics import MomentumEstimator, MomentumParams, per_ext, spd_solve  # noqa: F401 (re-export)
+from .dynamics import MomentumEstimator, MomentumParams, MomentumTerms, per_ext, spd_solve  # noqa: F401 (re-export)
 from .friction import NonNegPerJoint, PosPerJoint, per_joint
 
 # numpy ufuncs of the hot paths, bound once (module globals are cheaper to load than np.<name>)
@@ -304,8 +304,9 @@ class KalmanWrenchEstimator(MomentumEstimator):
     params_model: ClassVar[type[Any] | None] = KalmanParams
 
     def __init__(self, name: str, model: pin.Model, params: KalmanParams,
-                 cycle_period_s: float = 1e-3, input_index: np.ndarray | None = None):
-        super().__init__(name, model, params, cycle_period_s, input_index)
+                 cycle_period_s: float = 1e-3, input_index: np.ndarray | None = None,
+                 terms: MomentumTerms | None = None):
+        super().__init__(name, model, params, cycle_period_s, input_index, terms)
         N, n = self.N, self.n_ext
         D = N + n
         self.D = D
@@ -497,8 +498,9 @@ class MomentumObserverEstimator(MomentumEstimator):
     weighted: ClassVar[bool] = False
 
     def __init__(self, name: str, model: pin.Model, params: MomentumObserverParams,
-                 cycle_period_s: float = 1e-3, input_index: np.ndarray | None = None):
-        super().__init__(name, model, params, cycle_period_s, input_index)
+                 cycle_period_s: float = 1e-3, input_index: np.ndarray | None = None,
+                 terms: MomentumTerms | None = None):
+        super().__init__(name, model, params, cycle_period_s, input_index, terms)
         N, n = self.N, self.n_ext
         self.K_O = per_joint(params.K_O, N, "K_O")
         self.rcond = float(params.rcond)

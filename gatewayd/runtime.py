@@ -132,7 +132,7 @@ class Runtime:
         joints = self.state.groups.get("joints")
         setup = SetupContext(robot=s.robot, config_dir=s.config_dir,
                              joint_names=tuple(joints.names) if joints else (),
-                             cycle_period_s=s.cycle.period_s)
+                             cycle_period_s=s.cycle.period_s, shared={})
         self.estimators = [plugins.estimator(e.type).from_config(e.name, e.params, setup)
                            for e in s.estimators]
         # each estimator's input views, built once: they hold the state's arrays, updated in place

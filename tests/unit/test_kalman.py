@@ -643,3 +643,35 @@ def test_covariance_scale_scales_the_reported_covariance_only(arm, moving_sim, c
     assert scaled[-1].contact.p_contact <= plain[-1].contact.p_contact
     with pytest.raises(ValueError):
         KalmanParams.model_validate({"covariance_scale": 0.0})
+
+
+def test_estimators_of_one_robot_model_share_one_terms_workspace():
+    """SetupContext.shared (what the runtime passes): kf, gmo and gmo_weighted of config/arm7.yaml
+    share one MomentumTerms, computed once per sample, and publish bit-identical outputs to
+    estimators that each compute their own."""
+    from gatewayd.settings import load_settings
+    s = load_settings(str(ARM7_URDF.parents[1] / "arm7.yaml"))
+    names = tuple(n.name for n in s.sources[0].params.nodes)
+
+    def build(shared):
+        setup = SetupContext(robot="arm7", config_dir=s.config_dir, joint_names=names,
+                             cycle_period_s=1e-3, shared=shared)
+        from gatewayd import plugins
+        return [plugins.estimator(e.type).from_config(e.name, e.params, setup) for e in s.estimators]
+
+    own, shared = build(None), build({})
+    assert len({id(e.terms) for e in own}) == 3 and len({id(e.terms) for e in shared}) == 1
+    calls = []
+    terms = shared[0].terms
+    compute = terms.compute
+    terms.compute = lambda: (calls.append(1), compute())[1]
+    sim = simulate(terms.model, [5.0, -3.0, 2.0, 0.1, 0.2, -0.1],
+                   duration=0.4, friction=FRICTION)
+    for k in range(len(sim.t)):
+        joints = {"q": sim.q[k], "dq": sim.dq[k], "tau": sim.tau[k]}
+        for a, b in zip(own, shared):
+            oa, ob = a.step(sim.t[k], {"joints": joints}, True), b.step(sim.t[k], {"joints": joints}, True)
+            assert np.array_equal(oa.wrench.mean, ob.wrench.mean)
+            assert np.array_equal(oa.wrench.cov, ob.wrench.cov)
+            assert oa.contact.p_contact == ob.contact.p_contact
+    assert len(calls) == len(sim.t)            # once per sample, not once per estimator
