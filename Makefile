@@ -20,8 +20,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/gatewayd demo $(SETUP) $(if $(DURATION),--duration $(DURATION))
 
-# Unit, fault, fuzz and HIL tests (HIL on udp_multicast always; on vcan0 when it exists).
+# Lint (ruff, pyproject [tool.ruff]), then unit, fault, fuzz and HIL tests (HIL on udp_multicast
+# always; on vcan0 when it exists).
 test: $(STAMP)
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q -rs
 
 bench: $(STAMP)

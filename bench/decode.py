@@ -33,6 +33,7 @@ Targets (SPEC §6): gatewayd ≥ 100 000 frames/s on one core and ≥ 20× canop
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import json
 import math
@@ -98,7 +99,7 @@ def build_driver(settings, src, mark):
     ctx = DriverContext(bus=lambda name: port, cycle_period_s=settings.cycle.period_s,
                         clock=time.time, config_dir=settings.config_dir)
     drv = Cia402Driver(src.name, src.params, ctx)
-    drv.bind(mark, 0)
+    drv.bind([functools.partial(mark, k) for k in range(len(drv.cycle_inputs()))])
     store = StateStore()
     blocks = store.blocks_for(drv.signals())
     store.freeze()
@@ -294,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
             if h is not None:
                 h(cob, m.data, m.timestamp)
                 for v in vars_[cob]:
-                    v.raw
+                    v.raw  # noqa: B018  (the property decodes: what is timed)
 
     def p_co_phys(feed=feed, get=co_on.get, vars_=co_vars):
         for m in feed:
@@ -303,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
             if h is not None:
                 h(cob, m.data, m.timestamp)
                 for v in vars_[cob]:
-                    v.phys
+                    v.phys  # noqa: B018  (the property decodes: what is timed)
 
     def p_co_notify(feed=feed, notify=net.notify, vars_=co_vars):
         for m in feed:
@@ -312,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
             vs = vars_.get(cob)
             if vs is not None:
                 for v in vs:
-                    v.raw
+                    v.raw  # noqa: B018  (the property decodes: what is timed)
 
     # update(): feed one cycle (untimed), time update() alone; timestamps advance each cycle
     hb = [can.Message(arbitration_id=HEARTBEAT_BASE + nd.node_id, data=[0x05], is_extended_id=False)

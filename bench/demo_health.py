@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import threading
@@ -98,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
            "health_states": states, "estimators": {}}
     print(f"gatewayd demo {a.setup}: window {a.duration:g} s from the first ok health; "
           f"load {load0} → {load1}")
-    print(f"  health samples: " + ", ".join(f"{k} {v}" for k, v in sorted(states.items())))
+    print("  health samples: " + ", ".join(f"{k} {v}" for k, v in sorted(states.items())))
     for name, buf in wrench.items():
         win = [codec.decode_wrench(p) for t, p in buf if t_ok <= t <= t_end]
         valid = sum(1 for w in win if w["valid"])

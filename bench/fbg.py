@@ -221,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
             lab = "All" if d == "all" else f"{int(d)}°"
             print(f"{mod:10s} {lab:>6s} {1e3 * m[key + '_e']:8.2f} ({1e3 * m[key + '_e_std']:5.2f}) "
                   f"{100 * m[key + '_re']:8.2f} {1e3 * m[key + '_vec']:12.2f}")
-    print(f"(paper, hardware: rigid link 11.2 mN / 6.9 %, Cosserat 15.9 mN / 8.3 %)")
+    print("(paper, hardware: rigid link 11.2 mN / 6.9 %, Cosserat 15.9 mN / 8.3 %)")
 
     names = {"rigid": "rigid link", "cosserat": "Cosserat"}
     for mod in ("rigid", "cosserat"):

@@ -235,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
         v = m[f"cover_{k}"]
         row(f"coverage of ±{k}σ (per axis, published Σ)", 100 * v, "%", f"{100 * target:.2f} ± 3",
             abs(v - target) <= 0.03, "{:.2f}")
-        row(f"  … at rest / moving", f"{100 * m[f'cover_{k}_static']:.2f} / {100 * m[f'cover_{k}_moving']:.2f}",
+        row("  … at rest / moving", f"{100 * m[f'cover_{k}_static']:.2f} / {100 * m[f'cover_{k}_moving']:.2f}",
             "%", "", None, "{}")
     row("estimator step time, best batch", step_best, "µs", "≤ 25", step_best <= 25.0, "{:.1f}")
     row("estimator step time, median batch", step_med, "µs", f"(load avg {load:.1f})", None, "{:.1f}")

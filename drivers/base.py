@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Protocol
+from typing import Any, Callable, ClassVar, Protocol, Sequence
 
 import can
 
@@ -44,7 +44,34 @@ class DriverContext:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+#: what a driver is told when one of its cycle inputs arrived: ``arrived(t)``, t = source time
+Arrived = Callable[[float], None]
+
+
 class Driver(ABC):
+    """The driver plugin interface; every method and attribute the core uses is declared here.
+
+    Lifecycle, in the order the core calls it, and from which thread (ros2_control's
+    ``SensorInterface``; python-can's ``BusABC``):
+
+    ``__init__(name, params, ctx)`` — **build**, main thread. ``params`` is an instance of
+        :attr:`params_model`, already validated with the rest of the config. No I/O here: a
+        reload builds the new runtime before the old one stops.
+    :meth:`signals`, :meth:`cycle_inputs`, :meth:`streams` — **declare**, main thread, once.
+    :meth:`bind` — **bind**, main thread, once: register frame handlers on the bus port(s)
+        ``ctx.bus(name)`` gives, and keep ``arrived[k]`` to call when cycle input ``k`` arrived.
+    :meth:`start` — **start**, main thread, once the buses run (e.g. an SDO/NMT start-up thread).
+    frame handlers, :meth:`on_sync` — **receive**, in the bus's receive thread (the hot path:
+        store raw values and call ``arrived[k](t)``; convert nothing).
+    :meth:`update`, :meth:`stream_values` — **cycle**, in the thread that fires the cycle (the
+        receive thread of the last input, or the deadline thread), never two at once; they
+        convert the raw registers into the state blocks (validity is the state store's).
+    :meth:`health`, :meth:`has_data` — **health**, health thread, 1–10 Hz. Read-only: they must
+        not write state that the receive or cycle path writes.
+    :meth:`stop` — **stop**, main thread, before the buses close.
+    :meth:`make_emulator` — ``gatewayd sim``/``demo``: the simulated device (classmethod).
+    """
+
     #: pydantic model validating this driver's part of a source's config
     params_model: ClassVar[type[Any]]
 
@@ -53,17 +80,40 @@ class Driver(ABC):
         self.params = params
         self.ctx = ctx
 
+    @staticmethod
+    def bus_of(params: Any) -> str | None:
+        """The name of the CAN bus (``buses.<name>``) a source's params use; None: no CAN bus."""
+        return getattr(params, "bus", None)
+
+    @property
+    def bus(self) -> str | None:
+        """The CAN bus this driver's frames arrive on (None for TCP/serial drivers)."""
+        return self.bus_of(self.params)
+
+    @classmethod
+    def make_emulator(cls, params: Any, bus: Any, plant: Any, sim: Any, cycle_period_s: float,
+                      *, joint_offset: int = 0, may_step: bool = True) -> Any:
+        """The simulated device(s) of one source for ``gatewayd sim``, or None (no emulator).
+
+        ``bus`` is an open python-can bus (None for drivers without one), ``plant`` the
+        simulation's plant, ``sim`` the config's ``sim`` section; ``joint_offset`` is the index
+        of this source's first joint in the plant's arrays; ``may_step`` is True for the first
+        emulator, which may advance the plant (then its ``steps_plant`` is True). The emulator
+        has ``start()`` and ``stop()``."""
+        return None
+
     @abstractmethod
     def signals(self) -> list[SignalSpec]:
         """The signal blocks this driver fills, in order."""
 
     @abstractmethod
     def cycle_inputs(self) -> list[str]:
-        """Names of the frames that complete a cycle (each gets a bit in the cycle trigger)."""
+        """Names of the frames that complete a cycle, e.g. ``joint1/0x181``."""
 
     @abstractmethod
-    def bind(self, mark: Callable[[int], None], first_bit: int) -> None:
-        """Register handlers; call ``mark(first_bit + k)`` when cycle input ``k`` arrives."""
+    def bind(self, arrived: Sequence[Arrived]) -> None:
+        """Register handlers; call ``arrived[k](t)`` when cycle input ``k`` (of
+        :meth:`cycle_inputs`) arrived with source time ``t``."""
 
     def on_sync(self, t: float, counter: int) -> None:
         """A SYNC was seen (or produced) at ``t``; ``counter`` counts SYNCs since start."""
@@ -77,8 +127,9 @@ class Driver(ABC):
         """{"state", "counters", ...} for the health stream."""
 
     def streams(self) -> dict[str, Any]:
-        """Extra streams this driver publishes each cycle: ``{name: codec}`` (gatewayd.codec),
-        e.g. ``{"fbg/peaks": PeaksCodec()}``; keys become ``<prefix>/<name>``."""
+        """Extra streams this driver publishes each cycle: ``{name: StreamSpec}``
+        (gatewayd.streams), e.g. ``{"fbg/peaks": StreamSpec("peaks")}``; keys become
+        ``<prefix>/<name>``, the publisher builds the codecs."""
         return {}
 
     def stream_values(self, now: float) -> dict[str, dict[str, Any]]:

@@ -65,6 +65,10 @@ class Estimator(ABC):
 
     #: signal groups this estimator consumes
     inputs: ClassVar[tuple[str, ...]] = ()
+    #: frame whose origin and axes the wrench is expressed in (instances may set their own)
+    frame: str = "tcp"
+    #: ON_ROBOT (the environment's wrench on the robot) or BY_ROBOT
+    convention: str = ON_ROBOT
     #: pydantic model (extra="forbid") that validates the ``params`` mapping of the config; the
     #: config loader reports its errors as FILE:LINE like every other config error
     params_model: ClassVar[type[Any] | None] = None
@@ -82,8 +86,9 @@ class Estimator(ABC):
         """Advance by one cycle with the inputs of time ``t``; ``valid`` is False if any input is stale."""
 
     def extra_streams(self) -> dict[str, Any]:
-        """Streams besides wrench/contact: ``{name: codec}``; ``step`` puts their codec keyword
-        arguments (all but ``seq``) in ``EstimatorOutput.extra["streams"][name]``."""
+        """Streams besides wrench/contact: ``{name: StreamSpec}`` (gatewayd.streams); ``step``
+        puts their codec keyword arguments (all but ``seq``) in
+        ``EstimatorOutput.extra["streams"][name]``; the publisher builds the codecs."""
         return {}
 
     def reset(self) -> None:  # pragma: no cover - optional

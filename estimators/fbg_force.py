@@ -94,6 +94,8 @@ from typing import Any, ClassVar, Literal, Mapping, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from gatewayd.streams import StreamSpec
+
 from .base import ON_ROBOT, Estimator, EstimatorOutput, GaussianWrench, SetupContext
 from .contact import ContactDetector, ContactParams
 from .fbg_shape import ExpWorkspace, FbgShape, Layout, ShapeParams, exp_so3_xy, per_site, _prefix_product
@@ -317,8 +319,7 @@ class _FbgForceEstimator(Estimator):
     def extra_streams(self) -> dict[str, Any]:
         if not self.shape_stream:
             return {}
-        from gatewayd.codec import ShapeCodec
-        return {self.shape_stream: ShapeCodec(self.shape.M + 1)}
+        return {self.shape_stream: StreamSpec("shape", n=self.shape.M + 1)}
 
     def reset(self) -> None:
         self.detector.reset()

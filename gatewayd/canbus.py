@@ -25,8 +25,6 @@ from .realtime import set_realtime
 
 log = logging.getLogger("gatewayd.can")
 
-#: CiA 301 SYNC: the cycle clock that the core produces (sync_producer) and listens to
-SYNC_ID = 0x080
 
 Handler = Callable[[can.Message], None]
 

@@ -31,6 +31,8 @@ from typing import Any
 import can
 import msgpack
 
+#: CiA 301 SYNC: the cycle clock that the core produces (``cycle.sync_producer``) and listens to
+SYNC_ID = 0x080
 #: at most this many frames per read (a burst is handed on in slices, never held back)
 MAX_BATCH = 256
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)

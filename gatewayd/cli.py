@@ -133,7 +133,7 @@ def _load_or_exit(path: str, bus_overrides: list[str] | None = None):
         return apply_bus_overrides(load_settings(path), bus_overrides)
     except ConfigError as e:
         print(str(e))
-        raise SystemExit(2)
+        raise SystemExit(2) from None
 
 
 class _StopOn:

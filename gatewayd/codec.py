@@ -41,6 +41,12 @@ from functools import lru_cache
 from operator import itemgetter
 from typing import Any, Callable, Iterable, Sequence
 
+try:
+    from .errors import DecodeError
+except ImportError:      # codec.py loaded on its own, as a dependency-free decoder (one file)
+    class DecodeError(ValueError):  # type: ignore[no-redef]
+        """A payload that is not a well-formed sample of the encoding it claims."""
+
 __all__ = [
     "VERSION", "SCHEMAS", "JSON_ENCODING", "BINARY_MIME", "ON_ROBOT", "BY_ROBOT", "MAX_JOINTS",
     "DecodeError",
@@ -80,10 +86,6 @@ _NAN = float("nan")
 _U32 = 0xFFFFFFFF
 _NS = 1_000_000_000   # int: ns / _NS is a correctly rounded int/int division
 _JSON_KW = dict(separators=(",", ":"), ensure_ascii=False, allow_nan=False)
-
-
-class DecodeError(ValueError):
-    """A payload that is not a well-formed sample of the encoding it claims."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -798,3 +800,12 @@ def rmw_zenoh_key(domain_id: int, topic: str, type_hash: str = WRENCH_STAMPED_TY
     if not name or "//" in name:
         raise ValueError(f"invalid ROS topic {topic!r}")
     return f"{domain}/{name}/{WRENCH_STAMPED_DDS_TYPE}/{type_hash}"
+
+
+_CODECS: dict[str, Any] = {"joints": JointsCodec, "pressures": PressuresCodec, "peaks": PeaksCodec,
+                           "shape": ShapeCodec, "wrench": WrenchCodec, "contact": ContactCodec}
+
+
+def codec_for(spec: Any) -> Any:
+    """The codec of a plugin's stream declaration (``gatewayd.streams.StreamSpec``)."""
+    return _CODECS[spec.schema](**spec.options)

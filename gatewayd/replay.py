@@ -128,7 +128,7 @@ def feed_log(rt: Runtime, clock: _LogClock, path: str, *, realtime: bool = False
         elif t >= next_health:
             next_health += health_period
             h = rt.health(t)
-            rt.publish("health", lambda seq: codec.encode_json({**h, "seq": seq}))
+            rt.publish("health", lambda seq, h=h: codec.encode_json({**h, "seq": seq}))
     clock.now += settings.cycle.deadline_s
     rt.trigger.poll(clock.now)           # flush the last incomplete cycle
     return {"records": records, "unmapped": unmapped,

@@ -8,6 +8,7 @@ daemon (``gatewayd run``), the demo, and log replay (``live=False``: no threads,
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
@@ -21,8 +22,9 @@ import numpy as np
 
 from . import __version__, codec, plugins
 from .cycle import CycleTrigger, TimerThread
-from .drivers.base import DriverContext
-from .canbus import SYNC_ID, BusRunner, open_bus
+from .drivers.base import Driver, DriverContext
+from .canbus import BusRunner, open_bus
+from .canio import SYNC_ID
 from .estimators.base import SetupContext
 from .notify import LoopHeartbeat
 from .settings import BusConfig, Settings
@@ -92,8 +94,8 @@ class Runtime:
         self.on_health: Callable[[dict], None] | None = None
         self.ready = False
         # buses ---------------------------------------------------------------------------
-        sync_bus = s.cycle.sync_bus or next((getattr(src.params, "bus", None) for src in s.sources
-                                             if getattr(src.params, "bus", None)), None)
+        sync_bus = s.cycle.sync_bus or next((Driver.bus_of(src.params) for src in s.sources
+                                             if Driver.bus_of(src.params)), None)
         self.buses: dict[str, BusRunner] = {}
         for name, cfg in s.buses.items():
             if name == sync_bus and s.cycle.sync_producer and cfg.interface in ("socketcan", "virtual"):
@@ -120,8 +122,8 @@ class Runtime:
                                     period_s=s.cycle.period_s, deadline_s=s.cycle.deadline_s,
                                     idle_rate_hz=s.cycle.idle_rate_hz, clock=clock)
         bit = 0
-        for d, names in inputs:
-            d.bind(self.trigger.mark, bit)
+        for d, names in inputs:               # input k of a driver is a bit of the trigger
+            d.bind([functools.partial(self.trigger.mark, bit + k) for k in range(len(names))])
             bit += len(names)
         self.cycle_input_names = [n for _, names in inputs for n in names]
         if sync_bus in self.buses:
@@ -150,17 +152,15 @@ class Runtime:
         self._driver_streams: list[list[str]] = []
         for d in self.drivers:
             names = []
-            for sname, c in d.streams().items():
-                self._add_stream(sname, c)
+            for sname, spec in d.streams().items():
+                self._add_stream(sname, codec.codec_for(spec))
                 names.append(sname)
             self._driver_streams.append(names)
         for e in self.estimators:
-            frame = getattr(e, "frame", "tcp")
-            conv = getattr(e, "convention", "on_robot")
-            self._add_stream(f"wrench/{e.name}", codec.WrenchCodec(e.name, frame, conv), "wrench")
+            self._add_stream(f"wrench/{e.name}", codec.WrenchCodec(e.name, e.frame, e.convention), "wrench")
             self._add_stream(f"contact/{e.name}", codec.ContactCodec(e.name), "contact")
-            for sname, c in e.extra_streams().items():
-                self._add_stream(sname, c)
+            for sname, spec in e.extra_streams().items():
+                self._add_stream(sname, codec.codec_for(spec))
         self.encodings["health"] = codec.JSON_ENCODING
         self.seq: dict[str, int] = {k: 0 for k in self.encodings}
         self._weights = np.array([1 << i for i in range(64)], dtype=np.uint64)
@@ -407,8 +407,7 @@ class Runtime:
         worst = "ok"
         for i, d in enumerate(self.drivers):
             h = d.health(now)
-            bus_name = getattr(d.params, "bus", None)
-            bus = self.buses.get(bus_name) if bus_name else None
+            bus = self.buses.get(d.bus) if d.bus else None
             counters = dict(h.get("counters", {}))
             counters["missed_cycles"] = self.trigger.missed
             state = h.get("state", "ok")
@@ -457,7 +456,7 @@ class Runtime:
             next_t += period
             try:
                 h = self.health()
-                self.publish("health", lambda seq: codec.encode_json({**h, "seq": seq}))
+                self.publish("health", lambda seq, h=h: codec.encode_json({**h, "seq": seq}))
                 if not self.ready and all(d.has_data() for d in self.drivers):
                     self.ready = True
                     if self.on_ready:
@@ -476,10 +475,10 @@ class Runtime:
             "description": s.description,
             "cycle": {"rate_hz": s.cycle.rate_hz, "deadline_ms": s.cycle.deadline_s * 1e3,
                       "inputs": self.cycle_input_names},
-            "sources": [{"name": src.name, "driver": src.driver, "bus": getattr(src.params, "bus", None)}
+            "sources": [{"name": src.name, "driver": src.driver, "bus": Driver.bus_of(src.params)}
                         for src in s.sources],
-            "estimators": [{"name": e.name, "type": st.type, "frame": getattr(e, "frame", "tcp"),
-                            "convention": getattr(e, "convention", "on_robot")}
+            "estimators": [{"name": e.name, "type": st.type, "frame": e.frame,
+                            "convention": e.convention}
                            for e, st in zip(self.estimators, s.estimators)],
             "signals": groups,
             "streams": {f"{self.prefix}/{k}": v for k, v in self.encodings.items()},

@@ -27,6 +27,8 @@ from typing import Any, TypeVar
 import yaml
 from pydantic import BaseModel, ValidationError
 
+from .errors import ConfigError, LocatedError  # noqa: F401  (re-exported: the loader's errors)
+
 __all__ = [
     "ConfigError",
     "LineMap",
@@ -56,7 +58,20 @@ _MERGE_TAG = "tag:yaml.org,2002:merge"
 
 
 class _StrictSafeLoader(_BaseLoader):  # type: ignore[misc, valid-type]
-    """SafeLoader (no custom constructors added: unknown tags are refused)."""
+    """SafeLoader (no custom constructors added: unknown tags are refused). A standard tag whose
+    value it cannot hold (``!!int x``, ``!!timestamp 2020-13-45``, ``!!bool maybe``) is refused at
+    its node's line, like an unknown tag, instead of escaping as a bare ValueError/KeyError."""
+
+    def construct_object(self, node: yaml.Node, deep: bool = False) -> Any:
+        try:
+            return super().construct_object(node, deep)
+        except yaml.YAMLError:
+            raise
+        except (ValueError, KeyError, TypeError, OverflowError, IndexError) as e:
+            tag = node.tag.replace("tag:yaml.org,2002:", "!!")
+            detail = f": {e}" if not isinstance(e, KeyError) else ""
+            raise yaml.constructor.ConstructorError(
+                None, None, f"{tag} cannot hold {node.value!r}{detail}", node.start_mark) from None
 
 
 # --------------------------------------------------------------------------- errors
@@ -65,30 +80,6 @@ class _StrictSafeLoader(_BaseLoader):  # type: ignore[misc, valid-type]
 def format_problem(file: str | Path, line: int, message: str) -> str:
     """Format one problem as ``FILE:LINE: message``."""
     return f"{file}:{line}: {message}"
-
-
-class ConfigError(Exception):
-    """One or more configuration problems, each formatted ``FILE:LINE: message``."""
-
-    def __init__(self, problems: list[str] | str) -> None:
-        self.problems: list[str] = [problems] if isinstance(problems, str) else list(problems)
-        super().__init__("\n".join(self.problems))
-
-    def __str__(self) -> str:
-        return "\n".join(self.problems)
-
-
-class LocatedError(ValueError):
-    """A ``ValueError`` for validators that points at a sub-location.
-
-    ``loc`` is relative to the location of the model (``model_validator``) or
-    field (``field_validator``) whose validator raises it.
-    """
-
-    def __init__(self, loc: Loc | str | int, message: str) -> None:
-        self.loc: Loc = tuple(loc) if isinstance(loc, (tuple, list)) else (loc,)
-        self.message = message
-        super().__init__(message)
 
 
 # --------------------------------------------------------------------------- line map

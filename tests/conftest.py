@@ -89,7 +89,7 @@ def bound(drv, first_bit: int = 0):
     blocks = store.blocks_for(drv.signals())
     store.freeze()
     marks: list[tuple[int, float]] = []
-    drv.bind(lambda bit, t: marks.append((bit, t)), first_bit)
+    drv.bind([lambda t, bit=first_bit + k: marks.append((bit, t)) for k in range(len(drv.cycle_inputs()))])
     return blocks, store, marks
 
 

@@ -17,14 +17,14 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from typing import Any, Callable
+from typing import Any, Sequence
 
 import can
 import numpy as np
 
 from gatewayd.units import drive_scales
 
-from ..base import Driver, DriverContext, SignalSpec
+from ..base import Arrived, Driver, DriverContext, SignalSpec
 from .params import Cia402Params, NodeParams
 from .frames import (
     CURRENT_UNIT, EMCY_BASE, HB_OPERATIONAL, HB_STATE_NAMES, HEARTBEAT_BASE, SDO_RESPONSE_BASE,
@@ -162,13 +162,12 @@ class Cia402Driver(Driver):
                 ids.append(SDO_RESPONSE_BASE + nd.node_id)
         return ids
 
-    def bind(self, mark: Callable[[int, float], None], first_bit: int) -> None:
+    def bind(self, arrived: Sequence[Arrived]) -> None:
         bus = self.ctx.bus(self.params.bus)
-        bit = first_bit
+        k = 0
         for s, lay in enumerate(self.layouts):
-            bus.register(lay.cob_id, self._tpdo_handler(s, bit if self.slot_cycle[s] else -1, mark))
-            if self.slot_cycle[s]:
-                bit += 1
+            bus.register(lay.cob_id, self._tpdo_handler(s, arrived[k] if self.slot_cycle[s] else None))
+            k += self.slot_cycle[s]
         for j, nd in enumerate(self.nodes):
             bus.register(HEARTBEAT_BASE + nd.node_id, self._hb_handler(nd))
             bus.register(EMCY_BASE + nd.node_id, self._emcy_handler(nd))
@@ -217,7 +216,7 @@ class Cia402Driver(Driver):
         self.sync_count = counter
 
     # -- receive path (hot) ----------------------------------------------------------------
-    def _tpdo_handler(self, slot: int, bit: int, mark: Callable[[int, float], None]):
+    def _tpdo_handler(self, slot: int, arrived: Arrived | None):
         unpack = self.layouts[slot].struct.unpack_from
         size = self.layouts[slot].size
         raw, slot_t, slot_sync, frames = self.raw, self.slot_t, self.slot_sync, self.slot_frames
@@ -232,8 +231,8 @@ class Cia402Driver(Driver):
             slot_t[slot] = t
             slot_sync[slot] = self.sync_count
             frames[slot] += 1
-            if bit >= 0:
-                mark(bit, t)
+            if arrived is not None:
+                arrived(t)
         return on_tpdo
 
     def _hb_handler(self, nd: _Node):

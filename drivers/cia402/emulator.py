@@ -442,6 +442,7 @@ class Cia402Emulator:
         self.cycles = 0
         self.send_errors = 0
         self.sdo_requests = 0
+        self.rx_errors = 0                   # received frames that raised in their handler
         self.heartbeat_enabled = True
         self._lock = threading.Lock()
         # the CANopen side: one Network (no Notifier) holding every node's LocalNode
@@ -574,6 +575,15 @@ class Cia402Emulator:
                 self._on_frame(msg)
 
     def _on_frame(self, msg: Any) -> None:
+        """One received frame; a frame the handlers choke on is counted, never fatal."""
+        try:
+            self._handle(msg)
+        except Exception as e:          # e.g. a malformed SDO request inside canopen's server
+            self.rx_errors += 1
+            log.warning("emulator: frame 0x%03X %s not handled: %s", msg.arbitration_id,
+                        bytes(msg.data).hex(), e)
+
+    def _handle(self, msg: Any) -> None:
         if msg.is_extended_id or msg.is_remote_frame:
             return
         aid = msg.arbitration_id

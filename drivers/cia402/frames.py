@@ -9,7 +9,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-from gatewayd.canbus import SYNC_ID as SYNC_ID  # CiA 301 SYNC; the core owns the cycle clock
+from gatewayd.canio import SYNC_ID as SYNC_ID  # CiA 301 SYNC; the core owns the cycle clock
 
 EMCY_BASE = 0x080
 HEARTBEAT_BASE = 0x700

@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from gatewayd.yamlconf import LocatedError
+from gatewayd.errors import LocatedError
 
 from .frames import CURRENT_UNIT, TRANSMISSION_TYPES, compile_layout, lookup_object, tpdo_cob_id
 

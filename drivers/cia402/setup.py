@@ -33,6 +33,7 @@ import canopen
 from canopen.objectdictionary import ObjectDictionary
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
+from gatewayd.errors import SetupError
 from gatewayd.units import rated_torque_from_object
 
 from .frames import (
@@ -48,7 +49,7 @@ CIA402_DEVICE_TYPE = 402          # low 16 bits of 0x1000
 TOLERANCE = 0.01                  # motor data cross-check: relative difference that warns
 
 
-class SetupFailed(Exception):
+class SetupFailed(SetupError):
     """A step of the start-up could not be done (the message is the health reason)."""
 
 

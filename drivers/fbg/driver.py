@@ -16,17 +16,18 @@ import logging
 import math
 import socket
 import threading
+from typing import Any, Callable, ClassVar, Sequence
+
 from dataclasses import dataclass
-from typing import Any, Callable, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from gatewayd import codec
-from gatewayd.yamlconf import LocatedError
+from gatewayd.streams import StreamSpec
+from gatewayd.errors import DeviceError, LinkDown
 
-from ..base import Driver, DriverContext, SignalSpec
+from ..base import Arrived, Driver, DriverContext, SignalSpec
 from .frames import ParseError, PeakAssigner, Scan
+from .params import FbgParams
 
 log = logging.getLogger("gatewayd.fbg")
 
@@ -46,92 +47,6 @@ def close_socket(s: socket.socket) -> None:
     except OSError:
         pass
 
-class GratingParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    name: str = Field(min_length=1, description="grating (signal) name, e.g. f1_g3")
-    channel: int = Field(ge=1, le=64, description="interrogator channel, 1-based")
-    nominal_nm: float = Field(gt=0, description="nominal (unstrained) Bragg wavelength, nm")
-
-
-class BackoffParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    min: float = Field(100.0, gt=0, description="first retry delay, ms")
-    max: float = Field(5000.0, gt=0, description="longest retry delay, ms (doubling from min)")
-
-    @model_validator(mode="after")
-    def _order(self) -> "BackoffParams":
-        if self.max < self.min:
-            raise LocatedError(("max",), f"max ({self.max:g} ms) is shorter than min ({self.min:g} ms)")
-        return self
-
-
-class FbgParams(BaseModel):
-    """Keys shared by every FBG interrogator source."""
-
-    model_config = ConfigDict(extra="forbid")
-    #: highest channel number the device type has
-    max_channel: ClassVar[int] = 64
-    #: scan rate assumed when ``scan_rate_hz`` is not set (for the default max age)
-    default_rate_hz: ClassVar[float] = 1000.0
-
-    host: str = Field("127.0.0.1", min_length=1, description="interrogator address")
-    gratings: list[GratingParams] = Field(min_length=1, description="gratings, in signal order")
-    window_nm: float = Field(1.5, gt=0, le=50, description="a peak belongs to the grating of its "
-                                                           "channel with the nearest nominal "
-                                                           "wavelength within ± window_nm")
-    max_age_ms: float | None = Field(None, gt=0, description="samples older than this are stale "
-                                                             "(default: two scan periods)")
-    timeout_ms: float = Field(1000.0, gt=0, le=60000, description="connect / reply / silence "
-                                                                  "timeout: then reconnect")
-    reconnect_backoff_ms: BackoffParams = Field(default_factory=BackoffParams)
-    cycle: bool = Field(True, description="every scan is a cycle input")
-    timestamp: Literal["auto", "device", "receive"] = Field(
-        "auto", description="sample time: the interrogator's scan time when plausible (auto), "
-                            "always the interrogator's (device), or the receive time (receive)")
-    clock_tolerance_ms: float = Field(50.0, gt=0, description="auto: the scan time is plausible "
-                                                              "when within this of the receive time")
-    stream: str = Field("fbg/peaks", pattern=r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$",
-                        description="key suffix of the raw peaks stream")
-    peaks_stream: Literal["scan", "cycle"] = Field(
-        "scan", description="scan: publish each new scan once (at the first cycle after it "
-                            "arrived: the interrogator rate); cycle: the latest scan every cycle")
-
-    @property
-    def nominal_rate_hz(self) -> float:
-        rate = getattr(self, "scan_rate_hz", None)
-        return float(rate) if rate else self.default_rate_hz
-
-    @property
-    def max_age_s(self) -> float:
-        if self.max_age_ms is not None:
-            return self.max_age_ms * 1e-3
-        return 2.0 / self.nominal_rate_hz
-
-    @model_validator(mode="after")
-    def _check_gratings(self) -> "FbgParams":
-        names: dict[str, int] = {}
-        by_ch: dict[int, list[tuple[float, int]]] = {}
-        for i, g in enumerate(self.gratings):
-            if g.name in names:
-                raise LocatedError(("gratings", i, "name"),
-                                   f"grating name {g.name!r} already used by gratings[{names[g.name]}]")
-            names[g.name] = i
-            if g.channel > self.max_channel:
-                raise LocatedError(("gratings", i, "channel"),
-                                   f"channel {g.channel}: this interrogator has channels "
-                                   f"1..{self.max_channel}")
-            by_ch.setdefault(g.channel, []).append((g.nominal_nm, i))
-        for ch, lst in by_ch.items():
-            lst.sort()
-            for (a, ia), (b, ib) in zip(lst, lst[1:]):
-                if b - a < 2 * self.window_nm:
-                    raise LocatedError(("gratings", ib, "nominal_nm"),
-                                       f"{b:g} nm is {b - a:g} nm from gratings[{ia}] ({a:g} nm) on "
-                                       f"channel {ch}: windows of ±{self.window_nm:g} nm overlap "
-                                       "(space nominal wavelengths by at least 2 × window_nm)")
-        return self
-
-
 @dataclass(frozen=True, slots=True)
 class LatestScan:
     """The newest scan, as the cycle sees it (immutable; replaced as a whole)."""
@@ -149,14 +64,6 @@ class LatestScan:
 COUNTERS = ("scans", "frames", "dropped", "duplicates", "serial_resets", "malformed",
             "garbage_bytes", "reconnects", "connect_failures", "timeouts", "missing_peaks",
             "extra_peaks", "ambiguous_peaks", "clock_fallbacks", "device_errors")
-
-
-class LinkDown(ConnectionError):
-    """The interrogator closed the connection or stopped answering."""
-
-
-class DeviceError(RuntimeError):
-    """The interrogator refused a set-up request (e.g. a non-zero Hyperion status)."""
 
 
 def recv_exact(sock: socket.socket, n: int) -> bytes:
@@ -201,13 +108,11 @@ class FbgDriver(Driver):
         self.last_error: str | None = None
         self.device: dict[str, Any] = {}
         self.setup_problems: list[str] = []
-        self._mark: Callable[[int, float], None] | None = None
-        self._bit = -1
+        self._arrived: Arrived | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._socks: set[socket.socket] = set()
         self._socks_lock = threading.Lock()
-        self._codec = codec.PeaksCodec()
 
     # -- plugin interface --------------------------------------------------------------------
     def signals(self) -> list[SignalSpec]:
@@ -216,9 +121,9 @@ class FbgDriver(Driver):
     def cycle_inputs(self) -> list[str]:
         return [f"{self.name}/scan"] if self.params.cycle else []
 
-    def bind(self, mark: Callable[[int, float], None], first_bit: int) -> None:
+    def bind(self, arrived: Sequence[Arrived]) -> None:
         if self.params.cycle:
-            self._mark, self._bit = mark, first_bit
+            self._arrived = arrived[0]
 
     def start(self) -> None:
         """Start the I/O thread (returns at once; connecting happens there)."""
@@ -249,8 +154,8 @@ class FbgDriver(Driver):
     def has_data(self) -> bool:
         return self._latest is not None
 
-    def streams(self) -> dict[str, Any]:
-        return {self.params.stream: self._codec}
+    def streams(self) -> dict[str, StreamSpec]:
+        return {self.params.stream: StreamSpec("peaks")}
 
     def stream_values(self, now: float) -> dict[str, dict[str, Any]]:
         lt = self._latest
@@ -421,9 +326,9 @@ class FbgDriver(Driver):
                                   ac.missing, scan.error)
         c["scans"] += 1
         c["frames"] = c["scans"]               # the runtime's rate_hz counts "frames"
-        mark = self._mark
-        if mark is not None:
-            mark(self._bit, stamp)
+        arrived = self._arrived
+        if arrived is not None:
+            arrived(stamp)
         return True
 
     def _decoder_counts(self, dec: Any, prev: list[int]) -> None:

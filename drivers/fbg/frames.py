@@ -38,6 +38,8 @@ from typing import Sequence
 
 import numpy as np
 
+from gatewayd.errors import DecodeError
+
 __all__ = [
     "ParseError",
     # Hyperion
@@ -54,7 +56,7 @@ __all__ = [
 ]
 
 
-class ParseError(ValueError):
+class ParseError(DecodeError):
     """Bytes that are not a well-formed frame / payload of the layout they were parsed as."""
 
 

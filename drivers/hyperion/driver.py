@@ -13,30 +13,21 @@ exponential backoff. docs/fbg.md describes the protocol, parameters and counters
 from __future__ import annotations
 
 import struct
-from typing import Any, ClassVar
+from typing import Any
 
-from pydantic import Field
+
+from gatewayd.errors import DeviceError, LinkDown
 
 from ..base import DriverContext
-from ..fbg.driver import DeviceError, FbgDriver, FbgParams, LinkDown, recv_exact
+
+from ..fbg.driver import FbgDriver, recv_exact
+from .params import HyperionParams
 from ..fbg.frames import (
-    HYPERION_COMMAND_PORT, HYPERION_HEADER, HYPERION_PEAKS_HEADER, HYPERION_PEAKS_PORT,
-    MAX_COMMAND_CONTENT, STATUS_OK, HyperionFrame, ParseError, PeakStreamDecoder, encode_request,
+    HYPERION_HEADER, HYPERION_PEAKS_HEADER, MAX_COMMAND_CONTENT, STATUS_OK, HyperionFrame, ParseError, PeakStreamDecoder, encode_request,
     parse_frame, parse_header,
 )
 
 _U32 = struct.Struct("<I")
-
-
-class HyperionParams(FbgParams):
-    max_channel: ClassVar[int] = 64
-    default_rate_hz: ClassVar[float] = 1000.0
-
-    command_port: int = Field(HYPERION_COMMAND_PORT, ge=1, le=65535)
-    stream_port: int = Field(HYPERION_PEAKS_PORT, ge=1, le=65535, description="peak stream port")
-    scan_rate_hz: int | None = Field(None, ge=1, le=100000,
-                                     description="#SetLaserScanSpeed at start-up (null: leave the "
-                                                 "instrument's; 1000 Hz assumed for the max age)")
 
 
 class HyperionError(DeviceError):

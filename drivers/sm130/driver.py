@@ -14,27 +14,19 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from typing import Any, ClassVar, Literal
+from typing import Any
 
-from pydantic import Field
 
 from ..base import DriverContext
-from ..fbg.driver import FbgDriver, FbgParams, LinkDown
+from gatewayd.errors import LinkDown
+
+from ..fbg.driver import FbgDriver
+from .params import Sm130Params
 from ..fbg.frames import (
-    SM130_CHANNELS, SM130_PORT, ParseError, ReplyDecoder, encode_command, parse_sm130_peaks,
+    ParseError, ReplyDecoder, encode_command, parse_sm130_peaks,
 )
 
 MAX_DRAIN = 64
-
-
-class Sm130Params(FbgParams):
-    max_channel: ClassVar[int] = SM130_CHANNELS
-    default_rate_hz: ClassVar[float] = 100.0
-
-    port: int = Field(SM130_PORT, ge=1, le=65535)
-    scan_rate_hz: float = Field(100.0, gt=0, le=10000, description="#GET_DATA polling rate")
-    data_command: Literal["#GET_DATA", "#GET_UNBUFFERED_DATA"] = Field(
-        "#GET_DATA", description="buffered (every scan) or unbuffered (latest scan) data")
 
 
 class Sm130Driver(FbgDriver):

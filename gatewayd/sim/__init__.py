@@ -16,6 +16,7 @@ from typing import Any, Callable
 import can
 
 from gatewayd import plugins
+from gatewayd.drivers.base import Driver
 
 log = logging.getLogger("gatewayd.sim")
 
@@ -83,17 +84,16 @@ class Simulator:
         offset = 0
         for src in settings.sources:
             cls = plugins.driver(src.driver)
-            factory = getattr(cls, "make_emulator", None)
-            if factory is None:
+            if cls.make_emulator.__func__ is Driver.make_emulator.__func__:
                 log.warning("no emulator for driver %s (source %s)", src.driver, src.name)
                 continue
-            bus_name = getattr(src.params, "bus", None)
+            bus_name = Driver.bus_of(src.params)
             bus = None
             if bus_name is not None:
                 bus = bus_factory(bus_name, settings.buses[bus_name])
                 self.buses.append(bus)
-            emu = factory(src.params, bus, self.plant, settings.sim, settings.cycle.period_s,
-                          joint_offset=offset, may_step=stepper is None)
+            emu = cls.make_emulator(src.params, bus, self.plant, settings.sim, settings.cycle.period_s,
+                                    joint_offset=offset, may_step=stepper is None)
             offset += len(getattr(src.params, "nodes", []))
             if emu.steps_plant and stepper is None:
                 stepper = emu

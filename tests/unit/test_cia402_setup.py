@@ -16,7 +16,7 @@ import pytest
 from canopen.sdo import SdoAbortedError
 from pydantic import ValidationError
 
-from conftest import CONFIG, cia402_on_virtual, derived_config
+from conftest import CONFIG, cia402_on_virtual, derived_config, wait_until
 from gatewayd.drivers.base import DriverContext
 from gatewayd.canbus import BusRunner
 from gatewayd.drivers.cia402 import Cia402Driver, Cia402Params, NodeParams
@@ -326,7 +326,7 @@ def test_sdo_response_ids_are_in_the_kernel_filters():
     p = Cia402Params.model_validate({"bus": "can0", "configure": True, "nodes": [EPOS, ELMO]})
     runner = BusRunner("can0", lambda: None)
     drv = Cia402Driver("drives", p, DriverContext(bus=lambda n: runner, cycle_period_s=1e-3, clock=time.time))
-    drv.bind(lambda b, t: None, 0)
+    drv.bind([lambda t: None] * len(drv.cycle_inputs()))
     assert {0x581, 0x582} <= set(drv.filters()) and {0x581, 0x582} <= set(runner.handlers)
 
 
@@ -503,7 +503,7 @@ def test_bus_never_open_fails_every_node_quickly():
     p = Cia402Params.model_validate({"bus": "can0", "configure": True, "nodes": [EPOS, ELMO]})
     runner = BusRunner("can0", lambda: None, own_loop=False)
     drv = Cia402Driver("drives", p, DriverContext(bus=lambda n: runner, cycle_period_s=1e-3, clock=time.time))
-    drv.bind(lambda b, t: None, 0)
+    drv.bind([lambda t: None] * len(drv.cycle_inputs()))
     t0 = time.time()
     drv.start()
     assert drv.wait_setup(5) and time.time() - t0 < 2.5
@@ -511,3 +511,32 @@ def test_bus_never_open_fails_every_node_quickly():
     for rep in drv.setup.reports.values():
         assert rep.status == "failed: probe: cannot send on the bus: bus can0 is not open"
     assert drv.health(time.time())["nodes"]["j2"]["setup"].startswith("failed: probe")
+
+
+def test_a_malformed_sdo_request_is_counted_and_the_drive_keeps_answering():
+    """0x601 with 00 01 02 … 07 (no valid command specifier) raises inside canopen's SDO server:
+    the emulator counts it and still obeys NMT and answers SDO afterwards."""
+    import canopen
+    channel = f"sdo-fuzz-{time.time_ns()}"
+    emu_bus = can.Bus(interface="virtual", channel=channel)
+    emu = Cia402Emulator(emu_bus, [NodeParams.model_validate(EPOS)], ConstPlant([0.1], [1.0]),
+                         period_s=1e-3, preconfigured=True)
+    net = canopen.Network()
+    net.connect(interface="virtual", channel=channel)
+    node = net.add_node(1, canopen.ObjectDictionary())
+    emu.start()
+    try:
+        net.send_message(0x601, bytes(range(8)))
+        wait_until(lambda: emu.rx_errors, "the malformed request counted", 3.0)
+        node.nmt.state = "STOPPED"                                   # NMT stop to node 1
+        deadline = time.monotonic() + 3.0
+        seen = None
+        while time.monotonic() < deadline and seen != "STOPPED":   # the drive's own heartbeat
+            seen = node.nmt.wait_for_heartbeat(0.5)
+        assert seen == "STOPPED", "NMT not obeyed after the malformed request"
+        assert (emu.rx_errors, emu.sdo_requests) == (1, 1)
+        assert int.from_bytes(node.sdo.upload(0x1000, 0), "little") != 0   # device type answered
+    finally:
+        emu.stop()
+        net.disconnect()
+        emu_bus.shutdown()

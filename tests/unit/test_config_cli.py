@@ -127,3 +127,16 @@ def test_run_refuses_bad_config_with_exit_2(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert f"{p}:3: unknown key 'foo'" in r.stdout
+
+
+@pytest.mark.parametrize("value, says", [
+    ("!!int x", "!!int cannot hold 'x'"), ("!!float x", "!!float cannot hold 'x'"),
+    ("!!timestamp 2020-13-45", "!!timestamp cannot hold '2020-13-45'"),
+    ("!!bool maybe", "!!bool cannot hold 'maybe'")])
+def test_a_standard_tag_with_a_bad_value_is_a_located_problem(tmp_path, value, says):
+    """A tag's constructor failing (ValueError, KeyError) is FILE:LINE and exit 2, not a traceback."""
+    p = tmp_path / "t.yaml"
+    p.write_text(f"robot: r1\ndescription: {value}\n")
+    rc, out = check(p)
+    assert rc == 2, out
+    assert f"{p}:2: refused YAML: {says}" in out and "Traceback" not in out

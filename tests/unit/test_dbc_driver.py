@@ -19,7 +19,8 @@ from hypothesis import given, settings as hsettings, strategies as st
 
 from gatewayd import codec
 from gatewayd.drivers.base import DriverContext
-from gatewayd.drivers.dbc.driver import DbcDriver, DbcParams
+from gatewayd.drivers.dbc.driver import DbcDriver
+from gatewayd.drivers.dbc.params import DbcParams
 from gatewayd.drivers.dbc.frames import checksum, crc8_sae_j1850, load_dbc, message_spec
 from gatewayd.drivers.sensor_units import PRESSURE_UNITS, pressure_factor
 from gatewayd.runtime import Runtime

@@ -90,7 +90,7 @@ def start_pair(kind: str, plant: FakePlant | None = None, emu_kw: dict | None = 
     (blk,) = store.blocks_for(drv.signals())
     store.freeze()
     pair = Pair(kind, emu, drv, plant, store, blk)
-    drv.bind(lambda bit, t: pair.marks.append((bit, t)), 3)
+    drv.bind([lambda t: pair.marks.append((3, t))])
     drv.start()
     return pair
 
@@ -163,7 +163,7 @@ def test_peaks_stream_values(pair):
     assert [len(c) for c in kw["peaks"]] == [8, 8, 8, 0]
     for got, exp in zip(kw["peaks"], want):
         assert np.all(np.abs(np.asarray(got) - np.asarray(exp)) <= pair.tol)
-    dec = codec.decode_peaks(pair.drv.streams()["fbg/peaks"].binary(seq=7, **kw))
+    dec = codec.decode_peaks(codec.codec_for(pair.drv.streams()["fbg/peaks"]).binary(seq=7, **kw))
     assert dec["serial"] == lt.serial and dec["peaks"] == kw["peaks"] and dec["valid"]
     # peaks_stream: scan (default): each scan once
     if pair.drv._latest is lt:

@@ -14,6 +14,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
 from gatewayd import codec
@@ -483,7 +484,7 @@ def test_entry_points_from_config_and_shape_stream():
     lam = est.shape.lam0.copy()
     out = est.step(1.7e9, _inputs(lam, [0.005] * 4), True)
     kw = out.extra["streams"]["fbg/shape"]
-    c = streams["fbg/shape"]
+    c = codec.codec_for(streams["fbg/shape"])
     d = codec.decode_shape(c.binary(seq=3, **kw))
     assert d["valid"] and len(d["points"]) == est.shape.M + 1 and d["s"][-1] == pytest.approx(L)
     assert len(json.loads(c.json(seq=4, **kw))["kappa"]) == est.shape.M + 1
@@ -492,7 +493,7 @@ def test_entry_points_from_config_and_shape_stream():
     assert rl.extra_streams() == {}
     with pytest.raises(ValueError):
         RigidLinkForceEstimator.from_config("x", {}, SetupContext(robot="r", config_dir=".", joint_names=("j1",)))
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError):
         RigidLinkForceEstimator.params_model.model_validate({"radii_um": [[1.0] * 8] * 2})
     no_t = RigidLinkForceEstimator.from_config("x", {"tendons": None}, setup)
     assert no_t.inputs == ("gratings",)

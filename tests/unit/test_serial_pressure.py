@@ -16,7 +16,8 @@ from hypothesis import given, settings as hsettings, strategies as st
 from gatewayd import codec
 from gatewayd.drivers.modbus import frames as mb
 from gatewayd.drivers.base import DriverContext
-from gatewayd.drivers.modbus.driver import SerialPressureDriver, SerialPressureParams, plan_reads
+from gatewayd.drivers.modbus.driver import SerialPressureDriver
+from gatewayd.drivers.modbus.params import SerialPressureParams, plan_reads
 from gatewayd.drivers.modbus.emulator import SerialPressureEmulator, open_pty
 from gatewayd.runtime import Runtime
 from gatewayd.settings import load_settings
@@ -181,7 +182,7 @@ class Rig:
         self.blocks = [store.block(s.group, s.fields, s.names, s.max_age_s) for s in self.drv.signals()]
         store.freeze()
         self.store = store
-        self.drv.bind(lambda b, t: self.marks.append((b, t)), 0)
+        self.drv.bind([lambda t: self.marks.append((0, t))])
         self.drv.start()
 
     def wait(self, pred, timeout, what):
