@@ -110,12 +110,16 @@ def cmd_run(args) -> int:
 
 
 def cmd_check(args) -> int:
+    """Validate, then build what a start builds short of opening devices (drivers, robot models,
+    estimators): exit 0 means `run` starts."""
+    from .runtime import Runtime
     from .settings import load_settings
     from .yamlconf import ConfigError
     bad = False
     for path in args.configs:
         try:
             s = load_settings(path)
+            Runtime(s, session=None, live=False)      # opens nothing: no bus, no session
         except ConfigError as e:
             print(str(e))
             bad = True
@@ -241,6 +245,12 @@ def cmd_demo(args) -> int:
         return 2
     buses = demo_buses(s)
     s = _load_or_exit(config, buses)
+    from .yamlconf import ConfigError
+    try:
+        Runtime(s, session=None, live=False)         # refuse a config that cannot be built first
+    except ConfigError as e:
+        print(str(e))
+        return 2
     session = zenoh.open(build_config(s.zenoh, listen=args.listen, connect=args.connect,
                                       config_dir=s.config_dir))
     rt = Runtime(s, session=session)

@@ -110,6 +110,9 @@ class Daemon:
         self.session = self._open_session(settings)
         try:
             self.runtime = self._make_runtime(settings, self.session)
+        except ConfigError as e:                   # a plugin could not be built: FILE:LINE
+            print(str(e), flush=True)
+            return 2
         except Exception as e:
             log.error("%s: cannot start: %s", self.path, e)
             return 1

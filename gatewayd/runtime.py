@@ -8,6 +8,7 @@ daemon (``gatewayd run``), the demo, and log replay (``live=False``: no threads,
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import math
@@ -27,6 +28,7 @@ from .canbus import BusRunner, open_bus
 from .canio import SYNC_ID
 from .estimators.base import SetupContext
 from .notify import LoopHeartbeat
+from .errors import ConfigError
 from .settings import BusConfig, Settings
 from .state import StateStore
 
@@ -109,9 +111,10 @@ class Runtime:
         # drivers and their state blocks ------------------------------------------------
         self.drivers = []
         self.blocks: list[list[Any]] = []
-        for src in s.sources:
+        for i, src in enumerate(s.sources):
             cls = plugins.driver(src.driver)
-            drv = cls(src.name, src.params, ctx)
+            with _located(s, ("sources", i), f"source {src.name!r}"):
+                drv = cls(src.name, src.params, ctx)
             self.drivers.append(drv)
             self.blocks.append(self.state.blocks_for(drv.signals()))
         self.state.freeze()
@@ -135,8 +138,10 @@ class Runtime:
         setup = SetupContext(robot=s.robot, config_dir=s.config_dir,
                              joint_names=tuple(joints.names) if joints else (),
                              cycle_period_s=s.cycle.period_s, shared={})
-        self.estimators = [plugins.estimator(e.type).from_config(e.name, e.params, setup)
-                           for e in s.estimators]
+        self.estimators = []
+        for i, e in enumerate(s.estimators):       # robot models, estimator set-up: FILE:LINE
+            with _located(s, ("estimators", i), f"estimator {e.name!r}"):
+                self.estimators.append(plugins.estimator(e.type).from_config(e.name, e.params, setup))
         # each estimator's input views, built once: they hold the state's arrays, updated in place
         self._est_inputs = [{g: GroupView(self.state.groups[g].values, names=self.state.groups[g].names)
                              for g in e.inputs if g in self.state.groups} for e in self.estimators]
@@ -485,6 +490,18 @@ class Runtime:
             "units": {"q": "rad", "dq": "rad/s", "tau": "N·m (joint)", "current": "A (motor)",
                       "force": "N", "torque": "N·m", "p": "Pa", "peaks": "nm", "t": "s since epoch"},
         }
+
+
+@contextlib.contextmanager
+def _located(settings: Settings, loc: tuple, what: str):
+    """Turn a plugin's failure to build (a missing URDF, a parameter of the wrong shape) into a
+    ConfigError at the config entry's line, so that check-config, run and demo say FILE:LINE."""
+    try:
+        yield
+    except ConfigError:
+        raise
+    except Exception as e:
+        raise ConfigError([settings.problem(loc, f"{what} cannot be built: {e}")]) from e
 
 
 _ORDER = {"ok": 0, "degraded": 1, "error": 2}

@@ -152,6 +152,12 @@ class Settings(_Strict):
 
     # set by load_settings
     path: str = Field("", exclude=True)
+    lines: Any = Field(None, exclude=True, repr=False)     # the file's LineMap
+
+    def problem(self, loc: tuple, message: str) -> str:
+        """``FILE:LINE: message`` for a location in this config (line 1 when unknown)."""
+        line = self.lines.line_for(loc) if self.lines is not None else 1
+        return format_problem(self.path or "<config>", line, message)
 
     @model_validator(mode="after")
     def _names_unique(self) -> "Settings":
@@ -215,6 +221,7 @@ def validate_settings(data: Any, lines: LineMap, path: str) -> Settings:
         raise ConfigError(sorted(set(problems), key=_line_key))
     assert settings is not None
     settings.path = path
+    settings.lines = lines
     return settings
 
 

@@ -140,3 +140,34 @@ def test_a_standard_tag_with_a_bad_value_is_a_located_problem(tmp_path, value, s
     rc, out = check(p)
     assert rc == 2, out
     assert f"{p}:2: refused YAML: {says}" in out and "Traceback" not in out
+
+
+def _set(path, value):
+    def patch(data):
+        node = data
+        for k in path[:-1]:
+            node = node[k]
+        node[path[-1]] = value
+    return patch
+
+
+@pytest.mark.parametrize("loc, value, says", [
+    (("estimators", 1, "urdf"), "/nonexistent/arm7.urdf",
+     "estimator 'gmo' cannot be built: robot model '/nonexistent/arm7.urdf': no such file"),
+    (("estimators", 0, "armature"), [0.3, 0.3, 0.2],
+     "estimator 'kf' cannot be built: armature: expected one value or 7 values"),
+], ids=["missing-urdf", "armature-shape"])
+def test_check_config_builds_what_run_builds(tmp_path, zport, loc, value, says):
+    """A config that `run` cannot build fails check-config too, with FILE:LINE and exit 2 — and
+    `run` itself refuses it the same way instead of exiting 1 without a location."""
+    from conftest import derived_config
+    cfg = derived_config(tmp_path, zenoh_port=zport, patch=_set(loc, value))
+    text = cfg.read_text().splitlines()
+    start = text.index("estimators:")
+    entries = [i for i, ln in enumerate(text[start:], start + 1) if ln.startswith("- ")]
+    line = entries[loc[1]]                     # the estimator's entry (its first line)
+    rc, out = check(cfg)
+    assert rc == 2 and f"{cfg}:{line}: {says}" in out, out
+    r = subprocess.run([sys.executable, "-m", "gatewayd.cli", "run", "-c", str(cfg)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and f"{cfg}:{line}: {says}" in r.stdout + r.stderr, r.stdout + r.stderr
