@@ -54,6 +54,31 @@ def open_log(path: str) -> Any:
     return can.LogReader(path)
 
 
+#: a record more than this far in time from the previous good one is implausible (a corrupt stamp)
+MAX_TIME_JUMP_S = 86400.0
+_T_MAX = 2**63 / 1e9                  # the latest source time the wire formats carry (int64 ns)
+
+
+class _PlausibleTimes:
+    """The records of a reader whose timestamps can be log time: finite, 0 ≤ t < 2⁶³ ns, and
+    within MAX_TIME_JUMP_S of the previous good record. The others are counted and skipped,
+    before they can move the log clock (a NaN or 1e30 would stall or fire every cycle)."""
+
+    def __init__(self, reader: Any):
+        self.reader = reader
+        self.bad = 0
+
+    def __iter__(self):
+        last = None
+        for msg in self.reader:
+            t = msg.timestamp
+            if not (0.0 <= t < _T_MAX) or (last is not None and abs(t - last) > MAX_TIME_JUMP_S):
+                self.bad += 1
+                continue
+            last = t
+            yield msg
+
+
 class _LogClock:
     def __init__(self) -> None:
         self.now = 0.0
@@ -112,7 +137,8 @@ def feed_log(rt: Runtime, clock: _LogClock, path: str, *, realtime: bool = False
     health_period = 1.0 / settings.publish.health_rate_hz
     next_health = None
     reader = open_log(path)
-    source = can.MessageSync(reader) if realtime else reader
+    good = _PlausibleTimes(reader)
+    source = can.MessageSync(good) if realtime else good
     for msg in source:
         records += 1
         t = msg.timestamp
@@ -132,4 +158,4 @@ def feed_log(rt: Runtime, clock: _LogClock, path: str, *, realtime: bool = False
     clock.now += settings.cycle.deadline_s
     rt.trigger.poll(clock.now)           # flush the last incomplete cycle
     return {"records": records, "unmapped": unmapped,
-            "bad_records": getattr(reader, "bad_records", 0), "health": rt.health(clock.now)}
+            "bad_records": getattr(reader, "bad_records", 0) + good.bad, "health": rt.health(clock.now)}

@@ -13,6 +13,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from conftest import CONFIG, ROOT, derived_config
 
@@ -88,3 +89,22 @@ def test_covariance_scale_is_what_the_daemon_publishes(tmp_path):
         np.testing.assert_allclose(np.array(b["cov"]), 4.0 * np.array(a["cov"]), rtol=1e-12)
         assert abs(b["p_contact"] - 0.5) <= abs(a["p_contact"] - 0.5) + 1e-12
     assert any(abs(b["p_contact"] - a["p_contact"]) > 1e-3 for a, b in zip(one, four) if a["valid"])
+
+
+@pytest.mark.parametrize("stamp", ["1e30", "nan", "-5.0", "1797323689.433350"])
+def test_a_record_with_an_absurd_timestamp_is_a_bad_record(tmp_path, stamp):
+    """A TPDO stamped NaN, 1e30, negative or two days off, inserted into the short arm7 log: counted
+    in bad_records and skipped — no `cycle failed`, no false heartbeat loss."""
+    lines = (DATA / "arm7_short.log").read_text().splitlines()
+    lines.insert(len(lines) // 2, f"({stamp}) can0 181#C43E000014000000 R")
+    log = tmp_path / "stamped.log"
+    log.write_text("\n".join(lines) + "\n")
+    r = subprocess.run([sys.executable, "-m", "gatewayd.cli", "replay", str(log), "-c",
+                        str(CONFIG / "arm7.yaml"), "--no-zenoh"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "cycle failed" not in r.stderr and "Traceback" not in r.stderr, r.stderr
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["bad_records"] == 1
+    assert summary["sources"]["drives"]["heartbeat_lost"] == 0
+    assert summary["records"] == len(lines) - 1
