@@ -63,7 +63,7 @@ class LatestScan:
 
 COUNTERS = ("scans", "frames", "dropped", "duplicates", "serial_resets", "malformed",
             "garbage_bytes", "reconnects", "connect_failures", "timeouts", "missing_peaks",
-            "extra_peaks", "ambiguous_peaks", "clock_fallbacks", "device_errors")
+            "extra_peaks", "ambiguous_peaks", "clock_fallbacks", "device_errors", "frame_timeouts")
 
 
 def recv_exact(sock: socket.socket, n: int) -> bytes:
@@ -93,6 +93,9 @@ class FbgDriver(Driver):
         self.max_age_s = p.max_age_s
         self.period_s = 1.0 / p.nominal_rate_hz
         self.timeout_s = p.timeout_ms * 1e-3
+        # one frame may take at most this long from its first byte to its last: a partial frame
+        # older than a sample may be is dropped and the decoder resyncs (frame_timeouts)
+        self.max_frame_s = max(2.0 * self.max_age_s, 0.01)
         self.tolerance_s = p.clock_tolerance_ms * 1e-3
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         self._latest: LatestScan | None = None
@@ -332,8 +335,10 @@ class FbgDriver(Driver):
         return True
 
     def _decoder_counts(self, dec: Any, prev: list[int]) -> None:
-        """Add a decoder's new garbage bytes / resyncs (one malformed each) to the counters."""
+        """Add a decoder's new garbage bytes / resyncs (one malformed each) / frame timeouts
+        to the counters."""
         g, r = dec.garbage_bytes, dec.resyncs
         self.counters["garbage_bytes"] += g - prev[0]
         self.counters["malformed"] += r - prev[1]
+        self.counters["frame_timeouts"] = dec.frame_timeouts
         prev[0], prev[1] = g, r

@@ -300,6 +300,32 @@ class _ResyncingDecoder:
         self.resyncs = 0
         self.bytes = 0
         self._lost = False
+        #: s a frame may take from its first buffered byte to its last (None: unbounded); a
+        #: partial frame older than this is dropped like garbage (``frame_timeouts``), so a
+        #: trickle of bytes or an absurd claimed length cannot hold the stream for ever
+        self.max_frame_s: float | None = None
+        self.frame_timeouts = 0
+        self._since: float | None = None          # when the buffered partial frame began
+
+    def _expire(self, now: float | None) -> int:
+        """Before new bytes: when the buffered partial frame has waited longer than
+        ``max_frame_s``, count a frame time-out and return the length of the buffered (stale)
+        bytes — a frame that begins among them and is still incomplete after this feed is
+        dropped too; else 0."""
+        if now is None or self.max_frame_s is None or not self._buf or self._since is None:
+            return 0
+        if now - self._since <= self.max_frame_s:
+            return 0
+        self.frame_timeouts += 1
+        return len(self._buf)
+
+    def _mark_partial(self, now: float | None, consumed: bool) -> None:
+        """After a feed: the partial frame left in the buffer began now if bytes were consumed
+        (or the buffer was empty), else it is the one that began earlier."""
+        if not self._buf:
+            self._since = None
+        elif consumed or self._since is None:
+            self._since = now
 
     @property
     def buffered(self) -> int:
@@ -349,7 +375,10 @@ class PeakStreamDecoder(_ResyncingDecoder):
         nxt = buf.find(b"\x00", pos + 1)
         return len(buf) if nxt < 0 else nxt
 
-    def feed(self, data: bytes | bytearray | memoryview) -> list[Scan]:
+    def feed(self, data: bytes | bytearray | memoryview, now: float | None = None) -> list[Scan]:
+        """Scans completed by ``data``; ``now`` (s, any clock) bounds a frame's time
+        (``max_frame_s``)."""
+        stale = self._expire(now)
         buf = self._buf
         buf += data
         self.bytes += len(data)
@@ -366,6 +395,9 @@ class PeakStreamDecoder(_ResyncingDecoder):
                 continue
             body = pos + hsz + mlen
             if n - body < psz:
+                if pos < stale:                    # timed out: resync past it
+                    pos = self._skip(buf, pos)
+                    continue
                 break
             length, _bav, _ver, _res, _serial, _ts, tf = punpack(buf, body)
             nch2 = length - psz
@@ -375,6 +407,9 @@ class PeakStreamDecoder(_ResyncingDecoder):
                 continue
             end = body + clen
             if n < end:
+                if pos < stale:
+                    pos = self._skip(buf, pos)
+                    continue
                 break
             try:
                 scan = parse_peaks(buf, body, clen)
@@ -388,6 +423,7 @@ class PeakStreamDecoder(_ResyncingDecoder):
             pos = end
         if pos:
             del buf[:pos]
+        self._mark_partial(now, pos > 0)
         return out
 
 
@@ -502,7 +538,9 @@ class ReplyDecoder(_ResyncingDecoder):
             nxt += 1
         return nxt
 
-    def feed(self, data: bytes | bytearray | memoryview) -> list[bytes]:
+    def feed(self, data: bytes | bytearray | memoryview, now: float | None = None) -> list[bytes]:
+        """Reply payloads completed by ``data``; ``now`` bounds a reply's time (``max_frame_s``)."""
+        stale = self._expire(now)
         buf = self._buf
         buf += data
         self.bytes += len(data)
@@ -515,6 +553,9 @@ class ReplyDecoder(_ResyncingDecoder):
                 continue
             end = pos + L + size
             if n < end:
+                if pos < stale:                    # timed out: resync past it
+                    pos = self._skip(buf, pos)
+                    continue
                 break
             out.append(bytes(buf[pos + L:end]))
             self.replies += 1
@@ -523,6 +564,7 @@ class ReplyDecoder(_ResyncingDecoder):
             pos = end
         if pos:
             del buf[:pos]
+        self._mark_partial(now, pos > 0)
         return out
 
 

@@ -109,6 +109,7 @@ class HyperionDriver(FbgDriver):
         nch, max_peaks = self._setup()
         max_content = HYPERION_PEAKS_HEADER.size + 2 * nch + 8 * nch * max(max_peaks, 1)
         dec = PeakStreamDecoder(channels=nch, max_content=max(max_content, 1 << 16))
+        dec.max_frame_s = self.max_frame_s
         self.decoder = dec
         prev = [0, 0]
         ss = self._open(self.params.stream_port)
@@ -119,8 +120,8 @@ class HyperionDriver(FbgDriver):
             if not data:
                 raise LinkDown("peak stream closed by the interrogator")
             t_rx = clock()
-            scans = dec.feed(data)
-            if dec.garbage_bytes != prev[0]:
+            scans = dec.feed(data, t_rx)
+            if dec.garbage_bytes != prev[0] or dec.frame_timeouts != self.counters["frame_timeouts"]:
                 self._decoder_counts(dec, prev)
             for s in scans:
                 on_scan(s, t_rx)

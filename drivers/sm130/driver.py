@@ -55,18 +55,23 @@ class Sm130Driver(FbgDriver):
         p = self.params
         sock = self._open(p.port)
         dec = ReplyDecoder()
+        dec.max_frame_s = self.max_frame_s
         self.decoder = dec
         prev = [0, 0]
         pending: deque[bytes] = deque()
+        clock = self.clock
 
         def request(command: str) -> bytes:
             sock.sendall(encode_command(command))
+            deadline = time.monotonic() + self.timeout_s      # a trickling reply ends too
             while not pending:
+                if time.monotonic() > deadline:
+                    raise LinkDown(f"no complete reply to {command} within {self.timeout_s:g} s")
                 data = sock.recv(1 << 16)
                 if not data:
                     raise LinkDown("connection closed by the interrogator")
-                pending.extend(dec.feed(data))
-                if dec.garbage_bytes != prev[0]:
+                pending.extend(dec.feed(data, clock()))
+                if dec.garbage_bytes != prev[0] or dec.frame_timeouts != self.counters["frame_timeouts"]:
                     self._decoder_counts(dec, prev)
             return pending.popleft()
 
@@ -74,7 +79,7 @@ class Sm130Driver(FbgDriver):
         self.device = {"idn": idn}
         self._connected()
         period = 1.0 / p.scan_rate_hz
-        cmd, clock, stop = p.data_command, self.clock, self._stop
+        cmd, stop = p.data_command, self._stop
         next_t = time.monotonic()
         drains = 0
         while not stop.is_set():

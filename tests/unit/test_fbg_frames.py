@@ -431,3 +431,54 @@ def test_assigner_is_reusable_across_scans():
         got, c = a.assign(_peaks_of(wl, present))
         assert c.missing == 24 - sum(present)
         assert np.array_equal(np.isnan(got), ~np.array(present))
+
+
+# --------------------------------------------------------------------------------------------
+# a frame's time is bounded (max_frame_s): a trickle or an absurd claimed length cannot hold
+# the stream for ever
+# --------------------------------------------------------------------------------------------
+
+def _good_frame(k: int) -> bytes:
+    return f.encode_frame(f.encode_peaks(k, T0 + k * 1e-3, [[1530.0], [1540.0], [1550.0], [1560.0]]))
+
+
+def test_peak_stream_drops_a_partial_frame_that_takes_too_long():
+    dec = f.PeakStreamDecoder(channels=4, max_content=1 << 16)
+    dec.max_frame_s = 0.1
+    # a header claiming 64 KiB of content, then real scans: without the bound they are swallowed
+    start = f.encode_peaks(9, T0, [[1530.0]] * 4)[:32]            # a consistent peaks header
+    claim = f.encode_header(f.STATUS_OK, 0, 0, (1 << 16) - 8) + start
+    assert dec.feed(claim + _good_frame(1)[:10], now=0.0) == []
+    assert dec.feed(_good_frame(1)[10:], now=0.05) == []          # still within the bound
+    got = dec.feed(_good_frame(2) + _good_frame(3), now=0.3)
+    assert dec.frame_timeouts == 1 and dec.resyncs >= 1
+    assert [s.serial for s in got] == [1, 2, 3]                   # resynced onto the real frames
+    assert dec.bytes == dec.frame_bytes + dec.garbage_bytes + dec.buffered
+
+
+def test_peak_stream_trickle_never_accumulates():
+    dec = f.PeakStreamDecoder(channels=4)
+    dec.max_frame_s = 0.1
+    frame = _good_frame(1)
+    for i, byte in enumerate(frame[:-1]):                         # one byte every 0.4 s
+        dec.feed(bytes([byte]), now=0.4 * i)
+    assert dec.frame_timeouts >= len(frame) // 2 and dec.buffered < f.HYPERION_HEADER.size   # never more than a header
+    assert [s.serial for s in dec.feed(_good_frame(2), now=0.4 * len(frame))] == [2]
+
+
+def test_without_a_bound_or_a_clock_nothing_expires():
+    dec = f.PeakStreamDecoder(channels=4)
+    frame = _good_frame(1)
+    dec.feed(frame[:20], now=0.0)
+    assert [s.serial for s in dec.feed(frame[20:], now=100.0)] == [1] and dec.frame_timeouts == 0
+    dec.max_frame_s = 0.1
+    dec.feed(frame[:20])                                          # no `now`: no expiry either
+    assert [s.serial for s in dec.feed(frame[20:])] == [1] and dec.frame_timeouts == 0
+
+
+def test_sm130_reply_decoder_drops_a_reply_that_takes_too_long():
+    dec = f.ReplyDecoder()
+    dec.max_frame_s = 0.1
+    assert dec.feed(b"0000060000" + b"x" * 10, now=0.0) == []     # claims 60 kB
+    assert dec.feed(f.encode_reply(b"hello"), now=0.5) == [b"hello"]
+    assert dec.frame_timeouts == 1
