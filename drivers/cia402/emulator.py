@@ -443,6 +443,7 @@ class Cia402Emulator:
         self.send_errors = 0
         self.sdo_requests = 0
         self.rx_errors = 0                   # received frames that raised in their handler
+        self._sync_frame = Frame(SYNC_ID, b"")
         self.heartbeat_enabled = True
         self._lock = threading.Lock()
         # the CANopen side: one Network (no Notifier) holding every node's LocalNode
@@ -464,10 +465,13 @@ class Cia402Emulator:
         # one thread holds the GIL on the hot path: the SYNC producer also reads the bus between
         # cycles (NMT, SDO, and our own frames that multicast loops back); a follower reads in
         # its receive thread and runs its cycles there
-        if self.sync_mode == "produce":
+        if self.sync_mode == "produce" and self.steps_plant:
             self._threads.append(threading.Thread(target=self._sync_loop, name="emu-sync", daemon=True))
-        else:
+        elif self.sync_mode == "follow":
             self._threads.append(threading.Thread(target=self._rx_loop, name="emu-rx", daemon=True))
+        # else: a SYNC producer on a further bus that does not step the plant is driven by the
+        # stepping emulator (on_step), so that every bus's SYNC follows the same plant step in
+        # the same thread
         for t in self._threads:
             t.start()
 
@@ -528,12 +532,17 @@ class Cia402Emulator:
             self.after_step(now, self.plant)
 
     def on_step(self, t: float, plant: Any) -> None:
-        """Nothing to do between SYNCs: TPDOs go out when a SYNC comes."""
+        """After the plant stepped (in the stepping emulator's thread): a SYNC producer that does
+        not step the plant sends its bus's SYNC and TPDOs now and reads its bus; a follower
+        waits for its SYNC."""
+        if self.sync_mode == "produce" and not self.steps_plant and not self._stop.is_set():
+            self.cycle(t, sync_sent=True, sync_frame=self._sync_frame)
+            self._drain()
 
     def _sync_loop(self) -> None:
         period_ns = int(self.period_s * 1e9)
         next_ns = time.perf_counter_ns()
-        sync = Frame(SYNC_ID, b"")
+        sync = self._sync_frame
         while not self._stop.is_set():
             next_ns += period_ns
             self.cycle(time.time(), sync_sent=True, sync_frame=sync)

@@ -56,6 +56,14 @@ def _fbg_tendon(sim: Any) -> Any:
 
 
 PLANTS["fbg_tendon"] = _fbg_tendon
+
+
+def _joints(sim: Any) -> Any:
+    from .joints import make_plant as _make_joints
+    return _make_joints(sim)
+
+
+PLANTS["joints"] = _joints                 # synthetic N-joint plant (scaling runs)
 SCENARIOS["fbg_tendon"] = ("default", "free")
 SCENARIOS["soft_arm"] = ("default", "free", "contacts")
 
