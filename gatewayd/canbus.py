@@ -16,7 +16,7 @@ import errno
 import logging
 import socket
 import threading
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import can
 
@@ -170,22 +170,8 @@ class BusRunner:
                 log.debug("shutdown of %s: %s", self.name, e)
 
     def dispatch(self, msg: can.Message) -> None:
-        """Hand one frame to its handler (receive loop and log replay)."""
-        self.frames += 1
-        if self.tap is not None:
-            self.tap(msg)
-        if msg.is_error_frame:
-            self.error_frames += 1
-            return
-        h = self.handlers.get(msg.arbitration_id)
-        if h is None or msg.is_extended_id:
-            self.unhandled += 1
-            return
-        try:
-            h(msg)
-        except Exception:      # a handler bug must not kill the bus
-            self.bus_errors += 1
-            log.exception("handler for 0x%03X failed", msg.arbitration_id)
+        """Hand one frame to its handler (log replay; the receive loop hands batches)."""
+        self.dispatch_batch((msg,))
 
     def _loop(self) -> None:
         set_realtime(self.rt_priority)
@@ -231,15 +217,15 @@ class BusRunner:
                 self.state = "up"
                 self.dispatch_batch(batch)
 
-    def dispatch_batch(self, frames: list[Any]) -> None:
-        """:meth:`dispatch` of each frame, with the lookups hoisted out of the loop (hot path)."""
-        if self.tap is not None:
-            for f in frames:
-                self.dispatch(f)
-            return
-        handlers = self.handlers
+    def dispatch_batch(self, frames: Sequence[Any]) -> None:
+        """Hand each frame to its handler by arbitration id (the hot path: lookups hoisted out of
+        the loop). Error frames and unknown or extended ids are counted; a handler that raises
+        is counted in ``bus_errors`` and never kills the bus."""
+        handlers, tap = self.handlers, self.tap
         self.frames += len(frames)
         for f in frames:
+            if tap is not None:
+                tap(f)
             h = handlers.get(f.arbitration_id)
             if h is None or f.is_extended_id or f.is_error_frame:
                 if f.is_error_frame:

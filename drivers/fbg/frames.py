@@ -319,12 +319,14 @@ class _ResyncingDecoder:
         self.frame_timeouts += 1
         return len(self._buf)
 
-    def _mark_partial(self, now: float | None, consumed: bool) -> None:
-        """After a feed: the partial frame left in the buffer began now if bytes were consumed
-        (or the buffer was empty), else it is the one that began earlier."""
+    def _consume(self, pos: int, now: float | None) -> None:
+        """After a feed: drop the ``pos`` bytes decoded or skipped; the partial frame left in the
+        buffer began now if bytes were consumed (or the buffer was empty), else earlier."""
+        if pos:
+            del self._buf[:pos]
         if not self._buf:
             self._since = None
-        elif consumed or self._since is None:
+        elif pos or self._since is None:
             self._since = now
 
     @property
@@ -421,9 +423,7 @@ class PeakStreamDecoder(_ResyncingDecoder):
             self.frame_bytes += end - pos
             self._synced()
             pos = end
-        if pos:
-            del buf[:pos]
-        self._mark_partial(now, pos > 0)
+        self._consume(pos, now)
         return out
 
 
@@ -562,9 +562,7 @@ class ReplyDecoder(_ResyncingDecoder):
             self.reply_bytes += end - pos
             self._synced()
             pos = end
-        if pos:
-            del buf[:pos]
-        self._mark_partial(now, pos > 0)
+        self._consume(pos, now)
         return out
 
 
