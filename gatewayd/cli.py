@@ -206,7 +206,9 @@ def demo_buses(settings, rng=None) -> list[str]:
 
 def _spawn_sim(config: str, buses: list[str], args) -> Any:
     """``gatewayd sim`` for the demo, in its own interpreter: it dies with this process
-    (PR_SET_PDEATHSIG) and connects to the demo daemon's Zenoh endpoints."""
+    (PR_SET_PDEATHSIG) and connects to the demo daemon's Zenoh endpoints (retrying until the
+    daemon listens). Started before this process opens its Zenoh session (SPEC §4: never fork
+    after opening one)."""
     import ctypes
     import signal
     import subprocess
@@ -251,12 +253,17 @@ def cmd_demo(args) -> int:
     except ConfigError as e:
         print(str(e))
         return 2
-    session = zenoh.open(build_config(s.zenoh, listen=args.listen, connect=args.connect,
-                                      config_dir=s.config_dir))
-    rt = Runtime(s, session=session)
+    sim = _spawn_sim(config, buses, args)      # before any Zenoh session: never fork after one
+    try:
+        session = zenoh.open(build_config(s.zenoh, listen=args.listen, connect=args.connect,
+                                          config_dir=s.config_dir))
+        rt = Runtime(s, session=session)
+    except BaseException:
+        sim.terminate()
+        sim.wait(3.0)
+        raise
     stop = _StopOn(args.duration)
     rt.start()
-    sim = _spawn_sim(config, buses, args)
     if s.runtime.gc_freeze:                # as the daemon does: start-up objects out of the GC's way
         import gc
         gc.collect()
