@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import struct
+from abc import ABC, abstractmethod
 from bisect import bisect_left
 from math import isfinite
 from dataclasses import dataclass, field
@@ -288,7 +289,7 @@ class RequestDecoder:
         return out
 
 
-class _ResyncingDecoder:
+class _ResyncingDecoder(ABC):
     """Bookkeeping of an incremental decoder of a stream without sync word (the Hyperion peak
     stream, sm130 replies): the byte buffer, ``bytes`` fed, ``garbage_bytes`` dropped and
     ``resyncs`` (losses of synchronisation, each counted once). A subclass finds the next
@@ -333,8 +334,9 @@ class _ResyncingDecoder:
     def buffered(self) -> int:
         return len(self._buf)
 
+    @abstractmethod
     def _next_start(self, buf: bytearray, pos: int) -> int:
-        raise NotImplementedError
+        """The next position after ``pos`` where a frame may start (``len(buf)``: none)."""
 
     def _skip(self, buf: bytearray, pos: int) -> int:
         """Drop the bytes from ``pos`` up to the next possible frame start; returns it."""
