@@ -24,7 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from latency import _die_with_parent, free_port, loadavg  # noqa: E402
+from latency import _die_with_parent, free_port, loadavg, subscriber_config  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,12 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     lines: list[tuple[float, str]] = []
     threading.Thread(target=lambda: [lines.append((time.monotonic(), ln.rstrip())) for ln in demo.stdout],
                      daemon=True).start()
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"peer"')
-    cfg.insert_json5("connect/endpoints", json.dumps([ep]))
-    cfg.insert_json5("connect/timeout_ms", "-1")
-    cfg.insert_json5("listen/endpoints", "[]")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg = subscriber_config(ep, retry=True)
     health: list[tuple[float, bytes]] = []
     wrench: dict[str, list[tuple[float, bytes]]] = {e.name: [] for e in s.estimators}
     session = zenoh.open(cfg)

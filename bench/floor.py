@@ -142,13 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         sim = latency.Child("sim", ["sim", "-c", str(cfg), "--bus", overrides[0], "--connect", endpoint,
                                     "--duration", f"{a.duration + a.warmup + 60:.0f}"], tmp / "sim.log")
         import zenoh
-        zc = zenoh.Config()
-        zc.insert_json5("mode", '"peer"')
-        zc.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        zc.insert_json5("connect/timeout_ms", "-1")
-        zc.insert_json5("listen/endpoints", "[]")
-        zc.insert_json5("scouting/multicast/enabled", "false")
-        session = zenoh.open(zc)
+        session = zenoh.open(latency.subscriber_config(endpoint, retry=True))
         got: list[int] = []
         sub = session.declare_subscriber(f"{KEY}/**", lambda s, _a=got.append, _n=time.time_ns: _a(_n()))
         deadline = time.monotonic() + 45

@@ -31,7 +31,6 @@ assert.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import math
 import os
@@ -61,12 +60,21 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _die_with_parent() -> None:
-    """In the child before exec: SIGTERM when the benchmark dies (PR_SET_PDEATHSIG)."""
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
-    except OSError:
-        pass
+from gatewayd.realtime import die_with_parent as _die_with_parent  # noqa: E402
+
+
+def subscriber_config(endpoint: str, *, retry: bool = False):
+    """The benchmarks' Zenoh subscriber: a peer that connects to ``endpoint`` only (no listen,
+    no scouting); ``retry`` keeps trying until the peer there listens."""
+    import zenoh
+    zc = zenoh.Config()
+    zc.insert_json5("mode", '"peer"')
+    zc.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    if retry:
+        zc.insert_json5("connect/timeout_ms", "-1")
+    zc.insert_json5("listen/endpoints", "[]")
+    zc.insert_json5("scouting/multicast/enabled", "false")
+    return zc
 
 
 def set_fifo(prio: int | None) -> str | None:
@@ -362,12 +370,7 @@ def main(argv: list[str] | None = None) -> int:
         if rt_note:
             print(f"note: {rt_note}", file=sys.stderr)
         _wait_listening(zport, args.startup_timeout, daemon)
-        zc = zenoh.Config()
-        zc.insert_json5("mode", '"peer"')
-        zc.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        zc.insert_json5("listen/endpoints", "[]")
-        zc.insert_json5("scouting/multicast/enabled", "false")
-        session = zenoh.open(zc)
+        session = zenoh.open(subscriber_config(endpoint))
         buffers: dict[str, list] = {}
         for k in keys + ["health"]:
             buf: list = []

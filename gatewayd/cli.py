@@ -209,15 +209,9 @@ def _spawn_sim(config: str, buses: list[str], args) -> Any:
     (PR_SET_PDEATHSIG) and connects to the demo daemon's Zenoh endpoints (retrying until the
     daemon listens). Started before this process opens its Zenoh session (SPEC §4: never fork
     after opening one)."""
-    import ctypes
-    import signal
     import subprocess
 
-    def die_with_parent() -> None:
-        try:
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
-        except OSError:
-            pass
+    from .realtime import die_with_parent
     cmd = [sys.executable, "-m", "gatewayd.cli", "sim", "-c", config]
     for b in buses:
         cmd += ["--bus", b]

@@ -290,32 +290,28 @@ class Runtime:
     def _publish_cycle(self, now: float) -> None:
         """Validity, estimators and every cycle-rate stream of one cycle (the hot path: the
         per-stream encoders, keyword sets and input lists are built once, in _plan_cycle)."""
-        seq, put = self.seq, self._put
+        nseq, put = self._next_seq, self._put
         fresh_all, newest = self._fresh_all, self._newest
         for gname, g, stream, enc, kw, weights in self._group_plan:
             fresh = g.fresh(now)
             fresh_all[gname] = valid = bool(fresh.all())
             t = g.newest()
-            if t != t or t == -math.inf:
+            if not math.isfinite(t):
                 t = now                    # never measured: the sample is invalid and says so
             newest[gname] = t
             if stream is None:
                 continue
-            s = seq[stream]
-            seq[stream] = s + 1
             if weights is not None:             # valid_mask: bit i = signal i fresh
                 mask = int(np.dot(fresh[:64], weights))
-                put(stream, enc(seq=s, t=t, valid=valid, valid_mask=mask, **kw))
+                put(stream, enc(seq=nseq(stream), t=t, valid=valid, valid_mask=mask, **kw))
             else:
-                put(stream, enc(seq=s, t=t, valid=valid, **kw))
+                put(stream, enc(seq=nseq(stream), t=t, valid=valid, **kw))
         for d, names in self._driver_plan:
             values = d.stream_values(now)
             for sname in names:
                 kw = values.get(sname)
                 if kw is not None:
-                    s = seq[sname]
-                    seq[sname] = s + 1
-                    put(sname, self.codecs[sname](seq=s, **kw))
+                    put(sname, self.codecs[sname](seq=nseq(sname), **kw))
         for e, inputs, groups_ok, st, w_name, w_enc, c_name, c_enc in self._est_plan:
             valid = groups_ok and all([fresh_all[g] for g in e.inputs])
             t = max([newest[g] for g in e.inputs]) if groups_ok else now
@@ -334,24 +330,18 @@ class Runtime:
                 st["invalid"] += 1
             st["valid"] = ok
             self._last_out[e.name] = out        # health reads p_contact, contact, |F| from it
-            s = seq[w_name]
-            seq[w_name] = s + 1
-            put(w_name, w_enc(seq=s, t=w_.t, force=w_.force, torque=w_.torque, cov=w_.cov,
+            put(w_name, w_enc(seq=nseq(w_name), t=w_.t, force=w_.force, torque=w_.torque, cov=w_.cov,
                               p_contact=c_.p_contact, contact=c_.contact, valid=ok))
             if self._ros2_pubs:
                 self._mirror_ros2(e.name, w_)
-            s = seq[c_name]
-            seq[c_name] = s + 1
-            put(c_name, c_enc(seq=s, t=w_.t, p_contact=c_.p_contact, contact=c_.contact,
+            put(c_name, c_enc(seq=nseq(c_name), t=w_.t, p_contact=c_.p_contact, contact=c_.contact,
                               threshold=c_.threshold, direction=c_.direction, valid=ok and c_.valid))
             extra = out.extra.get("streams") if out.extra else None
             if extra:
                 for sname, kw in extra.items():
                     enc = self.codecs.get(sname)
                     if enc is not None:
-                        s = seq[sname]
-                        seq[sname] = s + 1
-                        put(sname, enc(seq=s, **kw))
+                        put(sname, enc(seq=nseq(sname), **kw))
 
     def _plan_cycle(self) -> None:
         """What _publish_cycle walks each cycle, resolved once."""
@@ -395,9 +385,13 @@ class Runtime:
     def publish(self, name: str, payload_of_seq: Callable[[int], bytes]) -> None:
         """Put one sample on ``<prefix>/<name>``, the payload built from the stream's next seq
         (health, replay; the cycle's own streams go the same way, inlined)."""
-        seq = self.seq[name]
-        self.seq[name] = seq + 1
-        self._put(name, payload_of_seq(seq))
+        self._put(name, payload_of_seq(self._next_seq(name)))
+
+    def _next_seq(self, name: str) -> int:
+        """The stream's next sequence number (one counter per stream, from 0)."""
+        s = self.seq[name]
+        self.seq[name] = s + 1
+        return s
 
     def _put(self, name: str, payload: bytes) -> None:
         if self.streams is not None:

@@ -229,6 +229,27 @@ def test_garbage_counted_and_stream_recovers(pair):
     assert np.all(np.abs(pair.blk.field("wavelength") - pair.plant.wavelengths_nm) <= pair.tol)
 
 
+def test_a_frame_claiming_64_kib_times_out_and_the_stream_recovers():
+    """A consistent Hyperion header claiming 64 KiB of content, sent into the live stream: the
+    real scans behind it would be swallowed as its content; the driver drops the partial frame
+    after its time bound (frame_timeouts), resyncs and keeps its scans, without a reconnect."""
+    from gatewayd.drivers.fbg import frames as ff
+    p = start_pair("hyperion")
+    try:
+        p.scans_after(0, 3)
+        claim = ff.encode_header(ff.STATUS_OK, 0, 0, (1 << 16) - 8) + ff.encode_peaks(9, 1.0, [[1530.0]] * 4)[:32]
+        p.emu.inject_garbage(claim)
+        wait_until(lambda: p.c["frame_timeouts"] >= 1, "the claimed frame timed out", 5.0, info=p.health)
+        n = p.c["scans"]
+        p.scans_after(n, 20)
+        assert p.c["reconnects"] == 0
+        assert p.c["dropped"] < 100           # a few ms of scans, not the ~0.4 s that 64 KiB take
+        wait_until(lambda: p.health()["state"] == "ok", "ok again", 2.0, info=p.health)
+    finally:
+        p.drv.stop()
+        p.emu.stop()
+
+
 def test_disconnect_error_stale_then_reconnect(pair):
     pair.scans_after(0, 3)
     pair.emu.set_accepting(False)
