@@ -5,7 +5,8 @@ The floor is the cheapest Python loop that does the daemon's I/O on the same HIL
 ``recv`` on the same udp_multicast bus of the same frames (``gatewayd sim`` of the same config),
 ``struct`` unpack of each, and once per cycle (all synchronous TPDOs after a SYNC) one Zenoh put
 per stream the daemon publishes per cycle, with the daemon's payload sizes (joints, and
-wrench + contact per estimator), to a subscriber in this process. No conversion, no estimator,
+wrench + contact per estimator) and its publisher options (REAL_TIME, DROP, ``publish.express``
+of the config), to a subscriber in this process. No conversion, no estimator,
 no health.
 
 One invocation measures both, back to back on the same machine: first ``bench/latency.py`` on
@@ -60,7 +61,7 @@ def child(a: argparse.Namespace) -> int:
     session = zenoh.open(zc)
     sizes = [int(x) for x in a.sizes.split(",")]
     pubs = [session.declare_publisher(f"{KEY}/{i}", congestion_control=zenoh.CongestionControl.DROP,
-                                      priority=zenoh.Priority.REAL_TIME, express=True)
+                                      priority=zenoh.Priority.REAL_TIME, express=a.express == "1")
             for i in range(len(sizes))]
     payloads = [bytes(s) for s in sizes]
     structs: dict[int, struct.Struct] = {}
@@ -104,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.add_argument(k, help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--tpdos", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--express", default="0", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
         return child(a)
@@ -137,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
         endpoint = f"tcp/127.0.0.1:{zport}"
         floor = subprocess.Popen([sys.executable, str(HERE / "floor.py"), "--child", "--group", group,
                                   "--port", str(port), "--listen", endpoint, "--sizes",
-                                  ",".join(map(str, sizes)), "--tpdos", str(tpdos), "--out", str(out)],
+                                  ",".join(map(str, sizes)), "--tpdos", str(tpdos), "--out", str(out),
+                                  "--express", "1" if settings.publish.express else "0"],
                                  preexec_fn=latency._die_with_parent)
         sim = latency.Child("sim", ["sim", "-c", str(cfg), "--bus", overrides[0], "--connect", endpoint,
                                     "--duration", f"{a.duration + a.warmup + 60:.0f}"], tmp / "sim.log")

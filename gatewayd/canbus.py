@@ -13,9 +13,12 @@ traffic onto the LAN.
 from __future__ import annotations
 
 import errno
+import heapq
 import logging
 import socket
+import select
 import threading
+import time
 from typing import Any, Callable, Sequence
 
 import can
@@ -83,7 +86,11 @@ _PYTHON_FILTERED = {"VirtualBus", "UdpMulticastBus"}
 
 
 class BusRunner:
-    """A named bus: handler table, receive thread, reconnects, counters."""
+    """A named bus: handler table, receive loop, reconnects, counters.
+
+    ``own_loop``: a receive thread of its own; otherwise a :class:`ReceiveLoop` (all of a
+    daemon's pollable buses in one thread) or the caller (replay: ``dispatch``) drives it.
+    """
 
     def __init__(self, name: str, opener: Callable[[], can.BusABC], *, own_loop: bool = True,
                  rt_priority: int | None = None):
@@ -107,6 +114,8 @@ class BusRunner:
         self.tap: Handler | None = None    # sees every received frame (recording)
         self.on_open: list[Callable[[can.BusABC], None]] = []   # e.g. (re)arm a periodic SYNC
         self._send_lock = threading.Lock()
+        self.retry_at = 0.0                # monotonic time of the next reopen try
+        self._backoff = 0.05
 
     # BusPort -------------------------------------------------------------------------------
     def register(self, arbitration_id: int, handler: Handler) -> None:
@@ -173,49 +182,73 @@ class BusRunner:
         """Hand one frame to its handler (log replay; the receive loop hands batches)."""
         self.dispatch_batch((msg,))
 
+    # receive ---------------------------------------------------------------------------------
+    def _try_open(self) -> bool:
+        """(Re)open a closed bus; on failure schedule the next try with exponential backoff."""
+        try:
+            self.open()
+        except Exception as e:
+            self.state = "reconnecting"
+            self.last_error = str(e)
+            self.retry_at = time.monotonic() + self._backoff
+            self._backoff = min(self._backoff * 2, 2.0)
+            return False
+        self.reconnects += 1
+        log.warning("bus %s reopened", self.name)
+        self._backoff = 0.05
+        return True
+
+    def fileno(self) -> int | None:
+        """The open bus's pollable descriptor (None: closed, or a bus without one)."""
+        return self.io.fileno() if self.io is not None else None
+
+    def receive(self, timeout: float, *, ready: bool = False) -> float:
+        """Read what has arrived (waiting up to ``timeout`` s) and dispatch it; ``ready``: the
+        descriptor was reported readable, read without waiting again. Returns how long to leave
+        the bus alone: 0, or a pause after a failure (the link is down, or the bus was closed
+        and is reopened after the backoff)."""
+        batch, pause = self.read(timeout, ready=ready)
+        if batch:
+            self.dispatch_batch(batch)
+        return pause
+
+    def read(self, timeout: float, *, ready: bool = False) -> tuple[Sequence[Any], float]:
+        """(frames, pause) of :meth:`receive`, without dispatching them."""
+        try:
+            batch = self.io.read_ready() if ready else self.io.read(timeout)
+        except can.CanOperationError as e:
+            self.bus_errors += 1
+            self.last_error = str(e)
+            if getattr(e, "error_code", None) == errno.ENETDOWN:
+                self.state = "down"          # socket stays bound; wait for link up
+                return (), 0.05
+            log.warning("bus %s failed (%s); recreating", self.name, e)
+            self._close()
+            self.state = "reconnecting"
+            self.retry_at = 0.0              # reopen at once
+            return (), 0.0
+        except Exception as e:   # adapter gone, decode error in the interface, …
+            self.bus_errors += 1
+            self.last_error = str(e)
+            log.warning("bus %s failed (%s); recreating", self.name, e)
+            self._close()
+            self.state = "reconnecting"
+            self.retry_at = time.monotonic() + self._backoff
+            return (), self._backoff
+        if batch:
+            self.state = "up"
+        return batch, 0.0
+
     def _loop(self) -> None:
         set_realtime(self.rt_priority)
-        backoff = 0.05
         while not self._stop.is_set():
-            bus = self.bus
-            if bus is None:
-                try:
-                    self.open()
-                    self.reconnects += 1
-                    log.warning("bus %s reopened", self.name)
-                    backoff = 0.05
-                except Exception as e:
-                    self.state = "reconnecting"
-                    self.last_error = str(e)
-                    self._stop.wait(backoff)
-                    backoff = min(backoff * 2, 2.0)
+            if self.bus is None:
+                if time.monotonic() < self.retry_at or not self._try_open():
+                    self._stop.wait(max(0.0, self.retry_at - time.monotonic()))
                     continue
-                bus = self.bus
-            try:
-                batch = self.io.read(0.05)
-            except can.CanOperationError as e:
-                self.bus_errors += 1
-                self.last_error = str(e)
-                code = getattr(e, "error_code", None)
-                if code == errno.ENETDOWN:
-                    self.state = "down"      # socket stays bound; wait for link up
-                    self._stop.wait(0.05)
-                    continue
-                log.warning("bus %s failed (%s); recreating", self.name, e)
-                self._close()
-                self.state = "reconnecting"
-                continue
-            except Exception as e:   # adapter gone, decode error in the interface, …
-                self.bus_errors += 1
-                self.last_error = str(e)
-                log.warning("bus %s failed (%s); recreating", self.name, e)
-                self._close()
-                self.state = "reconnecting"
-                self._stop.wait(backoff)
-                continue
-            if batch:
-                self.state = "up"
-                self.dispatch_batch(batch)
+            pause = self.receive(0.05)
+            if pause:
+                self._stop.wait(pause)
 
     def dispatch_batch(self, frames: Sequence[Any]) -> None:
         """Hand each frame to its handler by arbitration id (the hot path: lookups hoisted out of
@@ -244,3 +277,88 @@ class BusRunner:
                 "error_frames": self.error_frames, "bus_errors": self.bus_errors,
                 "malformed": self.malformed + (self.io.malformed if self.io is not None else 0),
                 "reconnects": self.reconnects, "last_error": self.last_error}
+
+
+class ReceiveLoop:
+    """One receive thread for several buses with pollable descriptors (SocketCAN, udp_multicast).
+
+    One ``select`` over every open bus, then each ready bus drained and dispatched in turn: the
+    cycle's frames are handled by one thread holding the GIL, in the order the buses delivered
+    them, instead of one thread per bus handing the GIL back and forth (every switch costs, and
+    a thread that keeps the GIL for its 5 ms switch interval runs its bus rounds ahead of the
+    others). Closed buses are reopened with each runner's own backoff; a bus whose link is down
+    is left alone for the pause its runner asks for.
+    """
+
+    def __init__(self, runners: Sequence[BusRunner], *, rt_priority: int | None = None):
+        self.runners = list(runners)
+        self.rt_priority = rt_priority
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._loop, name="gatewayd-rx", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+
+    def _loop(self) -> None:
+        set_realtime(self.rt_priority)
+        pause_until = {r.name: 0.0 for r in self.runners}
+        while not self._stop.is_set():
+            now = time.monotonic()
+            wake = now + 0.05
+            fds: dict[int, BusRunner] = {}
+            unpollable: list[BusRunner] = []
+            for r in self.runners:
+                if r.bus is None and (now < r.retry_at or not r._try_open()):
+                    wake = min(wake, r.retry_at)
+                    continue
+                if now < pause_until[r.name]:
+                    wake = min(wake, pause_until[r.name])
+                    continue
+                fd = r.fileno()
+                if fd is None:
+                    unpollable.append(r)     # (not expected for these interfaces) polled below
+                else:
+                    fds[fd] = r
+            timeout = max(0.0, wake - now) if not unpollable else min(max(0.0, wake - now), 1e-3)
+            if not fds:
+                self._stop.wait(timeout)
+                ready: list[int] = []
+            else:
+                try:
+                    ready = select.select(list(fds), (), (), timeout)[0]
+                except (OSError, ValueError):
+                    ready = list(fds)        # a descriptor went bad: each read reports its bus
+            batches = []
+            for r, ready_fd in [(fds[fd], True) for fd in ready] + [(r, False) for r in unpollable]:
+                batch, pause = r.read(0.0, ready=ready_fd)
+                if pause:
+                    pause_until[r.name] = time.monotonic() + pause
+                if batch:
+                    batches.append((r, batch))
+            if len(batches) == 1:
+                batches[0][0].dispatch_batch(batches[0][1])
+            elif batches:
+                self._dispatch_in_time_order(batches)
+
+    @staticmethod
+    def _dispatch_in_time_order(batches: list[tuple[BusRunner, Sequence[Any]]]) -> None:
+        """Several buses had frames: hand them on in receive-time order (each bus's own order
+        kept), so that a bus drained first cannot run whole cycles ahead of the others — the
+        cycle trigger would see its repeated inputs as missed cycles."""
+        merged = heapq.merge(*([(f.timestamp, i, k, f) for k, f in enumerate(b)]
+                               for i, (_, b) in enumerate(batches)))
+        run_i, run = -1, []
+        for _, i, _, f in merged:
+            if i != run_i:
+                if run:
+                    batches[run_i][0].dispatch_batch(run)
+                run_i, run = i, []
+            run.append(f)
+        if run:
+            batches[run_i][0].dispatch_batch(run)

@@ -118,6 +118,16 @@ class FrameIO:
         self.bus = bus
         self.malformed = 0                # datagrams that were not frames (udp_multicast)
 
+    def fileno(self) -> int | None:
+        """A descriptor that polls readable when a frame is queued (SocketCAN), else None."""
+        if type(self.bus).__name__ == "SocketcanBus":
+            return self.bus.fileno()
+        return None
+
+    def read_ready(self) -> list[Any]:
+        """:meth:`read` without waiting: the caller's poll said a frame is queued."""
+        return self.read(0.0)
+
     def read(self, timeout: float) -> list[Any]:
         """Frames already queued, waiting up to ``timeout`` s for the first; [] on timeout.
         Raises ``can.CanOperationError`` (with ``error_code``) when the link fails."""
@@ -171,6 +181,12 @@ class UdpMulticastIO(FrameIO):
                                         error_code=getattr(e, "errno", None)) from e
         if not ready:
             return []
+        return self.read_ready()
+
+    def fileno(self) -> int | None:
+        return self._fd
+
+    def read_ready(self) -> list[Any]:
         out: list[Any] = []
         recvmsg, size, anc, fd_bus = self._sock.recvmsg, self._bufsize, self._anc, self._fd_bus
         unpack_ts = _TIMESPEC.unpack

@@ -32,6 +32,8 @@ class CycleTrigger:
         self.idle_period_s = 1.0 / idle_rate_hz
         self._lock = threading.Lock()
         self.opened_at: float | None = None  # time the open cycle started (SYNC or first input)
+        self._sync_opened = False            # a SYNC has been seen for the open cycle
+        self._first_input_t = float("inf")   # receive time of the input that opened it (no SYNC)
         self.last_input_t = float("-inf")
         self.last_fire_t = float("-inf")     # clock time of the last fire
         self.sync_count = 0
@@ -44,9 +46,17 @@ class CycleTrigger:
     def sync(self, t: float) -> None:
         self.sync_count += 1
         if self.mask and self.mask != self.full and self.opened_at is not None:
+            if not self._sync_opened and self._first_input_t >= t:
+                # inputs opened this cycle before its SYNC was processed, and every one of them
+                # was received after it: another bus's frames handed on ahead of the SYNC bus's
+                # (SYNC producers on several buses send together). They belong to this SYNC's
+                # round; the deadline keeps counting from the first of them
+                self._sync_opened = True
+                return
             # previous cycle incomplete when the next SYNC came: fire it as missed
             self.late_syncs += 1
             self._fire(self.last_input_t, False, t)
+        self._sync_opened = True
         self.opened_at = self._clock() if self._clock else t
 
     def mark(self, bit: int, t: float) -> None:
@@ -59,6 +69,7 @@ class CycleTrigger:
         with self._lock:                 # the deadline thread clears the mask under this lock
             if self.mask == 0 and self.opened_at is None:
                 self.opened_at = self._clock() if self._clock else t
+                self._first_input_t = t
             self.mask |= b
             if t > self.last_input_t:
                 self.last_input_t = t
@@ -89,6 +100,7 @@ class CycleTrigger:
             self.mask = 0
             if not idle:
                 self.opened_at = None
+                self._sync_opened = False
             self.last_fire_t = now
             self.cycles += 1
             if idle:

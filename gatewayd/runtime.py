@@ -24,7 +24,7 @@ import numpy as np
 from . import __version__, codec, plugins
 from .cycle import CycleTrigger, TimerThread
 from .drivers.base import Driver, DriverContext
-from .canbus import BusRunner, open_bus
+from .canbus import BusRunner, ReceiveLoop, open_bus
 from .canio import SYNC_ID
 from .estimators.base import SetupContext
 from .notify import LoopHeartbeat
@@ -106,6 +106,7 @@ class Runtime:
             self.buses[name] = BusRunner(name, (lambda n=name, c=cfg: bus_factory(n, c)), own_loop=live,
                                          rt_priority=s.runtime.realtime_priority)
         self._sync_task = None
+        self.receiver: ReceiveLoop | None = None
         ctx = DriverContext(bus=self.buses.__getitem__, cycle_period_s=s.cycle.period_s,
                             clock=clock, config_dir=s.config_dir)
         # drivers and their state blocks ------------------------------------------------
@@ -214,8 +215,15 @@ class Runtime:
         for d in self.drivers:
             d.start()
         if self.live:
+            # every bus that opened with a pollable descriptor is received in one thread; the
+            # others (closed at start, or without a descriptor) run their own receive loop
+            pollable = [b for b in self.buses.values() if b.fileno() is not None]
+            if pollable:
+                self.receiver = ReceiveLoop(pollable, rt_priority=self.settings.runtime.realtime_priority)
+                self.receiver.start()
             for b in self.buses.values():
-                b.start()
+                if b not in pollable:
+                    b.start()
             self.timer = TimerThread(self.trigger, self.clock, self.heartbeat.tick,
                                      rt_priority=self.settings.runtime.realtime_priority)
             self.timer.start()
@@ -247,6 +255,8 @@ class Runtime:
                 d.stop()
             except Exception as e:
                 log.warning("driver %s stop: %s", d.name, e)
+        if self.receiver is not None:
+            self.receiver.stop()
         for b in self.buses.values():
             b.stop()
         for t in self._threads:

@@ -68,7 +68,9 @@ class PublishSettings(_Strict):
             if k not in STREAM_KINDS:
                 raise LocatedError(("encodings", k), f"no stream {k!r} (have: {', '.join(STREAM_KINDS)})")
         return self
-    express: bool = Field(True, description="Zenoh express (no batching) for cycle-rate streams")
+    # batched by default: measured on the arm7 HIL pair, express (one TCP write and one wake-up of
+    # Zenoh's tx thread per put) cost the daemon ≈ 90 µs more CPU per cycle and gave no lower p50
+    express: bool = Field(False, description="Zenoh express (no batching) for cycle-rate streams")
     ros2: Ros2Mirror = Field(default_factory=Ros2Mirror)
 
 

@@ -16,7 +16,7 @@ from .zenohio import Streams
 
 class TruthPublisher:
     def __init__(self, session: Any, settings: Any, *, every: int = 1):
-        self.streams = Streams(session, f"{settings.prefix}/sim/truth", express=True)
+        self.streams = Streams(session, f"{settings.prefix}/sim/truth")
         self.every = max(1, every)
         self._n = 0
         self._joints = None

@@ -75,7 +75,7 @@ def _endpoints(cfg: zenoh.Config, which: str) -> list[str]:
 class Streams:
     """Declared publishers of one robot prefix; ``put(name, payload)`` on ``<prefix>/<name>``."""
 
-    def __init__(self, session: zenoh.Session, prefix: str, *, express: bool = True):
+    def __init__(self, session: zenoh.Session, prefix: str, *, express: bool = False):
         self.session = session
         self.prefix = prefix
         self.express = express

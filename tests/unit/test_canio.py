@@ -108,3 +108,60 @@ def test_two_groups_on_one_port_do_not_mix(mcast):
         io_a.close()
         for x in (a, b, tx):
             x.shutdown()
+
+
+def test_one_receive_loop_serves_several_buses_and_reopens_a_failed_one(mcast):
+    """ReceiveLoop: two udp_multicast buses in one thread; frames of both are dispatched, in
+    that thread; a bus whose socket fails is closed, reopened with backoff and received again."""
+    import threading
+
+    from gatewayd.canbus import ReceiveLoop
+    group, port = mcast
+    other = group.rsplit(".", 1)[0] + f".{(int(group.rsplit('.', 1)[1]) % 254) + 1}"
+    runners = [BusRunner("can0", lambda: _bus(group, port), own_loop=False),
+               BusRunner("can1", lambda: _bus(other, port), own_loop=False)]
+    got: list[tuple[str, int, str]] = []
+    for r in runners:
+        r.register(0x181, lambda f, n=r.name: got.append((n, f.data[0], threading.current_thread().name)))
+        r.open()
+    loop = ReceiveLoop(runners)
+    loop.start()
+    tx = [_bus(group, port), _bus(other, port)]
+    try:
+        for k in range(5):
+            for b in tx:
+                b.send(can.Message(arbitration_id=0x181, data=[k], is_extended_id=False))
+        wait_until(lambda: len(got) == 10, "10 frames from two buses", 5.0)
+        assert sorted((n, k) for n, k, _ in got) == sorted((n, k) for n in ("can0", "can1") for k in range(5))
+        assert {t for _, _, t in got} == {"gatewayd-rx"}
+        # break can1's receive socket under the loop: a bus failure, then a reopen
+        os.close(runners[1].io.fileno())
+        wait_until(lambda: runners[1].reconnects >= 1 and runners[1].state == "up", "can1 reopened", 5.0)
+        assert runners[1].bus_errors >= 1 and runners[0].reconnects == 0
+        got.clear()
+        tx[1].send(can.Message(arbitration_id=0x181, data=[9], is_extended_id=False))
+        tx[0].send(can.Message(arbitration_id=0x181, data=[8], is_extended_id=False))
+        wait_until(lambda: len(got) == 2, "both buses received after the reopen", 5.0)
+        assert sorted((n, k) for n, k, _ in got) == [("can0", 8), ("can1", 9)]
+    finally:
+        loop.stop()
+        for r in runners:
+            r.stop()
+        for b in tx:
+            b.shutdown()
+
+
+def test_frames_of_several_buses_are_dispatched_in_receive_time_order():
+    """Batches drained bus by bus are handed on merged by timestamp (equal stamps included)."""
+    from gatewayd.canbus import ReceiveLoop
+    a, b = BusRunner("can0", lambda: None, own_loop=False), BusRunner("can1", lambda: None, own_loop=False)
+    seen: list[tuple[str, int]] = []
+    for r in (a, b):
+        for i in (0x80, 0x181, 0x182):
+            r.register(i, lambda f, n=r.name: seen.append((n, f.arbitration_id)))
+    fa = [Frame(0x80, b"", 1.0), Frame(0x181, b"", 1.0), Frame(0x80, b"", 2.0), Frame(0x181, b"", 2.0)]
+    fb = [Frame(0x182, b"", 1.5), Frame(0x182, b"", 2.5)]
+    ReceiveLoop._dispatch_in_time_order([(a, fa), (b, fb)])
+    assert seen == [("can0", 0x80), ("can0", 0x181), ("can1", 0x182), ("can0", 0x80), ("can0", 0x181),
+                    ("can1", 0x182)]
+    assert a.frames == 4 and b.frames == 2

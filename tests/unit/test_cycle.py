@@ -41,6 +41,39 @@ def test_next_sync_fires_incomplete_cycle():
     assert fired == [(0.0001, False)] and trig.late_syncs == 1
 
 
+def test_inputs_of_another_bus_ahead_of_the_sync_are_not_a_missed_cycle():
+    # two buses, SYNC on the first: the second bus's thread hands on its TPDOs (bits 1, 2) of the
+    # round before the first bus's thread has processed that round's SYNC
+    trig, fired = make()
+    for k in range(5):
+        t = k * 1e-3
+        trig.mark(1, t + 1e-5)
+        trig.mark(2, t + 2e-5)
+        trig.sync(t)
+        trig.mark(0, t + 3e-5)
+    assert fired == [(k * 1e-3 + 3e-5, True) for k in range(5)]
+    assert trig.missed == 0 and trig.late_syncs == 0
+    # inputs received BEFORE the SYNC (late ones of the previous round, after its deadline
+    # fired) are not this round's: the SYNC fires them as missed
+    trig.sync(0.008)
+    trig.mark(0, 0.0081)
+    trig.poll(0.008 + 0.00091)                # deadline: fired missed with input 0 only
+    assert fired[-1] == (0.0081, False)
+    trig.mark(1, 0.00892)
+    trig.mark(2, 0.00893)                     # late inputs of the 0.008 round
+    trig.sync(0.009)
+    assert fired[-1] == (0.00893, False) and trig.late_syncs == 1
+    trig.mark(0, 0.00901)
+    trig.mark(1, 0.00902)
+    trig.mark(2, 0.00903)
+    assert fired[-1] == (0.00903, True)
+    # a cycle the SYNC opened and that is still incomplete at the next SYNC is still missed
+    trig.sync(0.010)
+    trig.mark(1, 0.01001)
+    trig.sync(0.011)
+    assert fired[-1] == (0.01001, False) and trig.late_syncs == 2
+
+
 def test_idle_cycles_when_silent():
     trig, fired = make()
     for k in range(1, 101):
