@@ -30,6 +30,9 @@ def _zenoh_opts(sub: bool = False) -> argparse.ArgumentParser:
                    help="Zenoh listen endpoint (repeatable); overrides the config")
     g.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh connect endpoint (repeatable); overrides the config")
+    g.add_argument("--zenoh-config", metavar="FILE",
+                   help="sim, echo: this tool's own Zenoh JSON5 (its TLS identity, mode and "
+                        "endpoints) instead of the daemon's settings, e.g. config/zenoh-operator.json5")
     p.add_argument("--bus", action="append", metavar="NAME=IFACE[:CHANNEL]",
                    help="override a configured bus, e.g. can0=socketcan:vcan0 or "
                         "can0=udp_multicast:239.74.163.2")
@@ -162,18 +165,30 @@ def _truth_publisher(session, settings):
     return TruthPublisher(session, settings)
 
 
+def _tool_zenoh(args, zs, config_dir: str, role: str):
+    """The Zenoh config of a tool: its own ``--zenoh-config`` file, else derived from the
+    daemon's settings (it connects to the daemon's listen endpoints)."""
+    from .zenohio import build_config, tool_config
+    try:
+        if getattr(args, "zenoh_config", None):
+            return tool_config(args.zenoh_config, listen=args.listen, connect=args.connect)
+        return build_config(zs, listen=args.listen, connect=args.connect, config_dir=config_dir, role=role)
+    except ValueError as e:
+        print(f"gatewayd: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def cmd_sim(args) -> int:
     import zenoh
 
     from .runtime import default_bus_factory
     from .sim import Simulator
-    from .zenohio import build_config, close_session
+    from .zenohio import close_session
     s = _load_or_exit(args.config, args.bus)
     if s.sim is None:
         print(f"{s.path}:1: no `sim` section: nothing to emulate")
         return 2
-    session = zenoh.open(build_config(s.zenoh, listen=args.listen, connect=args.connect,
-                                      config_dir=s.config_dir, role="sim"))
+    session = zenoh.open(_tool_zenoh(args, s.zenoh, s.config_dir, "sim"))
     truth = _truth_publisher(session, s)
     sim = Simulator(s, default_bus_factory, on_step=truth.on_step)
     stop = _StopOn(args.duration)
@@ -300,8 +315,11 @@ def cmd_echo(args) -> int:
     from . import codec
     from .settings import ZenohSettings
     from .zenohio import build_config, close_session
-    session = zenoh.open(build_config(ZenohSettings(), listen=None, connect=args.connect or
-                                      (args.listen or ["tcp/127.0.0.1:7447"]), role="client"))
+    if getattr(args, "zenoh_config", None):
+        session = zenoh.open(_tool_zenoh(args, ZenohSettings(), ".", "client"))
+    else:
+        session = zenoh.open(build_config(ZenohSettings(), listen=None, connect=args.connect or
+                                          (args.listen or ["tcp/127.0.0.1:7447"]), role="client"))
     sub = session.declare_subscriber(args.keyexpr, zenoh.handlers.FifoChannel(4096))
     stop = _StopOn(args.duration)
     n = 0

@@ -80,9 +80,31 @@ class Daemon:
     # -- session ---------------------------------------------------------------------------
     def _open_session(self, s: Settings):
         import zenoh
-        from .zenohio import build_config
-        return zenoh.open(build_config(s.zenoh, listen=self.listen, connect=self.connect,
-                                       config_dir=s.config_dir))
+        from .zenohio import build_config, lease_s
+        cfg = build_config(s.zenoh, listen=self.listen, connect=self.connect, config_dir=s.config_dir)
+        self._lease_s = lease_s(cfg)
+        return zenoh.open(cfg)
+
+    def _prefix_free(self, s: Settings) -> bool:
+        """No other daemon publishes under this prefix (two would interleave their streams).
+        A live one refuses the start at once; a token left by a daemon that died is waited out
+        (it lasts one Zenoh lease), within the unit's start time-out."""
+        from .zenohio import prefix_in_use
+        state = prefix_in_use(self.session, s.prefix)
+        deadline = time.monotonic() + self._lease_s + 2.0
+        if state == "lingering":
+            log.warning("%s/alive is held by a daemon that does not answer (it died?): waiting up "
+                        "to %.0f s for its Zenoh lease to expire", s.prefix, self._lease_s + 2.0)
+        while state == "lingering" and time.monotonic() < deadline and not self._stop.is_set():
+            time.sleep(0.5)
+            state = prefix_in_use(self.session, s.prefix)
+        if state is None:
+            return True
+        print(f"{self.path}: another gatewayd already publishes under {s.prefix!r} "
+              f"({'it answers ' + s.prefix + '/meta' if state == 'live' else 'its token did not expire'});"
+              f" not starting a second one (give this robot another `robot:` name or "
+              f"`publish.prefix`)", flush=True)
+        return False
 
     def _make_runtime(self, s: Settings, session) -> Runtime:
         rt = Runtime(s, session=session)
@@ -107,7 +129,15 @@ class Daemon:
         _apply_runtime_settings(settings)
         if self.record:
             self.recorder = Recorder(self.record)
-        self.session = self._open_session(settings)
+        try:
+            self.session = self._open_session(settings)
+        except ValueError as e:                    # e.g. an endpoint the JSON5 profile forbids
+            print(f"{self.path}: {e}", flush=True)
+            return 2
+        if not self._prefix_free(settings):
+            from .zenohio import close_session
+            close_session(self.session)
+            return 2
         try:
             self.runtime = self._make_runtime(settings, self.session)
         except ConfigError as e:                   # a plugin could not be built: FILE:LINE

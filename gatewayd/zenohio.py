@@ -52,14 +52,55 @@ def build_config(zs: ZenohSettings | None = None, *, listen: list[str] | None = 
             con = _endpoints(cfg, "connect") if zs.config_file else []
     else:
         con = connect if connect is not None else list(daemon_listen) + list(zs.connect or [])
-        lst = ["tcp/127.0.0.1:0"] if role == "sim" and mode == "peer" else []
+        # the simulator listens on an ephemeral loopback port (gossip lets subscribers reach its
+        # truth streams directly); not under a JSON5 profile, whose links may be TLS only
+        lst = ["tcp/127.0.0.1:0"] if role == "sim" and mode == "peer" and not zs.config_file else []
     cfg.insert_json5("listen/endpoints", json.dumps(lst))
     cfg.insert_json5("connect/endpoints", json.dumps(con))
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(zs.multicast_scouting)))
     if role != "daemon":
         # tools start before or after the daemon: keep retrying the connection
         cfg.insert_json5("connect/timeout_ms", "-1" if mode == "peer" else "0")
+    if zs.config_file:
+        check_protocols(cfg, str(zs.config_file))
     return cfg
+
+
+def tool_config(path: str, *, listen: list[str] | None = None,
+                connect: list[str] | None = None) -> zenoh.Config:
+    """A tool's own Zenoh identity (``--zenoh-config FILE``: sim, echo): the JSON5 file as it is
+    — its mode, endpoints, TLS certificate and key — with only ``--listen/--connect`` applied.
+    The secure profile gives the simulator and each operator a file of their own
+    (config/zenoh-sim.json5, config/zenoh-operator.json5), so that the daemon's access control
+    tells them apart by certificate."""
+    p = Path(os.path.expandvars(path))
+    try:
+        cfg = zenoh.Config.from_file(str(p))
+    except Exception as e:
+        raise ValueError(f"{p}: not a Zenoh JSON5 configuration: {e}") from None
+    if listen is not None:
+        cfg.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect is not None:
+        cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    check_protocols(cfg, str(p))
+    return cfg
+
+
+def check_protocols(cfg: zenoh.Config, source: str) -> None:
+    """Refuse endpoints of a protocol the file's ``transport/link/protocols`` does not allow (a
+    plain-TCP listener beside a TLS-only profile is the hole the secure profile closes)."""
+    try:
+        allowed = json.loads(cfg.get_json("transport/link/protocols"))
+    except Exception:
+        allowed = None
+    if not allowed:
+        return
+    for which in ("listen", "connect"):
+        for ep in _endpoints(cfg, which):
+            proto = ep.split("/", 1)[0]
+            if proto not in allowed:
+                raise ValueError(f"{source}: {which} endpoint {ep!r} uses {proto}, but "
+                                 f"transport.link.protocols allows only {', '.join(allowed)}")
 
 
 def _endpoints(cfg: zenoh.Config, which: str) -> list[str]:
@@ -68,7 +109,11 @@ def _endpoints(cfg: zenoh.Config, which: str) -> list[str]:
     except Exception:
         return []
     if isinstance(v, dict):          # per-mode form {"peer": [...], "router": [...]}
-        v = v.get("peer") or next(iter(v.values()), [])
+        try:
+            mode = json.loads(cfg.get_json("mode")) or "peer"
+        except Exception:
+            mode = "peer"
+        v = v.get(mode, [])                # (no entry: that mode has none, e.g. client listen)
     return list(v or [])
 
 
@@ -113,6 +158,32 @@ class Streams:
             except Exception:
                 pass
         self._pubs.clear()
+
+
+def prefix_in_use(session: zenoh.Session, prefix: str, *, timeout: float = 1.0) -> str | None:
+    """Whether another daemon publishes under ``prefix``: "live" (its ``alive`` token is there
+    and its ``meta`` answers), "lingering" (a token but no answer: a daemon that died without
+    closing its session, whose token lasts until its Zenoh lease expires), or None."""
+    try:
+        tokens = list(session.liveliness().get(f"{prefix}/alive", timeout=timeout))
+    except Exception as e:
+        log.debug("liveliness query %s/alive: %s", prefix, e)
+        return None
+    if not any(getattr(r, "ok", None) is not None for r in tokens):
+        return None
+    try:
+        replies = list(session.get(f"{prefix}/meta", timeout=timeout))
+    except Exception:
+        replies = []
+    return "live" if any(getattr(r, "ok", None) is not None for r in replies) else "lingering"
+
+
+def lease_s(cfg: zenoh.Config) -> float:
+    """The session's Zenoh lease (``transport/link/tx/lease``, default 10 s), in s."""
+    try:
+        return float(json.loads(cfg.get_json("transport/link/tx/lease"))) / 1000.0
+    except Exception:
+        return 10.0
 
 
 class MetaServer:

@@ -36,7 +36,22 @@ def test_json5_file_is_the_base_and_keys_override(tmp_path):
     assert ep(c, "connect") == ["tcp/127.0.0.1:7447"] and ep(c, "listen") == ["tcp/127.0.0.1:0"]
 
 
-def test_shipped_remote_example_parses():
+def test_shipped_secure_profiles_parse():
     import zenoh
     from conftest import CONFIG
-    zenoh.Config.from_file(str(CONFIG / "zenoh-remote.json5"))
+    from gatewayd.zenohio import check_protocols
+    for name in ("zenoh-remote.json5", "zenoh-operator.json5", "zenoh-sim.json5"):
+        cfg = zenoh.Config.from_file(str(CONFIG / name))
+        check_protocols(cfg, name)                       # TLS-only files with TLS endpoints only
+
+
+def test_a_tool_profile_with_a_forbidden_endpoint_is_refused():
+    import pytest
+    from conftest import CONFIG
+    from gatewayd.zenohio import tool_config
+    cfg = tool_config(str(CONFIG / "zenoh-operator.json5"), connect=["tls/localhost:7448"])
+    assert "tls/localhost:7448" in cfg.get_json("connect/endpoints")
+    with pytest.raises(ValueError, match="uses tcp, but transport.link.protocols allows only tls"):
+        tool_config(str(CONFIG / "zenoh-operator.json5"), connect=["tcp/127.0.0.1:7447"])
+    with pytest.raises(ValueError, match="not a Zenoh JSON5"):
+        tool_config(str(CONFIG / "arm7.yaml"))
