@@ -25,6 +25,8 @@ sources:
     configure: false            # true: gatewayd sets the drives up over SDO/NMT at start
                                 # (motor data check, TPDO remap, 0x1017, NMT start; docs/canopen.md)
     heartbeat_producer_ms: 100  # configure: 0x1017 written to every drive
+    limits_urdf: package:robots/arm7.urdf   # a position step faster than the URDF's velocity
+                                            # limit allows is implausible: joint invalid that cycle
     nodes:
       # EPOS4: TPDO1 = position (i32) + current 0x30D1:02 (i32, mA) on every SYNC;
       #        TPDO2 = statusword + mode, on change (type 255)

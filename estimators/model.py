@@ -3,39 +3,20 @@
 ``load_model(spec, config_dir)`` is the one place a model spec from a config becomes a
 ``pin.Model``; every estimator that needs rigid-body dynamics calls it.
 
-Spec forms:
-
-- ``package:robots/arm7.urdf`` (also ``package://robots/arm7.urdf``): a file shipped in the
-  ``gatewayd.setups`` package (the ``config/`` directory), found with ``importlib.resources``;
-- an absolute path;
-- a relative path, resolved against ``config_dir`` (the directory of the config file).
+Spec forms: those of every file a config names (``gatewayd.resources``: ``package:…``, an
+absolute path, or a path relative to the config's directory).
 
 ``build_serial_arm`` builds a 7-DOF revolute arm in code, for tests and benchmarks that must not
 depend on a URDF.
 """
 from __future__ import annotations
 
-import importlib.resources
 import os
-from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
-PACKAGE_PREFIX = "package:"
-SETUPS_PACKAGE = "gatewayd.setups"
-
-
-def resolve_model_path(spec: str, config_dir: str | os.PathLike[str] | None = None) -> Path:
-    """Turn a config's model spec into a filesystem path (it is not checked to exist)."""
-    if spec.startswith(PACKAGE_PREFIX):
-        rel = spec[len(PACKAGE_PREFIX):].lstrip("/")
-        resource = importlib.resources.files(SETUPS_PACKAGE).joinpath(rel)
-        return Path(str(resource))
-    path = Path(spec).expanduser()
-    if not path.is_absolute() and config_dir is not None:
-        path = Path(config_dir) / path
-    return path
+from gatewayd.resources import resolve as resolve_model_path  # (one home for file specs)
 
 
 def load_model(spec: str, config_dir: str | os.PathLike[str] | None = None) -> pin.Model:

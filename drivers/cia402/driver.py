@@ -22,6 +22,8 @@ from typing import Any, Sequence
 import can
 import numpy as np
 
+from gatewayd.errors import LocatedError
+from gatewayd.resources import urdf_velocity_limits
 from gatewayd.units import drive_scales
 
 from ..base import Arrived, Driver, DriverContext, SignalSpec
@@ -35,13 +37,15 @@ from .frames import (
 log = logging.getLogger("gatewayd.cia402")
 
 JOINT_FIELDS = ("q", "dq", "tau", "current")
+#: a position step is implausible beyond this many times what the velocity limit allows
+PLAUSIBLE_MARGIN = 1.5
 
 
 class _Node:
     """Supervision state of one drive."""
 
     __slots__ = ("name", "node_id", "hb_state", "hb_t", "statusword", "emcy_code", "emcy_register",
-                 "emcy_data", "emcy_t", "emcy_count", "hb_lost", "_hb_was_ok")
+                 "emcy_data", "emcy_t", "emcy_count", "hb_lost", "implausible", "_hb_was_ok")
 
     def __init__(self, name: str, node_id: int):
         self.name, self.node_id = name, node_id
@@ -54,6 +58,7 @@ class _Node:
         self.emcy_t = -math.inf
         self.emcy_count = 0
         self.hb_lost = 0
+        self.implausible = 0
         self._hb_was_ok = False
 
 
@@ -131,6 +136,13 @@ class Cia402Driver(Driver):
         self._sync_prev_l = [0] * n
         self._stamp = np.full(n, -np.inf)
         self._ok = np.zeros(n, bool)
+        # plausibility (CAN has no freshness or origin field): a position step larger than the
+        # joint's velocity limit allows over the time since its previous sample, with margin
+        # PLAUSIBLE_MARGIN and two counts of quantization, marks the joint invalid for that cycle
+        self.v_max = _velocity_limits(p, ctx.config_dir)
+        self._step_tol = [2.0 * abs(k) for k in self.k_pos.tolist()]
+        self._bad = [False] * n
+        self.implausible = 0
         # start-up over SDO/NMT (configure: true), created in bind() on the source's bus
         self.setup = None
         self._setup_thread: threading.Thread | None = None
@@ -293,15 +305,22 @@ class Cia402Driver(Driver):
             np.multiply(vel_raw, self.k_vel, out=self._vel)
         qs = q.tolist()
         d, t_prev, q_prev, s_prev = self._dq_l, self._t_prev_l, self._q_prev_l, self._sync_prev_l
+        v_max, tol, bad = self.v_max, self._step_tol, self._bad
         T = self.sync_period_s
         for j, sl in enumerate(self._first_slot):
             t = stamp[j]
             if t > t_prev[j]:
+                bad[j] = False
                 if t_prev[j] > -math.inf:
                     n_sync = slot_sync[sl] - s_prev[j]
                     dt = n_sync * T if n_sync > 0 else t - t_prev[j]
                     if dt > 0:
-                        d[j] = (qs[j] - q_prev[j]) / dt
+                        step = qs[j] - q_prev[j]
+                        d[j] = step / dt
+                        if abs(step) > PLAUSIBLE_MARGIN * v_max[j] * dt + tol[j]:
+                            bad[j] = True                # faster than the joint can move
+                            self.implausible += 1
+                            self.nodes[j].implausible += 1
                 else:
                     d[j] = 0.0
                 t_prev[j], q_prev[j], s_prev[j] = t, qs[j], slot_sync[sl]
@@ -317,7 +336,7 @@ class Cia402Driver(Driver):
             np.copyto(tau, np.where(self.has_cur, cur * self.k_i2t, tq_raw * self.k_tq))
         blk_stamp[:] = stamp
         self._stamp[:] = stamp
-        blk_ok[:] = [self._hb_ok(nd, now) for nd in self.nodes]
+        blk_ok[:] = [self._hb_ok(nd, now) and not b for nd, b in zip(self.nodes, bad)]
 
     def _hb_ok(self, nd: _Node, now: float) -> bool:
         if self.hb_timeout_s is None:
@@ -349,6 +368,8 @@ class Cia402Driver(Driver):
                                 f"NMT {HB_STATE_NAMES.get(nd.hb_state, hex(nd.hb_state))}")
             if drive_state in ("fault", "fault_reaction_active"):
                 problems.append("drive fault")
+            if self._bad[j]:
+                problems.append("implausible position step")
             rep = self.setup.reports[nd.node_id] if self.setup is not None else None
             state = "error" if problems else \
                 "degraded" if rep is not None and (rep.failed or rep.degraded) else "ok"
@@ -360,7 +381,7 @@ class Cia402Driver(Driver):
                 "heartbeat_age_s": now - nd.hb_t if math.isfinite(nd.hb_t) else None,
                 "statusword": sw, "drive_state": drive_state,
                 "frames": sum(self.slot_frames[s] for s in range(len(self.layouts)) if self.slot_node[s] == j),
-                "heartbeat_lost": nd.hb_lost,
+                "heartbeat_lost": nd.hb_lost, "implausible": nd.implausible,
             }
             if rep is not None:
                 entry.update(rep.health())
@@ -374,11 +395,23 @@ class Cia402Driver(Driver):
             nodes[nd.name] = entry
         return {"state": worst, "nodes": nodes,
                 "counters": {"frames": sum(self.slot_frames), "malformed": self.malformed,
-                             "emcy": self.emcy_frames,
+                             "emcy": self.emcy_frames, "implausible": self.implausible,
                              "heartbeat_lost": sum(nd.hb_lost for nd in self.nodes)}}
 
     def frame_count(self) -> int:
         return sum(self.slot_frames)
+
+
+def _velocity_limits(p: Cia402Params, config_dir: str) -> list[float]:
+    """Per node: max_velocity, else the limits_urdf's limit of the joint of that name, else ∞."""
+    urdf: dict[str, float] = {}
+    if p.limits_urdf is not None:
+        try:
+            urdf = urdf_velocity_limits(p.limits_urdf, config_dir)
+        except (OSError, ValueError) as e:
+            raise LocatedError(("limits_urdf",), str(e)) from None
+    return [nd.max_velocity if nd.max_velocity is not None else urdf.get(nd.name, math.inf)
+            for nd in p.nodes]
 
 
 def _scales(nd: NodeParams, **motor: Any):

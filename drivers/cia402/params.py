@@ -47,6 +47,9 @@ class NodeParams(BaseModel):
     tpdos: list[TpdoParams] | None = None
     trust_device: bool = Field(False, description="configure: use the motor data read from the "
                                                   "drive when it differs from this config by > 1 %")
+    max_velocity: float | None = Field(None, gt=0, description="rad/s at the joint: a position step "
+                                       "faster than this is implausible (default: the source's "
+                                       "limits_urdf velocity limit of the joint of this name)")
 
     def effective_tpdos(self) -> list[TpdoParams]:
         if self.tpdos is not None:
@@ -94,6 +97,9 @@ class Cia402Params(BaseModel):
                                                           "(null: left as it is)")
     sdo_timeout_ms: float = Field(100.0, gt=0, le=5000, description="configure: per SDO request")
     setup_timeout_s: float = Field(5.0, gt=0, le=120, description="configure: whole start-up")
+    limits_urdf: str | None = Field(None, description="URDF (package:…, or a path relative to the "
+                                    "config) whose joint velocity limits bound a plausible position "
+                                    "step per sample, for nodes without max_velocity")
     nodes: list[NodeParams] = Field(min_length=1)
 
     @model_validator(mode="after")

@@ -24,17 +24,17 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from importlib import resources
 from typing import Any
 
 import cantools
 from cantools.database.can import Message, Signal
 
+import gatewayd.resources as resources
+
 ROLE_ATTRIBUTE = "SignalRole"
 ROLES = ("Data", "Counter", "Checksum", "Status")
 CHECKSUM_ATTRIBUTE = "ChecksumAlgorithm"
 CHECKSUM_ALGORITHMS = ("None", "CRC8_SAE_J1850", "XOR8")
-PACKAGE_PREFIX = "package:"
 
 
 # -- checksums ------------------------------------------------------------------------------
@@ -78,12 +78,9 @@ _CACHE: dict[tuple, cantools.database.can.Database] = {}
 
 def resolve_dbc(spec: str, config_dir: str) -> str:
     """``package:NAME`` (a DBC shipped in gatewayd.setups) or a path, relative to ``config_dir``."""
-    if spec.startswith(PACKAGE_PREFIX):
+    if resources.is_packaged(spec):
         return spec
-    path = os.path.expanduser(spec)
-    if not os.path.isabs(path):
-        path = os.path.join(config_dir, path)
-    return os.path.normpath(path)
+    return os.path.normpath(resources.resolve(spec, config_dir))
 
 
 def load_dbc(spec: str, config_dir: str = ".") -> cantools.database.can.Database:
@@ -92,12 +89,12 @@ def load_dbc(spec: str, config_dir: str = ".") -> cantools.database.can.Database
     Raises OSError (missing file) or ValueError (not a valid DBC), with the reason.
     """
     where = resolve_dbc(spec, config_dir)
-    packaged = where.startswith(PACKAGE_PREFIX)
+    packaged = resources.is_packaged(where)
     if packaged:
-        name = where[len(PACKAGE_PREFIX):]
-        res = resources.files("gatewayd.setups").joinpath(name)
+        res = resources.resolve(where)
         if not res.is_file():
-            raise FileNotFoundError(f"no DBC {name!r} shipped in gatewayd.setups")
+            raise FileNotFoundError(f"no DBC {where[len(resources.PACKAGE_PREFIX):]!r} shipped in "
+                                    f"{resources.SETUPS_PACKAGE}")
         key: tuple = (where,)
     else:
         st = os.stat(where)

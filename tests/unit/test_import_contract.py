@@ -16,9 +16,10 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = {"gatewayd": ROOT / "gatewayd", "gatewayd.drivers": ROOT / "drivers",
             "gatewayd.estimators": ROOT / "estimators"}
-#: what a plugin may import of the core: errors, stream declarations, unit conversion, and the
-#: CAN frame vocabulary / batch I/O its emulator sends through
-PLUGIN_API = {"gatewayd.errors", "gatewayd.streams", "gatewayd.units", "gatewayd.canio"}
+#: what a plugin may import of the core: errors, stream declarations, unit conversion, the
+#: CAN frame vocabulary / batch I/O its emulator sends through, and file specs (package:, paths)
+PLUGIN_API = {"gatewayd.errors", "gatewayd.streams", "gatewayd.units", "gatewayd.canio",
+              "gatewayd.resources"}
 
 
 def _modules() -> dict[str, Path]:

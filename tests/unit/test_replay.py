@@ -108,3 +108,34 @@ def test_a_record_with_an_absurd_timestamp_is_a_bad_record(tmp_path, stamp):
     assert summary["bad_records"] == 1
     assert summary["sources"]["drives"]["heartbeat_lost"] == 0
     assert summary["records"] == len(lines) - 1
+
+
+def test_an_injected_position_jump_is_implausible_and_invalid(tmp_path):
+    """A TPDO whose position is further from the previous one than joint 1's URDF velocity
+    limit allows in one SYNC period (1 ms; 1e6 counts ≈ 9.6 rad at the joint) is counted as
+    implausible and that cycle's joints sample is invalid (joint 1's valid_mask bit clear); the
+    wrench estimators see it as invalid input. The next genuine frame (the step back) is
+    implausible too; then the joint is valid again."""
+    lines = (DATA / "arm7_short.log").read_text().splitlines()
+    i = [k for k, l in enumerate(lines) if " 181#" in l][150]
+    ts, bus, frame = lines[i].split(" ", 2)
+    data = frame.split("#", 1)[1].split()[0]
+    lines[i] = f"{ts} {bus} 181#40420F00{data[8:]} R"
+    log = tmp_path / "inject.log"
+    log.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out.jsonl"
+    r = subprocess.run([sys.executable, "-m", "gatewayd.cli", "replay", str(log), "-c",
+                        str(CONFIG / "arm7.yaml"), "--no-zenoh", "--out", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["sources"]["drives"]["implausible"] == 2
+    t_inj = float(ts.strip("()"))
+    samples = [json.loads(l) for l in out.read_text().splitlines()]
+    joints = [s for s in samples if s["key"] == "gatewayd/arm7/joints"]
+    at = [j for j in joints if abs(j["t"] - t_inj) < 2e-3]
+    bad = [j for j in at if not j["valid"] and not j["valid_mask"] & 1]
+    assert bad and all(abs(j["q"][0]) < 9 or not j["valid"] for j in joints), "the jump is never valid"
+    assert any(j["valid"] for j in joints if j["t"] > t_inj + 5e-3), "valid again afterwards"
+    kf = [s for s in samples if s["key"] == "gatewayd/arm7/wrench/kf" and abs(s["t"] - bad[0]["t"]) < 1e-9]
+    assert kf and not any(s["valid"] for s in kf)
