@@ -6,11 +6,11 @@ STAMP   = $(VENV)/.installed
 SETUP  ?= arm7
 DURATION ?=
 
-.PHONY: install demo test bench check-units clean
+.PHONY: install demo test fuzz bench check-units clean
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py estimators/_momentum.c
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[test]"
@@ -24,7 +24,14 @@ demo: $(STAMP)
 # always; on vcan0 when it exists).
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -rs
+	GATEWAYD_REQUIRE_KERNELS=1 $(BIN)/python -m pytest -q -rs
+
+# The fuzz suites of `make test` (tests/unit/test_fuzz_paths.py, test_fbg_frames.py), long:
+# FUZZ_EXAMPLES examples per suite (150 in make test).
+FUZZ_EXAMPLES ?= 5000
+fuzz: $(STAMP)
+	GATEWAYD_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) FBG_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) \
+	  $(BIN)/python -m pytest -q -rs tests/unit/test_fuzz_paths.py tests/unit/test_fbg_frames.py
 
 bench: $(STAMP)
 	$(BIN)/python bench/run_all.py

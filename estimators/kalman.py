@@ -27,12 +27,22 @@ Baselines with the same interface: ``MomentumObserverEstimator`` (``gmo``: De Lu
 generalized momentum observer, f̂ = (Jᵀ)⁺ r) and ``WeightedMomentumObserverEstimator``
 (``gmo_weighted``: the weighted pseudo-inverse of eq. 17).
 
+Compiled kernels. ``_advance`` of the three estimators runs in C (``estimators/_momentum.c``,
+module ``gatewayd.estimators._momentum``: one call per step instead of ≈ 40 small numpy calls)
+when the extension is built; the numpy code (``_advance_numpy``, ``_wrench``) is the reference
+it is tested against and the fallback where the C kernel declines a step (S or J W Jᵀ not
+numerically positive definite / ill-conditioned). ``est.kernel`` says which runs ("c" or
+"numpy"); ``GATEWAYD_PURE_PYTHON=1`` makes "numpy" every estimator's default
+(``DEFAULT_KERNEL``).
+
 Run ``python -m gatewayd.estimators.kalman`` for a micro-benchmark, ``bench/estimator_step.py``
 for the SPEC §6 figures (step times on simulated arm7 data, closed form vs expm).
 """
 from __future__ import annotations
 
 import math
+import os
+from abc import abstractmethod
 from typing import Annotated, Any, ClassVar, Union
 
 import numpy as np
@@ -43,6 +53,18 @@ from scipy.linalg.lapack import dposv as _dposv
 
 from .dynamics import MomentumEstimator, MomentumParams, MomentumTerms, per_ext, spd_solve  # noqa: F401 (re-export)
 from .friction import NonNegPerJoint, PosPerJoint, per_joint
+
+try:                                                   # the compiled kernels (estimators/_momentum.c)
+    from . import _momentum
+except ImportError:                                    # not built (no compiler): the numpy path only
+    _momentum = None
+
+# GATEWAYD_PURE_PYTHON=1 forces the numpy path. DEFAULT_KERNEL is the module-level switch: the
+# kernel ("c" or "numpy") that estimators start with (``est.kernel`` changes one estimator).
+PURE_PYTHON = os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0")
+DEFAULT_KERNEL = "numpy" if _momentum is None or PURE_PYTHON else "c"
+_kalman_advance = _momentum.kalman_advance if _momentum is not None else None
+_gmo_advance = _momentum.gmo_advance if _momentum is not None else None
 
 # numpy ufuncs of the hot paths, bound once (module globals are cheaper to load than np.<name>)
 _multiply, _add, _subtract, _copyto = np.multiply, np.add, np.subtract, np.copyto
@@ -268,6 +290,38 @@ def discretize_closed_form(JT: np.ndarray, Qc_p: np.ndarray, Qc_f: np.ndarray, T
 
 
 # ------------------------------------------------------------------------------------------------
+# Compiled kernel or numpy reference
+# ------------------------------------------------------------------------------------------------
+class _KernelChoice:
+    """``kernel``: which code runs ``_advance``, "c" (``_momentum``) or "numpy" (the reference).
+
+    Setting "c" binds the estimator's arrays into the argument tuple of the C call once (the
+    arrays never move, as for ``_hot``); "numpy" drops it. Initialised to ``DEFAULT_KERNEL``.
+    """
+
+    _c_args: tuple | None = None
+
+    @abstractmethod
+    def _kernel_args(self) -> tuple:
+        """The arguments of the estimator's C kernel after T (the arrays it reads and writes)."""
+
+    @property
+    def kernel(self) -> str:
+        return "numpy" if self._c_args is None else "c"
+
+    @kernel.setter
+    def kernel(self, value: str) -> None:
+        if value == "numpy":
+            self._c_args = None
+        elif value == "c":
+            if _momentum is None:
+                raise RuntimeError("the compiled kernels (gatewayd.estimators._momentum) are not built")
+            self._c_args = self._kernel_args()
+        else:
+            raise ValueError(f"kernel must be 'c' or 'numpy', got {value!r}")
+
+
+# ------------------------------------------------------------------------------------------------
 # Kalman filter
 # ------------------------------------------------------------------------------------------------
 class KalmanParams(MomentumParams):
@@ -285,7 +339,7 @@ class KalmanParams(MomentumParams):
     P0_f: PosPerExt = [100.0, 100.0, 100.0, 4.0, 4.0, 4.0]
 
 
-class KalmanWrenchEstimator(MomentumEstimator):
+class KalmanWrenchEstimator(_KernelChoice, MomentumEstimator):
     """Kalman filter on x = [p; f] (Wahrburg et al.); entry-point name ``kalman``.
 
     The step is written for the interpreter: at N = 7 every numpy/LAPACK call costs
@@ -299,6 +353,10 @@ class KalmanWrenchEstimator(MomentumEstimator):
     * correct: S = P⁻_pp + R_k and [Kᵀ | S⁻¹ν] = S⁻¹[C P⁻ | ν] in one LAPACK ``dposv`` on
       Fortran-ordered views of preallocated arrays (in place, no copies, no checks); K is then
       a C-contiguous view of the solution, so K C P⁻ and K ν are plain products.
+
+    With ``kernel == "c"`` the same step is one call of ``_momentum.kalman_advance``, which
+    leaves A_k, Q_k (in ``discretize``), Q_c,p, R_k, ν, K and S⁻¹ν where this code does; where
+    S is not numerically positive definite it declines and this code (LU fallback) runs.
     """
 
     params_model: ClassVar[type[Any] | None] = KalmanParams
@@ -353,7 +411,16 @@ class KalmanWrenchEstimator(MomentumEstimator):
                      self.terms.p, self.R, self.S, self.nu, self.nu.dot, self._P_pp, self._P_top,
                      self._P_topT, self._PT, self._K, self._K.dot, self._Sinv_nu, self._S_F,
                      self.rhs, self._half)
+        disc._set_qf(self.Qc_f, 1.0)          # (Ω of Q_c,f, also for _JQJ when the C kernel runs)
         self._reset_state()
+        self.kernel = DEFAULT_KERNEL
+
+    def _kernel_args(self) -> tuple:
+        """The arguments of ``_momentum.kalman_advance`` after T (see its docstring)."""
+        terms, disc = self.terms, self.discretize
+        return (self.T0, self.wrench_rate, self.x, self.P, terms.p, self.u_prev, self.JT_prev,
+                self.sigma2_p_prev, terms.M, self.Qc_f, self.Q_qdot, self.qc_p, disc.A, disc.Q,
+                self.R, self.nu, self._K, self._Sinv_nu)
 
     def _reset_state(self) -> None:
         N = self.N
@@ -395,6 +462,17 @@ class KalmanWrenchEstimator(MomentumEstimator):
         self.P[N:, N:].flat[:: self.n_ext + 1] += c1 * self.Qc_f
 
     def _advance(self, T: float) -> dict[str, Any]:
+        c_args = self._c_args
+        if c_args is not None:
+            nis = _kalman_advance(T, *c_args)       # (16), (11), (10a), (11b), (13), correct, in C
+            if nis is not None:
+                self.nis = nis
+                return {"dt": T, "nis": nis}
+            # S not numerically positive definite (x, P untouched): the numpy step, LU fallback
+        return self._advance_numpy(T)
+
+    def _advance_numpy(self, T: float) -> dict[str, Any]:
+        """The reference step (and the fallback of the C kernel)."""
         (x, P, t1, xw, Tu, xm, xm_p, Ta, dx, sigma2_prev, qc_p, T0, u_prev, JT_prev, Qc_f,
          disc, AI_dot, P_dot, AT, PAT, XQ, p_meas, R, S, nu, nu_dot, P_pp, P_top, P_topT, PT, K,
          K_dot, Sinv_nu, S_F, rhs, half) = self._hot
@@ -475,7 +553,7 @@ def weighted_pinv_T(JT: np.ndarray, w: np.ndarray | None = None, rcond: float = 
     return np.linalg.pinv(JT * sw[:, None], rcond=rcond) * sw[None, :]
 
 
-class MomentumObserverEstimator(MomentumEstimator):
+class MomentumObserverEstimator(_KernelChoice, MomentumEstimator):
     """De Luca's generalized momentum observer with f̂ = (Jᵀ)⁺ r; entry-point name ``gmo``.
 
     Residual (discrete, zero-order hold like the Kalman prediction):
@@ -492,6 +570,10 @@ class MomentumObserverEstimator(MomentumEstimator):
 
     ``residual_var`` replaces it by diag(residual_var). The wrench covariance is Π Σ_r Πᵀ for
     the pseudo-inverse Π in use, so P_C follows from it exactly as for the Kalman filter.
+
+    With ``kernel == "c"`` a step is one call of ``_momentum.gmo_advance`` (residual, Σ_r, Π by
+    Cholesky with ``weighted_pinv_T``'s rcond test, f̂, P_f); where J W Jᵀ fails that test it
+    declines the wrench and ``_wrench`` (pinv fallback) runs.
     """
 
     params_model: ClassVar[type[Any] | None] = MomentumObserverParams
@@ -526,6 +608,14 @@ class MomentumObserverEstimator(MomentumEstimator):
         self._dp = np.zeros(N)
         self._w = np.zeros(N)
         self._reset_state()
+        self.kernel = DEFAULT_KERNEL
+
+    def _kernel_args(self) -> tuple:
+        """The arguments of ``_momentum.gmo_advance`` after T (see its docstring)."""
+        terms, given = self.terms, self._residual_var is not None
+        return (self.p_hat, terms.p, self.u_prev, self.K_O, self.r, self.f, self.P_f,
+                self._residual_var if given else self.Sigma_r, terms.JT, terms.M, self.Q_qdot,
+                self._KKF, self._F_diag, self.sigma2_p, self.rcond, self.weighted, given)
 
     def _reset_state(self) -> None:
         self.p_hat[:] = 0.0
@@ -544,6 +634,15 @@ class MomentumObserverEstimator(MomentumEstimator):
         self._wrench()
 
     def _advance(self, T: float) -> dict[str, Any]:
+        c_args = self._c_args
+        if c_args is None:
+            return self._advance_numpy(T)
+        if not _gmo_advance(T, *c_args):             # residual, Σ_r, Π (17), f̂, P_f, in C
+            self._wrench()                           # J W Jᵀ singular/ill-conditioned: pinv fallback
+        return {"dt": T}
+
+    def _advance_numpy(self, T: float) -> dict[str, Any]:
+        """The reference step."""
         dp = self._dp
         np.add(self.u_prev, self.r, out=dp)
         dp *= T

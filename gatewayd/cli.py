@@ -68,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("keyexpr")
     p.add_argument("-n", "--count", type=int, default=None, help="stop after N samples")
     p.add_argument("--duration", type=float, default=None, metavar="S")
+    p.add_argument("--verify", action="store_true",
+                   help="print only samples whose provenance attachment names the daemon that "
+                        "answers <prefix>/meta (others are counted on stderr)")
 
     p = sub.add_parser("replay", parents=[z], help="feed a CAN log (candump/.asc/.blf) through the drivers")
     p.add_argument("log")
@@ -321,6 +324,7 @@ def cmd_echo(args) -> int:
         session = zenoh.open(build_config(ZenohSettings(), listen=None, connect=args.connect or
                                           (args.listen or ["tcp/127.0.0.1:7447"]), role="client"))
     sub = session.declare_subscriber(args.keyexpr, zenoh.handlers.FifoChannel(4096))
+    verifier = _SourceCheck(session)
     stop = _StopOn(args.duration)
     n = 0
     out = sys.stdout
@@ -332,12 +336,16 @@ def cmd_echo(args) -> int:
                     break
                 continue
             key = str(sample.key_expr)
+            source = codec.provenance_of(sample.attachment)
+            if args.verify and source != verifier.daemon_of(key):
+                verifier.foreign(key, source)
+                continue
             try:
                 body = codec.decode(sample.encoding, sample.payload.to_bytes())
             except codec.DecodeError as e:
                 body = {"error": str(e), "encoding": str(sample.encoding)}
-            out.write(codec.encode_json({"key": key, **(body if isinstance(body, dict) else {"value": body})})
-                      .decode() + "\n")
+            out.write(codec.encode_json({"key": key, **(body if isinstance(body, dict) else {"value": body}),
+                                         "source": source}).decode() + "\n")
             out.flush()
             n += 1
     except BrokenPipeError:
@@ -346,6 +354,39 @@ def cmd_echo(args) -> int:
         sub.undeclare()
         close_session(session)
     return 0
+
+
+class _SourceCheck:
+    """``echo --verify``: the Zenoh id of the daemon behind each ``gatewayd/<robot>`` prefix,
+    from its ``meta`` reply (asked once per prefix; samples seen before it answers are dropped)."""
+
+    def __init__(self, session):
+        self.session = session
+        self.zid: dict[str, str | None] = {}
+        self.dropped = 0
+
+    def daemon_of(self, key: str) -> str | None:
+        prefix = "/".join(key.split("/")[:2])
+        if prefix not in self.zid:
+            from . import codec
+            zid = None
+            for reply in self.session.get(f"{prefix}/meta", timeout=1.0):
+                if reply.ok is not None:
+                    try:
+                        zid = codec.decode(reply.ok.encoding, reply.ok.payload.to_bytes()).get("zid")
+                    except Exception:
+                        zid = None
+            self.zid[prefix] = zid
+            if zid is None:
+                print(f"gatewayd echo: no meta from {prefix}: its samples cannot be verified",
+                      file=sys.stderr)
+        return self.zid[prefix] or "?"
+
+    def foreign(self, key: str, source: str | None) -> None:
+        self.dropped += 1
+        if self.dropped == 1 or self.dropped % 100 == 0:
+            print(f"gatewayd echo: {self.dropped} sample(s) not from the daemon dropped (last: {key} "
+                  f"from {source or 'a publisher without provenance'})", file=sys.stderr, flush=True)
 
 
 def cmd_replay(args) -> int:

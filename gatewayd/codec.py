@@ -56,6 +56,7 @@ __all__ = [
     "decode_contact",
     "WRENCH_STAMPED_TYPE_HASH", "TYPE_HASH_NOT_SUPPORTED", "WRENCH_STAMPED_DDS_TYPE",
     "wrench_stamped_cdr", "decode_wrench_stamped_cdr", "rmw_zenoh_attachment",
+    "PROVENANCE_MAGIC", "provenance_attachment", "provenance_of", "zid_hex",
     "decode_rmw_zenoh_attachment", "rmw_zenoh_key",
 ]
 
@@ -788,6 +789,37 @@ def decode_rmw_zenoh_attachment(attachment) -> dict:
     if n != 16:
         raise DecodeError(f"rmw_zenoh attachment: gid length byte is {n}, expected 16")
     return {"seq": seq, "t": tns / _NS, "gid": gid}
+
+
+#: every sample of a gatewayd stream carries this attachment: b"gwd1" + the publishing daemon's
+#: 16-byte Zenoh id (the one its ``meta`` reply names as ``zid``). Attribution, not
+#: authentication: whoever can put on the key can copy it (the secure profile's access
+#: control is what keeps others from putting at all; docs/topics.md)
+PROVENANCE_MAGIC = b"gwd1"
+
+
+def provenance_attachment(zid: bytes) -> bytes:
+    """The attachment of the daemon with Zenoh id ``zid`` (16 bytes)."""
+    zid = bytes(zid)
+    if len(zid) != 16:
+        raise ValueError(f"a Zenoh id is 16 bytes, got {len(zid)}")
+    return PROVENANCE_MAGIC + zid
+
+
+def provenance_of(attachment) -> str | None:
+    """The publishing daemon's Zenoh id (hex, as ``meta`` gives it) of a sample's attachment,
+    None when the sample carries no gatewayd attachment."""
+    if attachment is None:
+        return None
+    b = bytes(_as_buffer(attachment))
+    if len(b) != 20 or not b.startswith(PROVENANCE_MAGIC):
+        return None
+    return zid_hex(b[4:])
+
+
+def zid_hex(zid: bytes) -> str:
+    """A Zenoh id as ``str(session.zid())`` prints it (little-endian hex, leading zeros off)."""
+    return format(int.from_bytes(bytes(zid), "little"), "x")
 
 
 def rmw_zenoh_key(domain_id: int, topic: str, type_hash: str = WRENCH_STAMPED_TYPE_HASH) -> str:

@@ -177,6 +177,8 @@ class Runtime:
         self._ros2_seq = 0
         self._gid = os.urandom(16)           # this publisher's GID in the rmw_zenoh attachment
         self.streams = None
+        self.zid: str | None = None          # the publishing session's Zenoh id (meta, provenance)
+        self._attachment: bytes | None = None
         self.meta_server = None
         self.token = None
         self.cycle_errors = 0
@@ -194,6 +196,8 @@ class Runtime:
         if self.live:
             sys.setswitchinterval(self.settings.runtime.gil_switch_interval_ms * 1e-3)
         if self.session is not None:
+            self.zid = codec.zid_hex(bytes(self.session.zid()))
+            self._attachment = codec.provenance_attachment(bytes(self.session.zid()))
             self.streams = Streams(self.session, self.prefix, express=self.settings.publish.express)
             for name, enc in self.encodings.items():
                 self.streams.declare(name, enc, realtime=name != "health")
@@ -405,7 +409,7 @@ class Runtime:
 
     def _put(self, name: str, payload: bytes) -> None:
         if self.streams is not None:
-            self.streams.put(name, payload)
+            self.streams.put(name, payload, self._attachment)     # provenance (codec)
         if self.sink is not None:
             self.sink(f"{self.prefix}/{name}", self.encodings[name], payload)
 
@@ -480,14 +484,14 @@ class Runtime:
         s = self.settings
         groups = {g.name: {"names": g.names, "fields": list(g.fields)} for g in self.state.groups.values()}
         return {
-            "version": __version__, "robot": s.robot, "prefix": self.prefix,
+            "version": __version__, "robot": s.robot, "prefix": self.prefix, "zid": self.zid,
             "description": s.description,
             "cycle": {"rate_hz": s.cycle.rate_hz, "deadline_ms": s.cycle.deadline_s * 1e3,
                       "inputs": self.cycle_input_names},
             "sources": [{"name": src.name, "driver": src.driver, "bus": Driver.bus_of(src.params)}
                         for src in s.sources],
             "estimators": [{"name": e.name, "type": st.type, "frame": e.frame,
-                            "convention": e.convention}
+                            "convention": e.convention, "kernel": getattr(e, "kernel", None)}
                            for e, st in zip(self.estimators, s.estimators)],
             "signals": groups,
             "streams": {f"{self.prefix}/{k}": v for k, v in self.encodings.items()},

@@ -189,3 +189,64 @@ def test_second_daemon_under_a_live_prefix_is_refused(tmp_path, mcast, zport, pr
     assert "another gatewayd already publishes under 'gatewayd/arm7'" in r.stdout
     assert time.monotonic() - t0 < 20          # a live daemon is refused at once, not waited for
     assert first.p.poll() is None, "the first daemon keeps running"
+
+
+def test_provenance_attributes_every_sample_to_its_daemon(tmp_path, mcast, zport, procs):
+    """Default (loopback) profile, where any local peer can put: every sample of the daemon
+    carries its Zenoh id (the one ``meta`` names); ``gatewayd echo --verify`` in another process
+    prints only those and counts the others, and plain ``echo`` shows each sample's source."""
+    import numpy as np
+
+    from gatewayd import codec
+    cfg = derived_config(tmp_path, bus=udp_bus(mcast), zenoh_port=zport,
+                         patch=lambda d: d.__setitem__("estimators", [d["estimators"][0]]))
+    run = procs("run", "-c", str(cfg))
+    wait_until(lambda: _listening(zport), "the daemon's listener", 30.0, info=lambda: run.output)
+    # the issue's reproduction: a peer with a listen endpoint of its own, connected to the daemon;
+    # subscribers that are peers learn it by gossip and take its samples directly
+    spoofer = zenoh.open(zenoh.Config.from_json5(json.dumps({
+        "mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{zport}"]},
+        "listen": {"endpoints": [f"tcp/127.0.0.1:{free_port()}"]},
+        "scouting": {"multicast": {"enabled": False}}})))
+    peer_json5 = tmp_path / "peer.json5"
+    peer_json5.write_text(json.dumps({"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{zport}"]},
+                                      "listen": {"endpoints": []},
+                                      "scouting": {"multicast": {"enabled": False}}}))
+    stop = threading.Event()
+
+    def spoof():
+        pub = spoofer.declare_publisher("gatewayd/arm7/wrench/kf",
+                                        encoding=zenoh.Encoding(codec.WrenchCodec().encoding))
+        k = 0
+        while not stop.is_set():
+            pub.put(codec.WrenchCodec("kf").binary(seq=k, t=time.time(), force=[SPOOF_N, 0, 0],
+                                                   torque=[0, 0, 0], cov=np.eye(6), valid=True))
+            k += 1
+            time.sleep(0.02)
+    th = threading.Thread(target=spoof, daemon=True)
+    th.start()
+    try:
+        def echo(*extra):
+            r = subprocess.run([sys.executable, "-m", "gatewayd.cli", "echo", "gatewayd/arm7/wrench/kf",
+                                "--zenoh-config", str(peer_json5), "--duration", "3", *extra],
+                               cwd=ROOT, capture_output=True, text=True, timeout=60)
+            assert r.returncode == 0, r.stderr
+            return [json.loads(line) for line in r.stdout.splitlines()], r.stderr
+        plain, _ = echo()
+        verified, err = echo("--verify")
+    finally:
+        stop.set()
+        th.join(2)
+        spoofer.close()
+    from conftest import Collector
+    col = Collector(zport, "gatewayd/arm7/health")
+    try:
+        zid = col.query("gatewayd/arm7/meta")["zid"]
+    finally:
+        col.session.close()
+    spoofed = [x for x in plain if x["force"][0] == SPOOF_N]
+    own = [x for x in plain if x["force"][0] != SPOOF_N]
+    assert spoofed and own, ("both publishers reach a plain subscriber on loopback", len(plain), plain[:2])
+    assert {x["source"] for x in own} == {zid} and all(x["source"] != zid for x in spoofed)
+    assert verified and all(x["source"] == zid and x["force"][0] != SPOOF_N for x in verified)
+    assert "not from the daemon dropped" in err

@@ -574,3 +574,19 @@ def test_wrench_stamped_cdr_against_rosbags():
     hash_rihs01 = getattr(ts, "hash_rihs01", None)
     if hash_rihs01 is not None:
         assert hash_rihs01("geometry_msgs/msg/WrenchStamped") == codec.WRENCH_STAMPED_TYPE_HASH
+
+
+def test_provenance_attachment_round_trip():
+    import zenoh
+    from gatewayd.codec import provenance_attachment, provenance_of, zid_hex
+    s = zenoh.open(zenoh.Config())
+    try:
+        zid = s.zid()
+        att = provenance_attachment(bytes(zid))
+        assert len(att) == 20 and provenance_of(att) == str(zid) == zid_hex(bytes(zid))
+    finally:
+        s.close()
+    assert provenance_of(None) is None and provenance_of(b"gwd1" + bytes(15)) is None
+    assert provenance_of(b"xxxx" + bytes(16)) is None
+    with pytest.raises(ValueError):
+        provenance_attachment(b"short")

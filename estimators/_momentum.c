@@ -1,0 +1,660 @@
+/*
+ * Compiled kernels of the momentum estimators (estimators/kalman.py): one call per 1 kHz step
+ * instead of ≈ 40 small numpy calls. Plain CPython C API, no numpy headers: arrays come in
+ * through the buffer protocol (float64, any strides) and outputs are written in place.
+ *
+ * The numpy code in kalman.py (``_advance_numpy``, ``_wrench``) is the reference; the symbols
+ * and equation numbers below are those of kalman.py's comments (Wahrburg et al.):
+ *
+ *   kalman_advance  KalmanWrenchEstimator._advance: Q_c,p (16), A_k, Q_k (11), predict (10a),
+ *                   R_k (11b), (13), correct, NIS.
+ *   gmo_advance     MomentumObserverEstimator._advance + _wrench: residual, Π of (17) by
+ *                   Cholesky, f̂ = Π r, P_f = Π Σ_r Πᵀ.
+ *   gauss_markov_coefficients   the (g₁, e, c₁, c₂, c₃) of kalman.gauss_markov_coefficients.
+ *
+ * Matrices are row-major in the comments: X[i][j] is row i, column j.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+
+/* ---------------------------------------------------------------------------------------------
+ * Arrays: a float64 buffer of any strides (views such as Jᵀ = J[:n].T are read as they are)
+ * ------------------------------------------------------------------------------------------- */
+typedef struct {
+    Py_buffer view;
+    double *p;               /* element (i, j) at p[i*rs + j*cs] (vectors: p[i*rs]) */
+    Py_ssize_t rs, cs;       /* strides in elements */
+} Arr;
+
+#define EL(a, i, j) ((a).p[(i) * (a).rs + (j) * (a).cs])
+#define VE(a, i) ((a).p[(i) * (a).rs])
+
+#define MAX_ARRAYS 24
+
+typedef struct {             /* the buffers held by one call, released together */
+    Arr *held[MAX_ARRAYS];
+    int n;
+    const char *func;
+} Hold;
+
+static void
+release_all(Hold *h)
+{
+    for (int i = 0; i < h->n; i++)
+        PyBuffer_Release(&h->held[i]->view);
+    h->n = 0;
+}
+
+/* Acquire ``obj`` as a float64 array of shape (rows,) (cols < 0) or (rows, cols); rows < 0:
+   any length (read back from a->view.shape[0]). ValueError naming the argument otherwise. */
+static int
+get_arr(Hold *h, PyObject *obj, Arr *a, const char *name, Py_ssize_t rows, Py_ssize_t cols,
+        int writable)
+{
+    int ndim = cols < 0 ? 1 : 2;
+    int flags = PyBUF_STRIDES | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, &a->view, flags) < 0) {
+        PyErr_Clear();
+        PyErr_Format(PyExc_ValueError, "%s: %s must be a%s float64 array, got %.100s", h->func,
+                     name, writable ? " writable" : "", Py_TYPE(obj)->tp_name);
+        return -1;
+    }
+    Py_buffer *v = &a->view;
+    const char *fmt = v->format ? v->format : "B";
+    if (fmt[0] == '@' || fmt[0] == '=' || fmt[0] == '<')   /* native little-endian: "d" */
+        fmt++;
+    if (strcmp(fmt, "d") != 0 || v->itemsize != 8) {
+        PyErr_Format(PyExc_ValueError, "%s: %s must be float64, got format '%s'", h->func, name,
+                     v->format ? v->format : "B");
+        PyBuffer_Release(v);
+        return -1;
+    }
+    int bad = v->ndim != ndim;
+    if (!bad && rows >= 0 && v->shape[0] != rows)
+        bad = 1;
+    if (!bad && ndim == 2 && v->shape[1] != cols)
+        bad = 1;
+    if (bad) {
+        char want[64], got[64];
+        if (ndim == 1)
+            PyOS_snprintf(want, sizeof want, "(%zd,)", rows);
+        else
+            PyOS_snprintf(want, sizeof want, "(%zd, %zd)", rows, cols);
+        if (v->ndim == 1)
+            PyOS_snprintf(got, sizeof got, "(%zd,)", v->shape[0]);
+        else if (v->ndim == 2)
+            PyOS_snprintf(got, sizeof got, "(%zd, %zd)", v->shape[0], v->shape[1]);
+        else
+            PyOS_snprintf(got, sizeof got, "%d dimensions", v->ndim);
+        PyErr_Format(PyExc_ValueError, "%s: %s must have shape %s, got %s", h->func, name,
+                     want, got);
+        PyBuffer_Release(v);
+        return -1;
+    }
+    for (int d = 0; d < ndim; d++) {
+        if (v->strides[d] % 8 != 0) {
+            PyErr_Format(PyExc_ValueError, "%s: %s is not aligned to float64 strides", h->func,
+                         name);
+            PyBuffer_Release(v);
+            return -1;
+        }
+    }
+    a->p = (double *)v->buf;
+    a->rs = v->strides[0] / 8;
+    a->cs = ndim == 2 ? v->strides[1] / 8 : 0;
+    h->held[h->n++] = a;
+    return 0;
+}
+
+static int
+get_double(Hold *h, PyObject *obj, double *out, const char *name)
+{
+    *out = PyFloat_AsDouble(obj);
+    if (*out == -1.0 && PyErr_Occurred()) {
+        PyErr_Format(PyExc_TypeError, "%s: %s must be a float", h->func, name);
+        return -1;
+    }
+    return 0;
+}
+
+/* Copy an acquired array into a contiguous row-major one, and back (cols < 0: a vector) */
+static void
+load(const Arr *a, Py_ssize_t rows, Py_ssize_t cols, double *dst)
+{
+    if (cols < 0) {
+        for (Py_ssize_t i = 0; i < rows; i++)
+            dst[i] = VE(*a, i);
+        return;
+    }
+    for (Py_ssize_t i = 0; i < rows; i++)
+        for (Py_ssize_t j = 0; j < cols; j++)
+            dst[i * cols + j] = EL(*a, i, j);
+}
+
+static void
+store(Arr *a, Py_ssize_t rows, Py_ssize_t cols, const double *src)
+{
+    if (cols < 0) {
+        for (Py_ssize_t i = 0; i < rows; i++)
+            VE(*a, i) = src[i];
+        return;
+    }
+    for (Py_ssize_t i = 0; i < rows; i++)
+        for (Py_ssize_t j = 0; j < cols; j++)
+            EL(*a, i, j) = src[i * cols + j];
+}
+
+/* Scratch memory of one call: on the stack for the usual sizes (D ≤ 13), else the heap */
+#define STACK_DOUBLES 2048
+
+static double *
+scratch(double *stack, Py_ssize_t need)
+{
+    if (need <= STACK_DOUBLES)
+        return stack;
+    double *p = PyMem_Malloc((size_t)need * sizeof(double));
+    if (p == NULL)
+        PyErr_NoMemory();
+    return p;
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * Dense linear algebra on small contiguous row-major matrices
+ * ------------------------------------------------------------------------------------------- */
+
+/* S = L Lᵀ: the lower triangle of L (n×n) and 1/diag(L) in dinv. -1 when S is not numerically
+   positive definite (a pivot ≤ 0 or NaN), where LAPACK dpotrf reports info > 0. */
+static int
+cholesky(const double *S, double *L, double *dinv, Py_ssize_t n)
+{
+    for (Py_ssize_t j = 0; j < n; j++) {
+        double d = S[j * n + j];
+        for (Py_ssize_t k = 0; k < j; k++)
+            d -= L[j * n + k] * L[j * n + k];
+        if (!(d > 0.0))
+            return -1;
+        L[j * n + j] = sqrt(d);
+        dinv[j] = 1.0 / L[j * n + j];
+        for (Py_ssize_t i = j + 1; i < n; i++) {
+            double s = S[i * n + j];
+            for (Py_ssize_t k = 0; k < j; k++)
+                s -= L[i * n + k] * L[j * n + k];
+            L[i * n + j] = s * dinv[j];
+        }
+    }
+    return 0;
+}
+
+/* B ← (L Lᵀ)⁻¹ B in place (B n×m): L Y = B, then Lᵀ X = Y, a row of B at a time */
+static void
+cholesky_solve(const double *L, const double *dinv, double *B, Py_ssize_t n, Py_ssize_t m)
+{
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double *bi = B + i * m;
+        for (Py_ssize_t k = 0; k < i; k++) {
+            const double lik = L[i * n + k], *bk = B + k * m;
+            for (Py_ssize_t c = 0; c < m; c++)
+                bi[c] -= lik * bk[c];
+        }
+        for (Py_ssize_t c = 0; c < m; c++)
+            bi[c] *= dinv[i];
+    }
+    for (Py_ssize_t i = n - 1; i >= 0; i--) {
+        double *bi = B + i * m;
+        for (Py_ssize_t k = i + 1; k < n; k++) {
+            const double lki = L[k * n + i], *bk = B + k * m;
+            for (Py_ssize_t c = 0; c < m; c++)
+                bi[c] -= lki * bk[c];
+        }
+        for (Py_ssize_t c = 0; c < m; c++)
+            bi[c] *= dinv[i];
+    }
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * Gauss–Markov wrench discretization (kalman.gauss_markov_coefficients, line for line)
+ * ------------------------------------------------------------------------------------------- */
+static void
+gm_coefficients(double a, double T, double *g1, double *e, double *c1, double *c2, double *c3)
+{
+    double x = a * T;
+    if (x < 1e-3) {                   /* series: the closed-form c₃ cancels digits here */
+        double T2 = T * T;
+        *g1 = T * (1.0 - 0.5 * x + x * x / 6.0);
+        *c1 = T * (1.0 - x + 2.0 * x * x / 3.0);
+        *c2 = T2 * (0.5 - 0.5 * x + 7.0 * x * x / 24.0);
+        *c3 = T2 * T * (1.0 / 3.0 - 0.25 * x + 7.0 * x * x / 60.0);
+        *e = exp(-x);
+        return;
+    }
+    *g1 = -expm1(-x) / a;
+    *c1 = -expm1(-2.0 * x) / (2.0 * a);
+    *c2 = (*g1 - *c1) / a;
+    *c3 = (T - 2.0 * *g1 + *c1) / (a * a);
+    *e = exp(-x);
+}
+
+PyDoc_STRVAR(gauss_markov_coefficients_doc,
+"gauss_markov_coefficients(a, T) -> (g1, e, c1, c2, c3)\n\n"
+"The coefficients kalman_advance uses, as kalman.gauss_markov_coefficients (for tests).");
+
+static PyObject *
+py_gauss_markov_coefficients(PyObject *module, PyObject *args)
+{
+    double a, T, g1, e, c1, c2, c3;
+    if (!PyArg_ParseTuple(args, "dd:gauss_markov_coefficients", &a, &T))
+        return NULL;
+    gm_coefficients(a, T, &g1, &e, &c1, &c2, &c3);
+    return Py_BuildValue("(ddddd)", g1, e, c1, c2, c3);
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * Kalman filter step
+ * ------------------------------------------------------------------------------------------- */
+PyDoc_STRVAR(kalman_advance_doc,
+"kalman_advance(T, T0, a, x, P, p, u_prev, JT_prev, sigma2_prev, M, Qc_f, Q_qdot,\n"
+"               qc_p, A, Q, R, nu, K, Sinv_nu) -> float | None\n\n"
+"One step of KalmanWrenchEstimator._advance(T) (N joints, n wrench components, D = N + n).\n"
+"State, updated in place: x (D,), P (D, D). Inputs: p = M(q_k) q̇_k (N,), u_prev (N,),\n"
+"JT_prev (N, n), sigma2_prev (N,) of sample k-1, M (N, N) of sample k, Qc_f (n,), Q_qdot (N,);\n"
+"T, T0 (s) and the Gauss–Markov rate a (1/s; 0: random walk). Written for inspection, as the\n"
+"numpy path leaves them: qc_p (N,), A (D, D) = A_k, Q (D, D) = Q_k, R (N, N) = R_k, nu (N,),\n"
+"K (D, N), Sinv_nu (N,). Returns the NIS νᵀS⁻¹ν, or None (x and P untouched) when S is not\n"
+"numerically positive definite: the caller then runs the numpy path with its LU fallback.");
+
+static PyObject *
+kalman_advance(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    Hold h = {.n = 0, .func = "kalman_advance"};
+    Arr x, P, p, u_prev, JT, s2, M, qf, Qq, qc_p, A, Q, R, nu, K, Sinv_nu;
+    double T, T0, a;
+    double stack[STACK_DOUBLES], *ws = NULL;
+    PyObject *result = NULL;
+
+    if (nargs != 19) {
+        PyErr_Format(PyExc_TypeError, "kalman_advance expects 19 arguments, got %zd", nargs);
+        return NULL;
+    }
+    if (get_double(&h, args[0], &T, "T") < 0 || get_double(&h, args[1], &T0, "T0") < 0
+            || get_double(&h, args[2], &a, "a") < 0)
+        return NULL;
+    if (!(T > 0.0) || !(T0 > 0.0) || !(a >= 0.0)) {
+        PyErr_SetString(PyExc_ValueError, "kalman_advance: T, T0 must be > 0 and a >= 0");
+        return NULL;
+    }
+    /* N from p, n from Q_c,f; every other shape follows */
+    if (get_arr(&h, args[5], &p, "p", -1, -1, 0) < 0 || get_arr(&h, args[10], &qf, "Qc_f", -1, -1, 0) < 0)
+        goto done;
+    const Py_ssize_t N = p.view.shape[0], n = qf.view.shape[0], D = N + n;
+    if (N < 1 || n < 1) {
+        PyErr_SetString(PyExc_ValueError, "kalman_advance: p and Qc_f must not be empty");
+        goto done;
+    }
+    if (get_arr(&h, args[3], &x, "x", D, -1, 1) < 0 || get_arr(&h, args[4], &P, "P", D, D, 1) < 0
+            || get_arr(&h, args[6], &u_prev, "u_prev", N, -1, 0) < 0
+            || get_arr(&h, args[7], &JT, "JT_prev", N, n, 0) < 0
+            || get_arr(&h, args[8], &s2, "sigma2_prev", N, -1, 0) < 0
+            || get_arr(&h, args[9], &M, "M", N, N, 0) < 0
+            || get_arr(&h, args[11], &Qq, "Q_qdot", N, -1, 0) < 0
+            || get_arr(&h, args[12], &qc_p, "qc_p", N, -1, 1) < 0
+            || get_arr(&h, args[13], &A, "A", D, D, 1) < 0
+            || get_arr(&h, args[14], &Q, "Q", D, D, 1) < 0
+            || get_arr(&h, args[15], &R, "R", N, N, 1) < 0
+            || get_arr(&h, args[16], &nu, "nu", N, -1, 1) < 0
+            || get_arr(&h, args[17], &K, "K", D, N, 1) < 0
+            || get_arr(&h, args[18], &Sinv_nu, "Sinv_nu", N, -1, 1) < 0)
+        goto done;
+
+    /* scratch, contiguous row-major */
+    ws = scratch(stack, 4 * D * D + 2 * D + N * n + 3 * N * N + N * (D + 1) + 3 * N);
+    if (ws == NULL)
+        goto done;
+    double *Pk = ws,                  /* P, then P⁻ − K C P⁻           D×D */
+           *PAT = Pk + D * D,         /* P A_kᵀ                         D×D */
+           *Pm = PAT + D * D,         /* P⁻                             D×D */
+           *Qk = Pm + D * D,          /* Q_k                            D×D */
+           *xk = Qk + D * D,          /* x̂                              D   */
+           *xm = xk + D,              /* x⁻                             D   */
+           *G = xm + D,               /* g₁·Jᵀ, the coupling block of A_k  N×n */
+           *Mk = G + N * n,           /* M                              N×N */
+           *Rk = Mk + N * N,          /* R_k, then S                    N×N */
+           *L = Rk + N * N,           /* S = L Lᵀ                       N×N */
+           *rhs = L + N * N,          /* [C P⁻ | ν], then [Kᵀ | S⁻¹ν]   N×(D+1) */
+           *qcp = rhs + N * (D + 1),  /* Q_c,p                          N   */
+           *nuk = qcp + N,            /* ν                              N   */
+           *dinv = nuk + N;           /* 1/diag(L)                      N   */
+    const Py_ssize_t D1 = D + 1;
+    load(&P, D, D, Pk);
+    load(&x, D, -1, xk);
+    load(&M, N, N, Mk);
+
+    /* -- predict over [t_{k-1}, t_k] with u, J, Q_c,p of sample k−1 (zero-order hold) --------- */
+    double g1, e, c1, c2, c3;
+    gm_coefficients(a, T, &g1, &e, &c1, &c2, &c3);      /* a = 0: (T, 1, T, T²/2, T³/3) */
+    for (Py_ssize_t i = 0; i < N; i++)
+        qcp[i] = VE(s2, i) * T0;                        /* Q_c,p = T₀·diag(σ_i²)   (16) */
+    for (Py_ssize_t i = 0; i < N; i++)
+        for (Py_ssize_t k = 0; k < n; k++)
+            G[i * n + k] = g1 * EL(JT, i, k);           /* A_k = [[I, g₁·Jᵀ], [0, e·I]]  (11) */
+
+    /* Q_k = [[T·Q_c,p + c₃·Jᵀ Q_c,f J,  c₂·Jᵀ Q_c,f], [c₂·Q_c,f J,  c₁·Q_c,f]]            (11) */
+    memset(Qk, 0, (size_t)(D * D) * sizeof(double));
+    for (Py_ssize_t i = 0; i < N; i++) {
+        for (Py_ssize_t j = i; j < N; j++) {
+            double s = 0.0;
+            for (Py_ssize_t k = 0; k < n; k++)
+                s += EL(JT, i, k) * VE(qf, k) * EL(JT, j, k);
+            Qk[i * D + j] = Qk[j * D + i] = c3 * s;
+        }
+        Qk[i * D + i] += T * qcp[i];
+        for (Py_ssize_t k = 0; k < n; k++)
+            Qk[i * D + N + k] = Qk[(N + k) * D + i] = c2 * EL(JT, i, k) * VE(qf, k);
+    }
+    for (Py_ssize_t k = 0; k < n; k++)
+        Qk[(N + k) * D + N + k] = c1 * VE(qf, k);
+
+    /* x⁻ = A_k x + B_k u = [p̂ + g₁·Jᵀ f̂ + T·u;  e·f̂]                                   (10a) */
+    for (Py_ssize_t i = 0; i < N; i++) {
+        double s = xk[i];
+        for (Py_ssize_t k = 0; k < n; k++)
+            s += G[i * n + k] * xk[N + k];
+        xm[i] = s + T * VE(u_prev, i);
+    }
+    for (Py_ssize_t k = 0; k < n; k++)
+        xm[N + k] = e * xk[N + k];
+
+    /* P⁻ = A_k (P A_kᵀ) + Q_k, with the blocks of A_k */
+    for (Py_ssize_t i = 0; i < D; i++) {
+        const double *pi = Pk + i * D;
+        double *ti = PAT + i * D;
+        for (Py_ssize_t j = 0; j < N; j++) {
+            double s = pi[j];
+            for (Py_ssize_t k = 0; k < n; k++)
+                s += pi[N + k] * G[j * n + k];
+            ti[j] = s;
+        }
+        for (Py_ssize_t j = N; j < D; j++)
+            ti[j] = e * pi[j];
+    }
+    for (Py_ssize_t i = 0; i < D; i++) {
+        double *mi = Pm + i * D;
+        const double *ti = PAT + i * D, *qi = Qk + i * D;
+        if (i < N) {
+            for (Py_ssize_t j = 0; j < D; j++)
+                mi[j] = ti[j];
+            for (Py_ssize_t k = 0; k < n; k++) {
+                const double gik = G[i * n + k], *tk = PAT + (N + k) * D;
+                for (Py_ssize_t j = 0; j < D; j++)
+                    mi[j] += gik * tk[j];
+            }
+        } else {
+            for (Py_ssize_t j = 0; j < D; j++)
+                mi[j] = e * ti[j];
+        }
+        for (Py_ssize_t j = 0; j < D; j++)
+            mi[j] += qi[j];
+    }
+
+    /* -- correct with y = p_meas = M(q_k) q̇_k ---------------------------------------------------- */
+    /* R_k = R_c/T = (T₀/T)·M diag(Q_q̇) Mᵀ                                         (11b), (13) */
+    const double scale = T0 / T;
+    for (Py_ssize_t i = 0; i < N; i++)
+        for (Py_ssize_t j = i; j < N; j++) {
+            double s = 0.0;
+            for (Py_ssize_t k = 0; k < N; k++)
+                s += Mk[i * N + k] * VE(Qq, k) * Mk[j * N + k];
+            Rk[i * N + j] = Rk[j * N + i] = s * scale;
+        }
+    store(&R, N, N, Rk);
+    store(&qc_p, N, -1, qcp);
+    store(&Q, D, D, Qk);
+    for (Py_ssize_t i = 0; i < D; i++)                   /* A_k, for inspection */
+        for (Py_ssize_t j = 0; j < D; j++)
+            EL(A, i, j) = i == j ? (i < N ? 1.0 : e) : (i < N && j >= N ? G[i * n + j - N] : 0.0);
+
+    /* S = C P⁻ Cᵀ + R_k = P⁻_pp + R_k (in place of R_k), rhs = [C P⁻ | ν], ν = y − C x⁻ */
+    double *S = Rk;
+    for (Py_ssize_t i = 0; i < N; i++) {
+        for (Py_ssize_t j = 0; j < N; j++)
+            S[i * N + j] += Pm[i * D + j];
+        for (Py_ssize_t j = 0; j < D; j++)
+            rhs[i * D1 + j] = Pm[i * D + j];
+        nuk[i] = VE(p, i) - xm[i];
+        rhs[i * D1 + D] = nuk[i];
+    }
+    store(&nu, N, -1, nuk);
+    if (cholesky(S, L, dinv, N) < 0) {                   /* not numerically SPD: numpy + LU */
+        Py_INCREF(Py_None);
+        result = Py_None;
+        goto done;
+    }
+    cholesky_solve(L, dinv, rhs, N, D1);                 /* [Kᵀ | S⁻¹ν] = S⁻¹ [C P⁻ | ν] */
+    for (Py_ssize_t i = 0; i < D; i++)                   /* K = P⁻ Cᵀ S⁻¹ */
+        for (Py_ssize_t j = 0; j < N; j++)
+            EL(K, i, j) = rhs[j * D1 + i];
+    for (Py_ssize_t j = 0; j < N; j++)
+        VE(Sinv_nu, j) = rhs[j * D1 + D];
+
+    /* x̂ = x⁻ + K ν */
+    for (Py_ssize_t i = 0; i < D; i++)
+        xk[i] = xm[i];
+    for (Py_ssize_t j = 0; j < N; j++) {
+        const double nj = nuk[j], *kj = rhs + j * D1;    /* row j of Kᵀ */
+        for (Py_ssize_t i = 0; i < D; i++)
+            xk[i] += kj[i] * nj;
+    }
+    /* P = P⁻ − K C P⁻ (into Pk), then symmetrized: (P + Pᵀ)/2 */
+    for (Py_ssize_t i = 0; i < D; i++) {
+        double *ri = Pk + i * D;
+        for (Py_ssize_t j = 0; j < D; j++)
+            ri[j] = Pm[i * D + j];
+        for (Py_ssize_t k = 0; k < N; k++) {
+            const double kik = rhs[k * D1 + i], *mk = Pm + k * D;
+            for (Py_ssize_t j = 0; j < D; j++)
+                ri[j] -= kik * mk[j];
+        }
+    }
+    for (Py_ssize_t i = 0; i < D; i++)
+        for (Py_ssize_t j = i; j < D; j++)
+            Pk[i * D + j] = Pk[j * D + i] = (Pk[i * D + j] + Pk[j * D + i]) * 0.5;
+    store(&x, D, -1, xk);
+    store(&P, D, D, Pk);
+    /* NIS νᵀ S⁻¹ ν ~ χ²_N */
+    double nis = 0.0;
+    for (Py_ssize_t j = 0; j < N; j++)
+        nis += nuk[j] * rhs[j * D1 + D];
+    result = PyFloat_FromDouble(nis);
+
+done:
+    if (ws != NULL && ws != stack)
+        PyMem_Free(ws);
+    release_all(&h);
+    return result;
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * Generalized momentum observer step
+ * ------------------------------------------------------------------------------------------- */
+PyDoc_STRVAR(gmo_advance_doc,
+"gmo_advance(T, p_hat, p, u_prev, K_O, r, f, P_f, Sigma_r, JT, M, Q_qdot, KKF, F_diag,\n"
+"            sigma2, rcond, weighted, Sigma_r_given) -> bool\n\n"
+"MomentumObserverEstimator._advance(T) with its _wrench (N joints, n wrench components).\n"
+"Residual, in place: p_hat (N,) += T·(u_prev + r), r (N,) = K_O∘(p − p_hat).\n"
+"Wrench: Π = (J W Jᵀ)⁻¹ J W (17) with W = diag(1/sigma2) if weighted else I, by Cholesky of\n"
+"J W Jᵀ (JT: (N, n), any strides); f (n,) = Π r, P_f (n, n) = Π Σ_r Πᵀ. Σ_r (N, N) is written\n"
+"into Sigma_r as (M diag(Q_qdot) M)∘KKF + diag(sigma2∘F_diag), or read from it when\n"
+"Sigma_r_given. Returns False (p_hat, r, Sigma_r updated; f, P_f untouched) when J W Jᵀ is\n"
+"singular or its Cholesky diagonal fails the rcond test of weighted_pinv_T: the caller then\n"
+"runs the numpy _wrench with its pinv fallback.");
+
+static PyObject *
+gmo_advance(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    Hold h = {.n = 0, .func = "gmo_advance"};
+    Arr p_hat, p, u_prev, K_O, r, f, P_f, Sig, JT, M, Qq, KKF, Fd, s2;
+    double T, rcond;
+    double stack[STACK_DOUBLES], *ws = NULL;
+    PyObject *result = NULL;
+
+    if (nargs != 18) {
+        PyErr_Format(PyExc_TypeError, "gmo_advance expects 18 arguments, got %zd", nargs);
+        return NULL;
+    }
+    if (get_double(&h, args[0], &T, "T") < 0 || get_double(&h, args[15], &rcond, "rcond") < 0)
+        return NULL;
+    int weighted = PyObject_IsTrue(args[16]), given = PyObject_IsTrue(args[17]);
+    if (weighted < 0 || given < 0)
+        return NULL;
+    if (get_arr(&h, args[2], &p, "p", -1, -1, 0) < 0 || get_arr(&h, args[6], &f, "f", -1, -1, 1) < 0)
+        goto done;
+    const Py_ssize_t N = p.view.shape[0], n = f.view.shape[0];
+    if (N < 1 || n < 1) {
+        PyErr_SetString(PyExc_ValueError, "gmo_advance: p and f must not be empty");
+        goto done;
+    }
+    if (get_arr(&h, args[1], &p_hat, "p_hat", N, -1, 1) < 0
+            || get_arr(&h, args[3], &u_prev, "u_prev", N, -1, 0) < 0
+            || get_arr(&h, args[4], &K_O, "K_O", N, -1, 0) < 0
+            || get_arr(&h, args[5], &r, "r", N, -1, 1) < 0
+            || get_arr(&h, args[7], &P_f, "P_f", n, n, 1) < 0
+            || get_arr(&h, args[8], &Sig, "Sigma_r", N, N, !given) < 0
+            || get_arr(&h, args[9], &JT, "JT", N, n, 0) < 0
+            || get_arr(&h, args[10], &M, "M", N, N, 0) < 0
+            || get_arr(&h, args[11], &Qq, "Q_qdot", N, -1, 0) < 0
+            || get_arr(&h, args[12], &KKF, "KKF", N, N, 0) < 0
+            || get_arr(&h, args[13], &Fd, "F_diag", N, -1, 0) < 0
+            || get_arr(&h, args[14], &s2, "sigma2", N, -1, 0) < 0)
+        goto done;
+
+    /* scratch, contiguous row-major */
+    ws = scratch(stack, 3 * n * N + 2 * n * n + n + 2 * N * N + 2 * N);
+    if (ws == NULL)
+        goto done;
+    double *Jt = ws,                  /* Jᵀ                              N×n */
+           *Pi = Jt + N * n,          /* J W, then Π                     n×N */
+           *PiS = Pi + n * N,         /* Π Σ_r                           n×N */
+           *w = PiS + n * N,          /* diag(W)                         N   */
+           *Gm = w + N,               /* J W Jᵀ                          n×n */
+           *L = Gm + n * n,           /* J W Jᵀ = L Lᵀ                   n×n */
+           *dinv = L + n * n,         /* 1/diag(L)                       n   */
+           *Mk = dinv + n,            /* M                               N×N */
+           *Sk = Mk + N * N,          /* Σ_r                             N×N */
+           *rk = Sk + N * N;          /* r                               N   */
+
+    /* -- residual: p̂_k = p̂_{k−1} + T·(u_{k−1} + r_{k−1}),  r_k = K_O (p_k − p̂_k) ----------------- */
+    for (Py_ssize_t i = 0; i < N; i++) {
+        VE(p_hat, i) += (VE(u_prev, i) + VE(r, i)) * T;
+        rk[i] = VE(r, i) = (VE(p, i) - VE(p_hat, i)) * VE(K_O, i);
+    }
+
+    /* -- Σ_r = (K M Q_q̇ Mᵀ K) ∘ (1 + F) + diag(σ²) ∘ F  (or the given residual_var) ------------ */
+    if (given) {
+        load(&Sig, N, N, Sk);
+    } else {
+        load(&M, N, N, Mk);
+        for (Py_ssize_t i = 0; i < N; i++) {
+            double *si = Sk + i * N;
+            for (Py_ssize_t j = 0; j < N; j++)
+                si[j] = 0.0;
+            for (Py_ssize_t k = 0; k < N; k++) {
+                const double mqik = Mk[i * N + k] * VE(Qq, k), *mk = Mk + k * N;
+                for (Py_ssize_t j = 0; j < N; j++)
+                    si[j] += mqik * mk[j];                                     /* M Q_q̇ Mᵀ */
+            }
+            for (Py_ssize_t j = 0; j < N; j++)
+                si[j] *= EL(KKF, i, j);
+            si[i] += VE(s2, i) * VE(Fd, i);
+        }
+        store(&Sig, N, N, Sk);
+    }
+
+    /* -- Π = (J W Jᵀ)⁻¹ J W, W = Q_c,p⁻¹ (16) for gmo_weighted, I for gmo                  (17) */
+    load(&JT, N, n, Jt);
+    for (Py_ssize_t i = 0; i < N; i++)
+        w[i] = weighted ? 1.0 / VE(s2, i) : 1.0;
+    for (Py_ssize_t a = 0; a < n; a++)
+        for (Py_ssize_t i = 0; i < N; i++)
+            Pi[a * N + i] = Jt[i * n + a] * w[i];                                    /* J W */
+    for (Py_ssize_t a = 0; a < n; a++)
+        for (Py_ssize_t b = 0; b < n; b++) {
+            double s = 0.0;
+            for (Py_ssize_t i = 0; i < N; i++)
+                s += Pi[a * N + i] * Jt[i * n + b];
+            Gm[a * n + b] = s;                                                     /* J W Jᵀ */
+        }
+    if (cholesky(Gm, L, dinv, n) < 0) {
+        result = Py_False;
+        goto done;
+    }
+    {                           /* min > rcond·max of the factor's diagonal; cond(G) ≈ (max/min)² */
+        double dmax = 0.0;
+        for (Py_ssize_t a = 0; a < n; a++)
+            dmax = fmax(dmax, fabs(L[a * n + a]));
+        const double threshold = rcond * dmax;
+        for (Py_ssize_t a = 0; a < n; a++)
+            if (!(fabs(L[a * n + a]) > threshold)) {
+                result = Py_False;
+                goto done;
+            }
+    }
+    cholesky_solve(L, dinv, Pi, n, N);
+
+    /* -- f̂ = Π r,  P_f = Π Σ_r Πᵀ ---------------------------------------------------------------- */
+    for (Py_ssize_t a = 0; a < n; a++) {
+        double s = 0.0;
+        for (Py_ssize_t i = 0; i < N; i++)
+            s += Pi[a * N + i] * rk[i];
+        VE(f, a) = s;
+    }
+    for (Py_ssize_t a = 0; a < n; a++) {
+        double *ti = PiS + a * N;
+        for (Py_ssize_t j = 0; j < N; j++)
+            ti[j] = 0.0;
+        for (Py_ssize_t i = 0; i < N; i++) {
+            const double pai = Pi[a * N + i], *si = Sk + i * N;
+            for (Py_ssize_t j = 0; j < N; j++)
+                ti[j] += pai * si[j];
+        }
+    }
+    for (Py_ssize_t a = 0; a < n; a++)
+        for (Py_ssize_t b = 0; b < n; b++) {
+            double s = 0.0;
+            for (Py_ssize_t j = 0; j < N; j++)
+                s += PiS[a * N + j] * Pi[b * N + j];
+            EL(P_f, a, b) = s;
+        }
+    result = Py_True;
+
+done:
+    Py_XINCREF(result);
+    if (ws != NULL && ws != stack)
+        PyMem_Free(ws);
+    release_all(&h);
+    return result;
+}
+
+/* --------------------------------------------------------------------------------------------- */
+static PyMethodDef momentum_methods[] = {
+    {"kalman_advance", (PyCFunction)(void (*)(void))kalman_advance, METH_FASTCALL, kalman_advance_doc},
+    {"gmo_advance", (PyCFunction)(void (*)(void))gmo_advance, METH_FASTCALL, gmo_advance_doc},
+    {"gauss_markov_coefficients", py_gauss_markov_coefficients, METH_VARARGS,
+     gauss_markov_coefficients_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef momentum_module = {
+    .m_base = PyModuleDef_HEAD_INIT,
+    .m_name = "_momentum",
+    .m_doc = "Compiled kernels of the momentum estimators (see estimators/kalman.py, the numpy "
+             "reference).",
+    .m_size = 0,
+    .m_methods = momentum_methods,
+};
+
+PyMODINIT_FUNC
+PyInit__momentum(void)
+{
+    return PyModuleDef_Init(&momentum_module);
+}

@@ -1,0 +1,372 @@
+"""The compiled estimator kernels (estimators/_momentum.c) against the numpy reference code.
+
+Each comparison runs two estimators with the same parameters side by side on the same simulated
+arm7 samples (the plant of ``gatewayd.sim.arm7``, as bench/estimator_step.py builds them), one on
+the C kernel and one on the numpy path, and compares states, wrench, covariance and NIS at every
+step. The samples include period jitter (T varies within the clamp), one gap that re-anchors and
+one repeated sample.
+
+Tolerances. The covariances and the momentum-observer quantities agree to ≈ 1e-14 relative. The
+Kalman state and NIS agree to ≈ 1e-13 of their scale and ≈ 5e-12 relative per step: the
+innovation ν = y − C x⁻ is the difference of two momenta ≈ 600× larger than itself, so each
+path's last-bit rounding of x⁻ shows up ≈ 600× magnified in ν, in the NIS νᵀS⁻¹ν and, integrated
+by the filter, in f̂. Both paths are equally far from a long-double reference of the same filter
+(≈ 1e-13 of max |f̂|, ≈ 3e-12 of the NIS): this is the conditioning of the double-precision filter,
+not a difference between the two codes.
+
+Set GATEWAYD_REQUIRE_KERNELS=1 (CI) to make a missing extension a failure; otherwise the C-vs-
+numpy comparisons skip when it is not built.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from gatewayd.estimators import kalman
+from gatewayd.estimators.kalman import (KalmanWrenchEstimator, MomentumObserverEstimator,
+                                        WeightedMomentumObserverEstimator, gauss_markov_coefficients)
+from gatewayd.sim import arm7
+
+_momentum = kalman._momentum
+needs_kernels = pytest.mark.skipif(
+    _momentum is None, reason="gatewayd.estimators._momentum is not built (no C compiler at install "
+                              "time): only the numpy path exists, nothing to compare")
+
+STEPS = 2500
+EPOCH = 1.7e9
+TIME_TOL = 1e-12      # states and wrench, relative to their largest magnitude over the run
+COV_TOL = 1e-12       # covariances, relative to their largest entry at that step
+NIS_TOL = 1e-10       # NIS, relative per step (observed ≤ 5e-12; see the module docstring)
+
+
+def _friction() -> dict:
+    nf = arm7.FrictionParams.arm7_nominal()
+    return {"c_C": nf.c_C.tolist(), "c_S": nf.c_S.tolist(), "v_S": nf.v_S.tolist(), "c_V": nf.c_V.tolist()}
+
+
+def _make(cls, model, n_ext: int = 6, kernel: str | None = None, **kw):
+    params = cls.params_model(tcp_frame=arm7.TCP_FRAME, point_contact=n_ext == 3, friction=_friction(), **kw)
+    est = cls("test", model, params, 1e-3)
+    if kernel is not None:
+        est.kernel = kernel
+    return est
+
+
+@pytest.fixture(scope="module")
+def model():
+    return arm7.load_arm7_model()
+
+
+@pytest.fixture(scope="module")
+def run():
+    """arm7 plant, default trajectory and random wrench scenario; times with jitter, a gap, a repeat."""
+    params = arm7.Arm7SimParams(seed=1, robot_seed=0, dt=1e-3,
+                                wrench=arm7.default_scenario(STEPS * 1e-3 + 1.0, seed=1))
+    sim = arm7.run(arm7.Arm7Plant(params), STEPS)
+    rng = np.random.default_rng(5)
+    t = EPOCH + sim["t"] + rng.uniform(-3e-4, 3e-4, STEPS)    # T within [0.4, 1.6] ms: varies
+    t[1200:] += 0.01                                          # a 10 ms gap: re-anchored
+    t[1800] = t[1799]                                         # a repeated sample
+    inputs = [{"joints": {"q": sim["q"][k], "dq": sim["dq"][k], "tau": sim["tau"][k]}} for k in range(STEPS)]
+    return t.tolist(), inputs
+
+
+def _wrench(out) -> np.ndarray:
+    w = out.wrench
+    return w.force if w.torque is None else np.concatenate([w.force, w.torque])
+
+
+def _side_by_side(ests: dict, run, state: dict) -> dict:
+    """Step both estimators; per step: wrench, covariance, extras and the named state arrays."""
+    ts, inputs = run
+    rec = {k: {"f": [], "cov": [], "extra": [], **{s: [] for s in state}} for k in ests}
+    for t, inp in zip(ts, inputs):
+        for k, est in ests.items():
+            out = est.step(t, inp, True)
+            r = rec[k]
+            r["f"].append(_wrench(out))
+            r["cov"].append(out.wrench.cov)
+            r["extra"].append(out.extra)
+            for s, get in state.items():
+                r[s].append(np.array(get(est), dtype=float, copy=True))
+    for r in rec.values():
+        for s in r:
+            if s != "extra":
+                r[s] = np.array(r[s])
+    return rec
+
+
+def _assert_close_run(c: np.ndarray, ref: np.ndarray, tol: float, what: str) -> float:
+    """|c − ref| ≤ tol · (largest |ref| of that component over the run); returns the ratio."""
+    scale = np.abs(ref).max(axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    err = float((np.abs(c - ref) / scale).max())
+    assert err <= tol, f"{what}: max |C − numpy| / max |numpy| = {err:.2e} > {tol:.0e}"
+    return err
+
+
+def _assert_close_step(c: np.ndarray, ref: np.ndarray, tol: float, what: str) -> float:
+    """|c − ref| ≤ tol · (largest |ref| entry at that step)."""
+    axes = tuple(range(1, ref.ndim))
+    scale = np.abs(ref).max(axis=axes, keepdims=True)
+    scale = np.where(scale > 0, scale, 1.0)
+    err = float((np.abs(c - ref) / scale).max())
+    assert err <= tol, f"{what}: max |C − numpy| / max |numpy| (per step) = {err:.2e} > {tol:.0e}"
+    return err
+
+
+def _assert_same_extras(rc: list, rn: list) -> np.ndarray:
+    """Same extra dicts (keys and values; NIS to NIS_TOL); returns the NIS pairs."""
+    nis = []
+    for ec, en in zip(rc, rn):
+        assert ec.keys() == en.keys()
+        for key in ec:
+            if key == "nis":
+                nis.append((ec[key], en[key]))
+            else:
+                assert ec[key] == en[key], key
+    nis = np.array(nis)
+    if nis.size:
+        rel = np.abs(nis[:, 0] - nis[:, 1]) / np.abs(nis[:, 1])
+        assert rel.max() <= NIS_TOL, f"NIS: max relative difference {rel.max():.2e}"
+    return nis
+
+
+# --------------------------------------------------------------------------------------------
+# availability, switch, environment
+# --------------------------------------------------------------------------------------------
+def test_kernels_present_when_required(model):
+    """Fails (never skips) when GATEWAYD_REQUIRE_KERNELS=1 and the extension is missing."""
+    if os.environ.get("GATEWAYD_REQUIRE_KERNELS", "").strip() not in ("", "0") and _momentum is None:
+        try:
+            import gatewayd.estimators._momentum  # noqa: F401
+        except ImportError as e:
+            pytest.fail(f"GATEWAYD_REQUIRE_KERNELS=1 but the compiled kernels are missing: {e}")
+        pytest.fail("GATEWAYD_REQUIRE_KERNELS=1 but kalman.py did not load the compiled kernels")
+    expected = "c" if _momentum is not None and not kalman.PURE_PYTHON else "numpy"
+    assert kalman.DEFAULT_KERNEL == expected
+    for cls in (KalmanWrenchEstimator, MomentumObserverEstimator, WeightedMomentumObserverEstimator):
+        assert _make(cls, model).kernel == expected
+
+
+def test_kernel_switch(model, monkeypatch):
+    est = _make(KalmanWrenchEstimator, model, kernel="numpy")
+    assert est.kernel == "numpy"
+    with pytest.raises(ValueError, match="kernel must be"):
+        est.kernel = "fortran"
+    monkeypatch.setattr(kalman, "_momentum", None)             # as on a machine without the build
+    with pytest.raises(RuntimeError, match="not built"):
+        est.kernel = "c"
+    assert est.kernel == "numpy"
+
+
+def test_pure_python_environment_variable():
+    code = ("from gatewayd.estimators import kalman as k; "
+            "print(k.PURE_PYTHON, k.DEFAULT_KERNEL, k.MomentumObserverEstimator.__name__)")
+    env = {**os.environ, "GATEWAYD_PURE_PYTHON": "1"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True, timeout=60).stdout.split()
+    assert out[:2] == ["True", "numpy"]
+
+
+# --------------------------------------------------------------------------------------------
+# C vs numpy on simulated arm7 data
+# --------------------------------------------------------------------------------------------
+KALMAN_STATE = {"x": lambda e: e.x, "P": lambda e: e.P}
+
+
+@needs_kernels
+@pytest.mark.parametrize("n_ext, tau_f", [(6, None), (3, None), (6, 0.5), (3, 0.02)],
+                         ids=["n6-random-walk", "n3-random-walk", "n6-gauss-markov", "n3-gauss-markov"])
+def test_kalman_c_matches_numpy(model, run, n_ext, tau_f):
+    kw = {} if tau_f is None else {"wrench_time_constant_s": tau_f}
+    ests = {"c": _make(KalmanWrenchEstimator, model, n_ext, "c", **kw),
+            "numpy": _make(KalmanWrenchEstimator, model, n_ext, "numpy", **kw)}
+    rec = _side_by_side(ests, run, KALMAN_STATE)
+    c, ref = rec["c"], rec["numpy"]
+    N = 7
+    _assert_close_run(c["f"], ref["f"], TIME_TOL, "wrench f̂")
+    _assert_close_run(c["x"][:, :N], ref["x"][:, :N], TIME_TOL, "momentum p̂")
+    _assert_close_step(c["P"], ref["P"], COV_TOL, "P")
+    _assert_close_step(c["cov"], ref["cov"], COV_TOL, "wrench covariance")
+    nis = _assert_same_extras(c["extra"], ref["extra"])
+    assert len(nis) > 0.9 * STEPS
+    assert sum("reanchored" in e for e in c["extra"]) == 1
+    assert sum("repeated" in e for e in c["extra"]) == 1
+    assert ests["c"].nis == pytest.approx(ests["numpy"].nis, rel=NIS_TOL)
+    # what the step leaves for inspection is the same too
+    kc, kn = ests["c"], ests["numpy"]
+    np.testing.assert_allclose(kc.qc_p, kn.qc_p, rtol=1e-15)
+    for name in ("A", "Q"):
+        a, b = getattr(kc.discretize, name), getattr(kn.discretize, name)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * np.abs(b).max(), err_msg=name)
+    for name in ("R", "_K"):
+        a, b = getattr(kc, name), getattr(kn, name)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-11 * np.abs(b).max(), err_msg=name)
+    for name in ("nu", "_Sinv_nu"):        # (the innovation and S⁻¹ν carry ν's magnified rounding)
+        a, b = getattr(kc, name), getattr(kn, name)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * np.abs(b).max(), err_msg=name)
+
+
+GMO_STATE = {"p_hat": lambda e: e.p_hat, "r": lambda e: e.r, "Sigma_r": lambda e: e._residual_cov()}
+
+
+@needs_kernels
+@pytest.mark.parametrize("cls, n_ext, kw", [
+    (MomentumObserverEstimator, 6, {}),
+    (MomentumObserverEstimator, 3, {}),
+    (WeightedMomentumObserverEstimator, 6, {}),
+    (WeightedMomentumObserverEstimator, 3, {"residual_var": [0.1, 0.2, 0.1, 0.05, 0.05, 0.02, 0.02]}),
+], ids=["gmo-n6", "gmo-n3", "gmo_weighted-n6", "gmo_weighted-n3-residual_var"])
+def test_momentum_observer_c_matches_numpy(model, run, cls, n_ext, kw):
+    ests = {"c": _make(cls, model, n_ext, "c", **kw), "numpy": _make(cls, model, n_ext, "numpy", **kw)}
+    rec = _side_by_side(ests, run, {k: v for k, v in GMO_STATE.items() if k != "Sigma_r"})
+    c, ref = rec["c"], rec["numpy"]
+    np.testing.assert_array_equal(c["p_hat"], ref["p_hat"])       # same scalar operations, same order
+    np.testing.assert_array_equal(c["r"], ref["r"])
+    _assert_close_step(c["f"], ref["f"], COV_TOL, "wrench f̂")
+    _assert_close_step(c["cov"], ref["cov"], COV_TOL, "wrench covariance")
+    _assert_same_extras(c["extra"], ref["extra"])
+    if "residual_var" not in kw:                                # Σ_r as the C kernel left it
+        np.testing.assert_allclose(ests["c"].Sigma_r, ests["numpy"].Sigma_r, rtol=1e-13, atol=0)
+
+
+def test_gauss_markov_coefficients_match(model):
+    if _momentum is None:
+        pytest.skip("gatewayd.estimators._momentum is not built: nothing to compare")
+    for a in (0.0, 1e-3, 0.5, 0.9, 1.0, 2.0, 50.0, 1e4):
+        for T in (2e-4, 1e-3, 5e-3):
+            np.testing.assert_allclose(_momentum.gauss_markov_coefficients(a, T),
+                                       gauss_markov_coefficients(a, T), rtol=1e-15, atol=0)
+
+
+# --------------------------------------------------------------------------------------------
+# fallbacks: the C kernel declines, the numpy path (LU / pinv) takes over
+# --------------------------------------------------------------------------------------------
+def _warm_pair(cls, model, run, n: int = 300, **kw):
+    ts, inputs = run
+    ests = [_make(cls, model, 6, k, **kw) for k in ("c", "numpy")]
+    for t, inp in zip(ts[:n], inputs[:n]):
+        for e in ests:
+            e.step(t, inp, True)
+    return ests
+
+
+@needs_kernels
+def test_kalman_indefinite_S_falls_back_to_lu(model, run):
+    kc, kn = _warm_pair(KalmanWrenchEstimator, model, run)
+    for e in (kc, kn):          # a huge negative entry: S = P⁻_pp + R_k is indefinite
+        np.copyto(e.P, kc.P)
+        np.copyto(e.x, kc.x)
+        e.P[2, 2] = -1e6
+    x0, P0 = kc.x.copy(), kc.P.copy()
+    assert np.linalg.eigvalsh(kc.P[:7, :7] + kc.R).min() < 0
+    # the kernel itself declines and leaves the state alone
+    assert _momentum.kalman_advance(1e-3, *kc._c_args) is None
+    np.testing.assert_array_equal(kc.x, x0)
+    np.testing.assert_array_equal(kc.P, P0)
+    out_c, out_n = kc._advance(1e-3), kn._advance(1e-3)
+    assert np.isfinite(out_c["nis"]) and out_c == out_n           # the same LU step, bit for bit
+    np.testing.assert_array_equal(kc.x, kn.x)
+    np.testing.assert_array_equal(kc.P, kn.P)
+    # … which is the LU solution: S (left as P⁻_pp + R_k by the fallback) is indefinite
+    S = kn.S.copy()
+    assert np.linalg.eigvalsh(S).min() < 0
+    np.testing.assert_allclose(kn._Sinv_nu, np.linalg.solve(S, kn.nu), rtol=1e-10)
+    assert kc.kernel == "c"                                        # the next step is C again
+
+
+@needs_kernels
+@pytest.mark.parametrize("how", ["zero row (J Jᵀ singular)", "dependent rows (rcond test)"])
+@pytest.mark.parametrize("cls", [MomentumObserverEstimator, WeightedMomentumObserverEstimator])
+def test_momentum_observer_singular_jacobian_falls_back_to_pinv(model, run, cls, how):
+    gc, gn = _warm_pair(cls, model, run)
+    for e in (gc, gn):
+        np.copyto(e.p_hat, gc.p_hat)
+        np.copyto(e.r, gc.r)
+        J = e.terms.J
+        if how.startswith("zero"):
+            J[5] = 0.0
+        else:                   # cond(J W Jᵀ) ≈ 1e16: Cholesky succeeds, its diagonal fails rcond
+            J[5] = J[4] + 1e-7 * np.abs(J[4]).max() * np.linspace(1.0, -1.0, 7)
+    if how.startswith("dependent"):
+        w = 1.0 / gc.sigma2_p if gc.weighted else np.ones(7)
+        JT = gc.terms.JT
+        d = np.abs(np.diag(np.linalg.cholesky((JT.T * w) @ JT)))
+        assert d.min() < gc.rcond * d.max()
+    assert not _momentum.gmo_advance(1e-3, *[a.copy() if isinstance(a, np.ndarray) else a
+                                             for a in gc._c_args])
+    f0 = gc.f.copy()
+    gc._advance(1e-3)
+    gn._advance(1e-3)
+    assert not np.array_equal(gc.f, f0)
+    np.testing.assert_array_equal(gc.p_hat, gn.p_hat)
+    np.testing.assert_array_equal(gc.f, gn.f)                      # numpy's pinv, on both
+    np.testing.assert_array_equal(gc.P_f, gn.P_f)
+    assert np.all(np.isfinite(gc.P_f))
+
+
+# --------------------------------------------------------------------------------------------
+# argument checks
+# --------------------------------------------------------------------------------------------
+@needs_kernels
+def test_kalman_advance_checks_arguments(model):
+    est = _make(KalmanWrenchEstimator, model, 6, "c")
+    args = list(est._c_args)
+    names = ["T0", "a", "x", "P", "p", "u_prev", "JT_prev", "sigma2_prev", "M", "Qc_f", "Q_qdot", "qc_p",
+             "A", "Q", "R", "nu", "K", "Sinv_nu"]
+
+    def call(**repl):
+        a = [repl.get(n, v) for n, v in zip(names, args)]
+        return _momentum.kalman_advance(1e-3, *a)
+
+    with pytest.raises(ValueError, match=r"P must have shape \(13, 13\), got \(12, 12\)"):
+        call(P=np.zeros((12, 12)))
+    with pytest.raises(ValueError, match=r"x must have shape \(13,\), got \(14,\)"):
+        call(x=np.zeros(14))
+    with pytest.raises(ValueError, match=r"JT_prev must have shape \(7, 6\)"):
+        call(JT_prev=np.zeros((6, 7)))
+    with pytest.raises(ValueError, match=r"M must have shape \(7, 7\), got 3 dimensions"):
+        call(M=np.zeros((7, 7, 1)))
+    with pytest.raises(ValueError, match="R must be float64"):
+        call(R=np.zeros((7, 7), dtype=np.float32))
+    with pytest.raises(ValueError, match="P must be a writable float64 array"):
+        ro = np.zeros((13, 13))
+        ro.setflags(write=False)
+        call(P=ro)
+    with pytest.raises(ValueError, match="u_prev must be a float64 array, got list"):
+        call(u_prev=[0.0] * 7)
+    with pytest.raises(ValueError, match="T, T0 must be > 0"):
+        _momentum.kalman_advance(0.0, *args)
+    with pytest.raises(TypeError, match="expects 19 arguments"):
+        _momentum.kalman_advance(1e-3, *args[:-1])
+    # the state was never touched by the refused calls
+    np.testing.assert_array_equal(est.P, _make(KalmanWrenchEstimator, model, 6, "numpy").P)
+
+
+@needs_kernels
+def test_gmo_advance_checks_arguments(model):
+    est = _make(MomentumObserverEstimator, model, 6, "c")
+    args = list(est._c_args)
+    names = ["p_hat", "p", "u_prev", "K_O", "r", "f", "P_f", "Sigma_r", "JT", "M", "Q_qdot", "KKF",
+             "F_diag", "sigma2", "rcond", "weighted", "Sigma_r_given"]
+
+    def call(**repl):
+        return _momentum.gmo_advance(1e-3, *[repl.get(n, v) for n, v in zip(names, args)])
+
+    with pytest.raises(ValueError, match=r"JT must have shape \(7, 6\), got \(6, 7\)"):
+        call(JT=est.terms.J)
+    with pytest.raises(ValueError, match=r"P_f must have shape \(6, 6\)"):
+        call(P_f=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match=r"K_O must have shape \(7,\), got \(6,\)"):
+        call(K_O=np.ones(6))
+    with pytest.raises(ValueError, match="Sigma_r must be a writable"):
+        ro = np.zeros((7, 7))
+        ro.setflags(write=False)
+        call(Sigma_r=ro)
+    with pytest.raises(TypeError, match="expects 18 arguments"):
+        _momentum.gmo_advance(1e-3, *args[:-1])
