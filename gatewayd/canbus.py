@@ -305,40 +305,69 @@ class ReceiveLoop:
         if self._thread is not None:
             self._thread.join(timeout=1.0)
 
+    def _plan(self, now: float, pause_until: dict[str, float]):
+        """What to poll until something changes: {fd: runner}, its fd list, the runners without
+        a descriptor, and the time at which the plan must be made again (a reopen or a pause
+        ends; at most 50 ms)."""
+        wake = now + 0.05
+        fds: dict[int, BusRunner] = {}
+        unpollable: list[BusRunner] = []
+        for r in self.runners:
+            if r.bus is None and (now < r.retry_at or not r._try_open()):
+                wake = min(wake, r.retry_at)
+                continue
+            if now < pause_until[r.name]:
+                wake = min(wake, pause_until[r.name])
+                continue
+            fd = r.fileno()
+            if fd is None:
+                unpollable.append(r)     # (not expected for these interfaces) polled below
+            else:
+                fds[fd] = r
+        return fds, list(fds), unpollable, wake
+
     def _loop(self) -> None:
         set_realtime(self.rt_priority)
         pause_until = {r.name: 0.0 for r in self.runners}
-        while not self._stop.is_set():
-            now = time.monotonic()
-            wake = now + 0.05
-            fds: dict[int, BusRunner] = {}
-            unpollable: list[BusRunner] = []
-            for r in self.runners:
-                if r.bus is None and (now < r.retry_at or not r._try_open()):
-                    wake = min(wake, r.retry_at)
-                    continue
-                if now < pause_until[r.name]:
-                    wake = min(wake, pause_until[r.name])
-                    continue
-                fd = r.fileno()
-                if fd is None:
-                    unpollable.append(r)     # (not expected for these interfaces) polled below
-                else:
-                    fds[fd] = r
-            timeout = max(0.0, wake - now) if not unpollable else min(max(0.0, wake - now), 1e-3)
-            if not fds:
-                self._stop.wait(timeout)
+        runners = self.runners
+        ios: tuple = ()
+        fds: dict[int, BusRunner] = {}
+        fd_list: list[int] = []
+        unpollable: list[BusRunner] = []
+        valid_until = -1.0
+        stop, monotonic, sel = self._stop, time.monotonic, select.select
+        while not stop.is_set():
+            now = monotonic()
+            cur = tuple([r.io for r in runners])
+            if now >= valid_until or cur != ios:       # (io objects compare by identity)
+                fds, fd_list, unpollable, valid_until = self._plan(now, pause_until)
+                ios = tuple([r.io for r in runners])
+            timeout = max(0.0, valid_until - now)
+            if unpollable:
+                timeout = min(timeout, 1e-3)
+            if not fd_list:
+                stop.wait(timeout)
                 ready: list[int] = []
             else:
                 try:
-                    ready = select.select(list(fds), (), (), timeout)[0]
+                    ready = sel(fd_list, (), (), timeout)[0]
                 except (OSError, ValueError):
-                    ready = list(fds)        # a descriptor went bad: each read reports its bus
+                    ready = fd_list          # a descriptor went bad: each read reports its bus
+            if len(ready) == 1 and not unpollable:          # the common case: one bus had frames
+                r = fds[ready[0]]
+                batch, pause = r.read(0.0, ready=True)
+                if pause:
+                    pause_until[r.name] = monotonic() + pause
+                    valid_until = -1.0
+                if batch:
+                    r.dispatch_batch(batch)
+                continue
             batches = []
             for r, ready_fd in [(fds[fd], True) for fd in ready] + [(r, False) for r in unpollable]:
                 batch, pause = r.read(0.0, ready=ready_fd)
                 if pause:
-                    pause_until[r.name] = time.monotonic() + pause
+                    pause_until[r.name] = monotonic() + pause
+                    valid_until = -1.0
                 if batch:
                     batches.append((r, batch))
             if len(batches) == 1:
