@@ -25,6 +25,7 @@ import can
 
 from .canio import FrameIO, frame_io
 from .realtime import set_realtime
+from .supervision import Backoff
 
 log = logging.getLogger("gatewayd.can")
 
@@ -115,7 +116,7 @@ class BusRunner:
         self.on_open: list[Callable[[can.BusABC], None]] = []   # e.g. (re)arm a periodic SYNC
         self._send_lock = threading.Lock()
         self.retry_at = 0.0                # monotonic time of the next reopen try
-        self._backoff = 0.05
+        self._backoff = Backoff(0.05, 2.0)
 
     # BusPort -------------------------------------------------------------------------------
     def register(self, arbitration_id: int, handler: Handler) -> None:
@@ -190,12 +191,11 @@ class BusRunner:
         except Exception as e:
             self.state = "reconnecting"
             self.last_error = str(e)
-            self.retry_at = time.monotonic() + self._backoff
-            self._backoff = min(self._backoff * 2, 2.0)
+            self.retry_at = time.monotonic() + self._backoff.failed()
             return False
         self.reconnects += 1
         log.warning("bus %s reopened", self.name)
-        self._backoff = 0.05
+        self._backoff.reset()
         return True
 
     def fileno(self) -> int | None:
@@ -233,8 +233,8 @@ class BusRunner:
             log.warning("bus %s failed (%s); recreating", self.name, e)
             self._close()
             self.state = "reconnecting"
-            self.retry_at = time.monotonic() + self._backoff
-            return (), self._backoff
+            self.retry_at = time.monotonic() + self._backoff.delay
+            return (), self._backoff.delay
         if batch:
             self.state = "up"
         return batch, 0.0

@@ -30,6 +30,7 @@ from .estimators.base import SetupContext
 from .notify import LoopHeartbeat
 from .errors import ConfigError
 from .settings import BusConfig, Settings
+from .supervision import Ticker
 from .state import StateStore
 
 log = logging.getLogger("gatewayd.runtime")
@@ -463,10 +464,8 @@ class Runtime:
                 "force_norm": float(np.linalg.norm(out.wrench.force))}
 
     def _health_loop(self) -> None:
-        period = 1.0 / self.settings.publish.health_rate_hz
-        next_t = time.monotonic()
+        ticker = Ticker(1.0 / self.settings.publish.health_rate_hz)
         while not self._stop.is_set():
-            next_t += period
             try:
                 h = self.health()
                 self.publish("health", lambda seq, h=h: codec.encode_json({**h, "seq": seq}))
@@ -478,7 +477,7 @@ class Runtime:
                     self.on_health(h)
             except Exception:
                 log.exception("health report failed")
-            self._stop.wait(max(0.0, next_t - time.monotonic()))
+            ticker.wait(self._stop)
 
     def meta(self) -> dict[str, Any]:
         s = self.settings

@@ -338,10 +338,15 @@ class Cia402Driver(Driver):
         self._stamp[:] = stamp
         blk_ok[:] = [self._hb_ok(nd, now) and not b for nd, b in zip(self.nodes, bad)]
 
+    def _hb_alive(self, nd: _Node, now: float) -> bool:
+        """The node's heartbeat says operational and is recent (no side effects: health() calls
+        it from the health thread)."""
+        return self.hb_timeout_s is None or (nd.hb_state == HB_OPERATIONAL
+                                             and now - nd.hb_t <= self.hb_timeout_s)
+
     def _hb_ok(self, nd: _Node, now: float) -> bool:
-        if self.hb_timeout_s is None:
-            return True
-        alive = nd.hb_state == HB_OPERATIONAL and now - nd.hb_t <= self.hb_timeout_s
+        """:meth:`_hb_alive`, counting each loss (``heartbeat_lost``); the cycle thread only."""
+        alive = self._hb_alive(nd, now)
         if nd._hb_was_ok and not alive:
             nd.hb_lost += 1
         nd._hb_was_ok = alive
@@ -356,7 +361,7 @@ class Cia402Driver(Driver):
         for j, nd in enumerate(self.nodes):
             age = now - float(self._stamp[j]) if np.isfinite(self._stamp[j]) else None
             fresh = age is not None and age <= self.max_age_s
-            hb_ok = self._hb_ok(nd, now)
+            hb_ok = self._hb_alive(nd, now)
             sw = nd.statusword
             drive_state = statusword_state(sw) if sw is not None else None
             problems = []

@@ -16,14 +16,14 @@ import logging
 import math
 import socket
 import threading
-from typing import Any, Callable, ClassVar, Sequence
-
 from dataclasses import dataclass
+from typing import Any, Callable, ClassVar, Sequence
 
 import numpy as np
 
-from gatewayd.streams import StreamSpec
 from gatewayd.errors import DeviceError, LinkDown
+from gatewayd.streams import StreamSpec
+from gatewayd.supervision import Backoff
 
 from ..base import Arrived, Driver, DriverContext, SignalSpec
 from .frames import ParseError, PeakAssigner, Scan
@@ -249,7 +249,7 @@ class FbgDriver(Driver):
     # -- I/O thread ----------------------------------------------------------------------------
     def _run(self) -> None:
         b = self.params.reconnect_backoff_ms
-        backoff = b.min * 1e-3
+        backoff = Backoff(b.min * 1e-3, b.max * 1e-3)
         while not self._stop.is_set():
             scans_before = self.counters["scans"]
             err: str | None = None
@@ -277,10 +277,9 @@ class FbgDriver(Driver):
             else:
                 log.debug("%s: connecting to %s failed: %s", self.name, self.endpoint(), err)
             if self.counters["scans"] > scans_before:
-                backoff = b.min * 1e-3              # the link worked: start over at min
-            if self._stop.wait(backoff):
+                backoff.reset()                     # the link worked: start over at min
+            if self._stop.wait(backoff.failed()):
                 break
-            backoff = min(backoff * 2.0, b.max * 1e-3)
 
     def _serial_delta(self, serial: int, last: int) -> int:
         bits = self.serial_bits

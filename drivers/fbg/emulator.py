@@ -32,6 +32,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from gatewayd.supervision import Ticker
+
 from .driver import close_socket
 from .frames import (
     HYPERION_COMMAND_PORT, HYPERION_PEAKS_PORT, SM130_CHANNELS, SM130_DEFAULT_GRANULARITY,
@@ -276,20 +278,15 @@ class _FbgEmulator:
         raise TypeError(f"{type(self).__name__} must implement _deliver (one per protocol)")
 
     def _scan_loop(self) -> None:
-        next_t = time.perf_counter()
+        ticker = Ticker(1.0 / self.scan_rate_hz, max_lag=10.0, clock=time.perf_counter)
         while not self._stop.is_set():
             if self._paused.is_set():
                 self._resumed.wait(0.1)
-                next_t = time.perf_counter()
+                ticker.restart()
                 continue
-            period = 1.0 / self.scan_rate_hz
-            next_t += period
-            delay = next_t - time.perf_counter()
-            if delay > 0:
-                if self._stop.wait(delay):
-                    break
-            elif delay < -10 * period:        # far behind (stall): do not burst
-                next_t = time.perf_counter()
+            ticker.period_s = 1.0 / self.scan_rate_hz      # (a test may change the rate)
+            if ticker.wait(self._stop):                     # far behind (stall): no burst
+                break
             if not self._paused.is_set():
                 try:
                     self._scan_once()

@@ -42,6 +42,8 @@ from typing import Any, Sequence
 import numpy as np
 
 
+from gatewayd.supervision import Backoff, Ticker
+
 from . import frames as mb
 from ..base import Arrived, Driver, DriverContext, SignalSpec
 from ..sensor_units import pressure_factor
@@ -92,7 +94,7 @@ class SerialPressureDriver(Driver):
         self.port_errors = 0
         self.garbage_bytes = 0
         self.rounds = 0
-        self.overruns = 0
+        self._ticker = Ticker(self.period_s, max_lag=1.0)
         self._opened_once = False
         self._ser: Any = None
         self._arrived: Arrived | None = None
@@ -151,8 +153,7 @@ class SerialPressureDriver(Driver):
                 pass
 
     def _run(self) -> None:
-        backoff = 0.05
-        next_t = time.monotonic()
+        backoff, ticker = Backoff(0.05, 2.0), self._ticker
         while not self._stop.is_set():
             if self._ser is None:
                 try:
@@ -160,16 +161,15 @@ class SerialPressureDriver(Driver):
                 except Exception as e:      # SerialException, OSError, ValueError (bad URL)
                     self.port_state = "reconnecting"
                     self.last_error = str(e)
-                    self._stop.wait(backoff)
-                    backoff = min(2 * backoff, 2.0)
+                    self._stop.wait(backoff.failed())
                     continue
                 if self._opened_once:
                     self.reconnects += 1
                     log.warning("%s: serial port %s reopened", self.name, self.params.port)
                 self._opened_once = True
                 self.port_state = "up"
-                backoff = 0.05
-                next_t = time.monotonic()
+                backoff.reset()
+                ticker.restart()
             try:
                 self._round()
             except Exception as e:          # port vanished mid-round
@@ -179,14 +179,7 @@ class SerialPressureDriver(Driver):
                 log.warning("%s: serial port %s failed (%s); reopening", self.name, self.params.port, e)
                 self._close()
                 continue
-            next_t += self.period_s
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                self._stop.wait(delay)
-            else:
-                self.overruns += 1
-                if delay < -self.period_s:  # far behind (timeouts): do not burst
-                    next_t = time.monotonic()
+            ticker.wait(self._stop)         # a round past its deadline counts as an overrun
 
     def _round(self) -> None:
         ser = self._ser
@@ -340,7 +333,7 @@ class SerialPressureDriver(Driver):
             "reconnects": self.reconnects,
             "port_errors": self.port_errors,
             "rounds": self.rounds,
-            "overruns": self.overruns,
+            "overruns": self._ticker.overruns,
         }
         return {"state": worst, "port": {"path": self.params.port, "state": self.port_state,
                                          "last_error": self.last_error},

@@ -19,6 +19,7 @@ from typing import Any
 
 from ..base import DriverContext
 from gatewayd.errors import LinkDown
+from gatewayd.supervision import Ticker
 
 from ..fbg.driver import FbgDriver
 from .params import Sm130Params
@@ -78,9 +79,8 @@ class Sm130Driver(FbgDriver):
         idn = request("#IDN?").decode("ascii", "replace").strip()
         self.device = {"idn": idn}
         self._connected()
-        period = 1.0 / p.scan_rate_hz
         cmd, stop = p.data_command, self._stop
-        next_t = time.monotonic()
+        ticker = Ticker(1.0 / p.scan_rate_hz, max_lag=10.0)     # (far behind, a stall: no burst)
         drains = 0
         while not stop.is_set():
             payload = request(cmd)
@@ -98,10 +98,5 @@ class Sm130Driver(FbgDriver):
                     drains += 1
                     continue                       # the instrument holds more scans: read on
             drains = 0
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                if stop.wait(delay):
-                    break
-            elif delay < -10 * period:             # far behind (stall): do not burst
-                next_t = time.monotonic()
+            if ticker.wait(stop):
+                break

@@ -17,9 +17,10 @@ ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = {"gatewayd": ROOT / "gatewayd", "gatewayd.drivers": ROOT / "drivers",
             "gatewayd.estimators": ROOT / "estimators"}
 #: what a plugin may import of the core: errors, stream declarations, unit conversion, the
-#: CAN frame vocabulary / batch I/O its emulator sends through, and file specs (package:, paths)
+#: CAN frame vocabulary / batch I/O its emulator sends through, file specs (package:, paths), and
+#: the supervision loops (reconnect backoff, fixed-rate ticker)
 PLUGIN_API = {"gatewayd.errors", "gatewayd.streams", "gatewayd.units", "gatewayd.canio",
-              "gatewayd.resources"}
+              "gatewayd.resources", "gatewayd.supervision"}
 
 
 def _modules() -> dict[str, Path]:
