@@ -8,11 +8,24 @@ source time is younger than its max age at the time of the cycle.
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+
+def sample_age(stamp: float, now: float) -> float | None:
+    """Age at ``now`` of a sample measured at source time ``stamp``; None: never measured."""
+    return now - stamp if math.isfinite(stamp) else None
+
+
+def is_fresh(age: float | None, max_age: float) -> bool:
+    """The validity rule (SPEC §5) for one signal: measured, and not older than its max age.
+    ``SignalGroup.fresh`` applies the same rule to a whole group per cycle; drivers' health
+    reports use this one, so both say the same."""
+    return age is not None and age <= max_age
 
 
 @dataclass
@@ -73,7 +86,8 @@ class SignalGroup:
         return self._age
 
     def fresh(self, now: float) -> np.ndarray:
-        """Per-signal validity at ``now``: measured, younger than max age, and driver-ok."""
+        """Per-signal validity at ``now``: measured, not older than max age (:func:`is_fresh`),
+        and driver-ok."""
         np.less_equal(self.age(now), self.max_age, out=self._fresh)
         np.logical_and(self._fresh, self.ok, out=self._fresh)
         return self._fresh

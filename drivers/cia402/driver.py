@@ -24,6 +24,7 @@ import numpy as np
 
 from gatewayd.errors import LocatedError
 from gatewayd.resources import urdf_velocity_limits
+from gatewayd.state import is_fresh, sample_age
 from gatewayd.units import drive_scales
 
 from ..base import Arrived, Driver, DriverContext, SignalSpec
@@ -359,8 +360,8 @@ class Cia402Driver(Driver):
         nodes = {}
         worst = "ok"
         for j, nd in enumerate(self.nodes):
-            age = now - float(self._stamp[j]) if np.isfinite(self._stamp[j]) else None
-            fresh = age is not None and age <= self.max_age_s
+            age = sample_age(float(self._stamp[j]), now)
+            fresh = is_fresh(age, self.max_age_s)
             hb_ok = self._hb_alive(nd, now)
             sw = nd.statusword
             drive_state = statusword_state(sw) if sw is not None else None

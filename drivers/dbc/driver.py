@@ -42,6 +42,7 @@ from typing import Any, Callable, Sequence
 import can
 import numpy as np
 
+from gatewayd.state import is_fresh, sample_age
 
 from ..base import Arrived, Driver, DriverContext, SignalSpec
 from .frames import MessageSpec, load_dbc, message_spec
@@ -283,11 +284,11 @@ class DbcDriver(Driver):
             for s in idx:
                 sl = self.slots[s]
                 smp = sl.sample
-                age = now - smp[1] if smp is not None else None
+                age = sample_age(smp[1], now) if smp is not None else None
                 msgs[sl.spec.name] = {"frames": sl.frames, "age_s": age}
                 if age is not None:
                     ages.append(age)
-                    if age > self.max_age_s:
+                    if not is_fresh(age, self.max_age_s):
                         problems.append(f"stale: {sl.spec.name}")
                     st = sl.spec.status
                     if st is not None:

@@ -22,6 +22,7 @@ from typing import Any, Callable, ClassVar, Sequence
 import numpy as np
 
 from gatewayd.errors import DeviceError, LinkDown
+from gatewayd.state import is_fresh, sample_age
 from gatewayd.streams import StreamSpec
 from gatewayd.supervision import Backoff
 
@@ -166,11 +167,11 @@ class FbgDriver(Driver):
             return {}
         self._published = lt
         return {self.params.stream: {"t": lt.stamp, "serial": lt.serial, "peaks": lt.peaks,
-                                     "valid": now - lt.stamp <= self.max_age_s}}
+                                     "valid": is_fresh(sample_age(lt.stamp, now), self.max_age_s)}}
 
     def health(self, now: float) -> dict[str, Any]:
         lt = self._latest
-        age = None if lt is None else now - lt.stamp
+        age = None if lt is None else sample_age(lt.stamp, now)
         problems: list[str] = []
         state = "ok"
         if not self.connected:
@@ -179,7 +180,7 @@ class FbgDriver(Driver):
         if lt is None:
             problems.append("no data")
             state = "error"
-        elif age is not None and age > self.max_age_s:
+        elif not is_fresh(age, self.max_age_s):
             problems.append(f"stale ({age * 1e3:.1f} ms > {self.max_age_s * 1e3:g} ms)")
             state = "error"
         degraded = list(self.setup_problems)

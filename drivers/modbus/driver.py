@@ -42,6 +42,7 @@ from typing import Any, Sequence
 import numpy as np
 
 
+from gatewayd.state import is_fresh, sample_age
 from gatewayd.supervision import Backoff, Ticker
 
 from . import frames as mb
@@ -289,13 +290,13 @@ class SerialPressureDriver(Driver):
         port_up = self.port_state == "up"
         for a, dev in self.devices.items():
             idx = [i for i, ch in enumerate(chans) if ch.address == a]
-            ages = [float(now - stamp[i]) for i in idx if math.isfinite(stamp[i])]
+            ages = [a for a in (sample_age(float(stamp[i]), now) for i in idx) if a is not None]
             problems = []
             if not port_up:
                 problems.append(f"port {self.port_state}" + (f": {self.last_error}" if self.last_error else ""))
             if len(ages) < len(idx):
                 problems.append("no data")
-            elif max(ages) > self.max_age_s:
+            elif not all(is_fresh(a, self.max_age_s) for a in ages):
                 problems.append("stale")
             if port_up and dev.last_result == "timeout":
                 problems.append("no response")

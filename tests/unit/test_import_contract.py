@@ -18,9 +18,10 @@ PACKAGES = {"gatewayd": ROOT / "gatewayd", "gatewayd.drivers": ROOT / "drivers",
             "gatewayd.estimators": ROOT / "estimators"}
 #: what a plugin may import of the core: errors, stream declarations, unit conversion, the
 #: CAN frame vocabulary / batch I/O its emulator sends through, file specs (package:, paths), and
-#: the supervision loops (reconnect backoff, fixed-rate ticker)
+#: the supervision loops (reconnect backoff, fixed-rate ticker), and the state store's block types
+#: and validity rule
 PLUGIN_API = {"gatewayd.errors", "gatewayd.streams", "gatewayd.units", "gatewayd.canio",
-              "gatewayd.resources", "gatewayd.supervision"}
+              "gatewayd.resources", "gatewayd.supervision", "gatewayd.state"}
 
 
 def _modules() -> dict[str, Path]:
