@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Protocol, Sequence
+from typing import Any, Callable, ClassVar, Literal, Protocol, Sequence, TypedDict
 
 import can
 
@@ -46,6 +46,28 @@ class DriverContext:
 
 #: what a driver is told when one of its cycle inputs arrived: ``arrived(t)``, t = source time
 Arrived = Callable[[float], None]
+
+
+class NodeHealth(TypedDict, total=False):
+    """One device of a source (a drive, a sensor address, a CAN message) in its health record."""
+
+    state: Literal["ok", "degraded", "error"]
+    problems: list[str]          # why it is not ok, in words ("stale", "heartbeat missing", …)
+    age_s: float | None          # age of its newest sample (None: never measured)
+
+
+class SourceHealth(TypedDict, total=False):
+    """What ``Driver.health`` returns: the source's part of ``<prefix>/health`` (docs/topics.md).
+
+    ``state`` is the worst of its devices'; ``counters`` are monotonic counts whose names stay
+    stable (frames, malformed, implausible, reconnects, …: docs/config.md and docs/drivers.md
+    name them per driver); the
+    runtime adds the bus's state and counters. Drivers may add fields of their own."""
+
+    state: Literal["ok", "degraded", "error"]
+    problems: list[str]
+    counters: dict[str, int]
+    nodes: dict[str, NodeHealth]
 
 
 class Driver(ABC):
@@ -123,8 +145,9 @@ class Driver(ABC):
         """Convert raw registers into the state blocks (same order as :meth:`signals`)."""
 
     @abstractmethod
-    def health(self, now: float) -> dict[str, Any]:
-        """{"state", "counters", ...} for the health stream."""
+    def health(self, now: float) -> SourceHealth:
+        """The source's health record (:class:`SourceHealth`) at ``now``; called by the health
+        thread, so it reads the state the other threads write and changes none of it."""
 
     def streams(self) -> dict[str, Any]:
         """Extra streams this driver publishes each cycle: ``{name: StreamSpec}``

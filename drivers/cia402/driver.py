@@ -27,7 +27,7 @@ from gatewayd.resources import urdf_velocity_limits
 from gatewayd.state import is_fresh, sample_age
 from gatewayd.units import drive_scales
 
-from ..base import Arrived, Driver, DriverContext, SignalSpec
+from ..base import Arrived, Driver, DriverContext, SignalSpec, SourceHealth
 from .params import Cia402Params, NodeParams
 from .frames import (
     CURRENT_UNIT, EMCY_BASE, HB_OPERATIONAL, HB_STATE_NAMES, HEARTBEAT_BASE, SDO_RESPONSE_BASE,
@@ -356,7 +356,7 @@ class Cia402Driver(Driver):
     def has_data(self) -> bool:
         return all(any(self.raw[s] is not None for s in slots) for slots in self._node_slots)
 
-    def health(self, now: float) -> dict[str, Any]:
+    def health(self, now: float) -> SourceHealth:
         nodes = {}
         worst = "ok"
         for j, nd in enumerate(self.nodes):

@@ -44,7 +44,7 @@ import numpy as np
 
 from gatewayd.state import is_fresh, sample_age
 
-from ..base import Arrived, Driver, DriverContext, SignalSpec
+from ..base import Arrived, Driver, DriverContext, SignalSpec, SourceHealth
 from .frames import MessageSpec, load_dbc, message_spec
 from ..sensor_units import angle_factor, pressure_factor
 from .params import JOINT_FIELDS, DbcParams
@@ -273,7 +273,7 @@ class DbcDriver(Driver):
     def has_data(self) -> bool:
         return all(sl.sample is not None for sl in self.slots)
 
-    def health(self, now: float) -> dict[str, Any]:
+    def health(self, now: float) -> SourceHealth:
         nodes: dict[str, Any] = {}
         worst = "ok"
         for node, idx in self.nodes.items():

@@ -26,7 +26,7 @@ from gatewayd.state import is_fresh, sample_age
 from gatewayd.streams import StreamSpec
 from gatewayd.supervision import Backoff
 
-from ..base import Arrived, Driver, DriverContext, SignalSpec
+from ..base import Arrived, Driver, DriverContext, SignalSpec, SourceHealth
 from .frames import ParseError, PeakAssigner, Scan
 from .params import FbgParams
 
@@ -169,7 +169,7 @@ class FbgDriver(Driver):
         return {self.params.stream: {"t": lt.stamp, "serial": lt.serial, "peaks": lt.peaks,
                                      "valid": is_fresh(sample_age(lt.stamp, now), self.max_age_s)}}
 
-    def health(self, now: float) -> dict[str, Any]:
+    def health(self, now: float) -> SourceHealth:
         lt = self._latest
         age = None if lt is None else sample_age(lt.stamp, now)
         problems: list[str] = []

@@ -46,7 +46,7 @@ from gatewayd.state import is_fresh, sample_age
 from gatewayd.supervision import Backoff, Ticker
 
 from . import frames as mb
-from ..base import Arrived, Driver, DriverContext, SignalSpec
+from ..base import Arrived, Driver, DriverContext, SignalSpec, SourceHealth
 from ..sensor_units import pressure_factor
 from .params import ReadBlock, SerialPressureParams
 
@@ -280,7 +280,7 @@ class SerialPressureDriver(Driver):
     def has_data(self) -> bool:
         return bool(self._seen.all())
 
-    def health(self, now: float) -> dict[str, Any]:
+    def health(self, now: float) -> SourceHealth:
         with self._lock:
             stamp = self._stamp.copy()
             ok = self._ok.copy()
