@@ -652,10 +652,6 @@ def encoding_string(schema_or_json: str) -> str:
         return JSON_ENCODING
     if s.startswith(BINARY_MIME + ";"):
         s = s[len(BINARY_MIME) + 1:]
-    if s == "peaks" or s == "fbg/peaks":
-        s = "peaks"
-    elif s == "fbg/shape":
-        s = "shape"
     if not s.startswith("gatewayd."):
         s = "gatewayd." + s
     if not s.endswith(".v1") and s.count(".") == 1:

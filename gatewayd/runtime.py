@@ -168,6 +168,7 @@ class Runtime:
             self._add_stream(f"contact/{e.name}", codec.ContactCodec(e.name), "contact")
             for sname, spec in e.extra_streams().items():
                 self._add_stream(sname, codec.codec_for(spec))
+        self._check_encodings()
         self.encodings["health"] = codec.JSON_ENCODING
         self.seq: dict[str, int] = {k: 0 for k in self.encodings}
         self._weights = np.array([1 << i for i in range(64)], dtype=np.uint64)
@@ -185,6 +186,18 @@ class Runtime:
         self.cycle_errors = 0
         self.last_cycle_t = -math.inf
         self._plan_cycle()
+
+    def _check_encodings(self) -> None:
+        """``publish.encodings`` names streams this config publishes (the drivers' and
+        estimators' own included, known only once they are built), or ``wrench`` / ``contact``
+        for all of theirs: anything else is refused at its line."""
+        known = set(self.codecs) | {"wrench", "contact"}
+        bad = [k for k in self.settings.publish.encodings if k not in known]
+        if bad:
+            have = ", ".join(sorted(known))
+            raise ConfigError([self.settings.problem(("publish", "encodings", k),
+                                                     f"publish.encodings: no stream {k!r} in this config "
+                                                     f"(have: {have})") for k in bad])
 
     def _add_stream(self, name: str, c: Any, kind: str | None = None) -> None:
         enc = self.settings.encoding_of(kind or name)

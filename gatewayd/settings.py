@@ -21,7 +21,6 @@ from .yamlconf import (ConfigError, LineMap, format_problem, load_yaml,
 
 
 #: streams whose encoding `publish.encodings` may set (health and meta are always JSON)
-STREAM_KINDS = ("joints", "pressures", "wrench", "contact", "fbg/peaks", "fbg/shape")
 
 
 class _Strict(BaseModel):
@@ -61,13 +60,6 @@ class PublishSettings(_Strict):
         default_factory=dict, description="per-stream override, e.g. {joints: json}")
     health_rate_hz: float = Field(5.0, ge=1.0, le=10.0)
 
-    @model_validator(mode="after")
-    def _known_streams(self) -> "PublishSettings":
-        from .yamlconf import LocatedError
-        for k in self.encodings:
-            if k not in STREAM_KINDS:
-                raise LocatedError(("encodings", k), f"no stream {k!r} (have: {', '.join(STREAM_KINDS)})")
-        return self
     # batched by default: measured on the arm7 HIL pair, express (one TCP write and one wake-up of
     # Zenoh's tx thread per put) cost the daemon ≈ 90 µs more CPU per cycle and gave no lower p50
     express: bool = Field(False, description="Zenoh express (no batching) for cycle-rate streams")

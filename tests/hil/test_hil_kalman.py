@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import derived_config, udp_bus
+from conftest import wait_until, derived_config, udp_bus
 
 pytestmark = pytest.mark.hil
 
@@ -21,12 +21,16 @@ def _step(data):
 
 def test_kalman_converges_to_applied_wrench(tmp_path, mcast, zport, procs, collector):
     cfg = derived_config(tmp_path, bus=udp_bus(mcast), zenoh_port=zport, patch=_step)
-    procs("run", "-c", str(cfg))
+    run = procs("run", "-c", str(cfg))
     col = collector(zport, ["gatewayd/arm7/wrench/kf", "gatewayd/arm7/sim/truth/wrench",
                             "gatewayd/arm7/health"])
-    procs("sim", "-c", str(cfg))
-    # wait for the step in the truth stream (4 s of free motion first)
-    col.wait_for(lambda: [w for w in col.of("/sim/truth/wrench") if w["contact"]], 30, "applied wrench")
+    sim = procs("sim", "-c", str(cfg))
+    # wait for the step in the truth stream (4 s of free motion first); the truth reaches this
+    # peer over its own connection to the simulator, learnt by gossip through the daemon
+    wait_until(lambda: [w for w in col.of("/sim/truth/wrench") if w["contact"]], "applied wrench", 30,
+               poll=0.05, info=lambda: (f"{len(col.of('/sim/truth/wrench'))} truth samples, "
+                                        f"{len(col.of('/wrench/kf'))} kf samples; sim: {sim.output[-2000:]}"
+                                        f"; daemon: {run.output[-2000:]}"))
     truth = col.of("/sim/truth/wrench")
     t_step = next(w["t"] for w in truth if w["contact"])
     f_true = np.array(next(w for w in truth if w["contact"])["force"])

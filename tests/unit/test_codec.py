@@ -378,7 +378,7 @@ def test_encoding_string():
     assert encoding_string("application/json") == "application/json"
     for s in ("gatewayd.wrench.v1", "wrench.v1", "wrench"):
         assert encoding_string(s) == "application/octet-stream;gatewayd.wrench.v1"
-    assert encoding_string("fbg/peaks") == "application/octet-stream;gatewayd.peaks.v1"
+    assert encoding_string("peaks") == "application/octet-stream;gatewayd.peaks.v1"
     for cls, args in ((WrenchCodec, ()), (JointsCodec, (1,)), (PressuresCodec, (1,)),
                       (PeaksCodec, ()), (ShapeCodec, (1,)), (ContactCodec, ())):
         c = cls(*args)

@@ -171,3 +171,22 @@ def test_check_config_builds_what_run_builds(tmp_path, zport, loc, value, says):
     r = subprocess.run([sys.executable, "-m", "gatewayd.cli", "run", "-c", str(cfg)], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and f"{cfg}:{line}: {says}" in r.stdout + r.stderr, r.stdout + r.stderr
+
+
+def test_publish_encodings_name_streams_of_this_config(tmp_path):
+    """Keys of publish.encodings are checked against the streams the built config publishes
+    (the drivers' and estimators' own streams included), at their line."""
+    import yaml
+    data = yaml.safe_load((CONFIG / "fbg_tendon.yaml").read_text())
+    data.setdefault("publish", {})["encodings"] = {"fbg/peaks": "json", "wrench": "json"}
+    ok = tmp_path / "ok.yaml"
+    ok.write_text(yaml.safe_dump(data, sort_keys=False))
+    rc, out = check(ok)
+    assert rc == 0, out
+    data["publish"]["encodings"] = {"fbg/peaks": "json", "jionts": "json"}
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(data, sort_keys=False))
+    rc, out = check(bad)
+    assert rc == 2, out
+    line = next(i for i, l in enumerate(bad.read_text().splitlines(), 1) if "jionts" in l)
+    assert f"{bad}:{line}: " in out and "no stream 'jionts'" in out, out
