@@ -12,7 +12,6 @@ import contextlib
 import functools
 import logging
 import math
-import os
 import sys
 import threading
 import time
@@ -30,6 +29,7 @@ from .estimators.base import SetupContext
 from .notify import LoopHeartbeat
 from .errors import ConfigError
 from .settings import BusConfig, Settings
+from .publisher import Publisher
 from .supervision import Ticker
 from .state import StateStore
 
@@ -87,7 +87,6 @@ class Runtime:
         self.clock = clock
         self.live = live
         self.session = session
-        self.sink = sink                     # optional extra consumer of (key, encoding, payload)
         self.heartbeat = LoopHeartbeat()
         self.state = StateStore()
         self.started_at = clock()
@@ -151,77 +150,43 @@ class Runtime:
                           for e in self.estimators}
         # publishing ----------------------------------------------------------------------
         self.prefix = s.prefix
-        self.codecs: dict[str, Any] = {}
-        self.encodings: dict[str, str] = {}
+        self.publisher = pub = Publisher(s, sink=sink)
         for gname, g in self.state.groups.items():
             if gname in GROUP_CODECS:
-                self._add_stream(GROUP_CODECS[gname][0], GROUP_CODECS[gname][1](len(g), g.names))
+                pub.add(GROUP_CODECS[gname][0], GROUP_CODECS[gname][1](len(g), g.names))
         self._driver_streams: list[list[str]] = []
         for d in self.drivers:
             names = []
             for sname, spec in d.streams().items():
-                self._add_stream(sname, codec.codec_for(spec))
+                pub.add(sname, codec.codec_for(spec))
                 names.append(sname)
             self._driver_streams.append(names)
         for e in self.estimators:
-            self._add_stream(f"wrench/{e.name}", codec.WrenchCodec(e.name, e.frame, e.convention), "wrench")
-            self._add_stream(f"contact/{e.name}", codec.ContactCodec(e.name), "contact")
+            pub.add(f"wrench/{e.name}", codec.WrenchCodec(e.name, e.frame, e.convention), "wrench")
+            pub.add(f"contact/{e.name}", codec.ContactCodec(e.name), "contact")
             for sname, spec in e.extra_streams().items():
-                self._add_stream(sname, codec.codec_for(spec))
-        self._check_encodings()
-        self.encodings["health"] = codec.JSON_ENCODING
-        self.seq: dict[str, int] = {k: 0 for k in self.encodings}
+                pub.add(sname, codec.codec_for(spec))
+        pub.finish()                         # (publish.encodings checked against these: FILE:LINE)
+        self.codecs, self.encodings = pub.codecs, pub.encodings
         self._weights = np.array([1 << i for i in range(64)], dtype=np.uint64)
         self._src_rates = [_Rate() for _ in self.drivers]
         self._cycle_rate = _Rate()
-        self.ros2 = s.publish.ros2
-        self._ros2_pubs: dict[str, Any] = {}
-        self._ros2_seq = 0
-        self._gid = os.urandom(16)           # this publisher's GID in the rmw_zenoh attachment
-        self.streams = None
-        self.zid: str | None = None          # the publishing session's Zenoh id (meta, provenance)
-        self._attachment: bytes | None = None
         self.meta_server = None
         self.token = None
         self.cycle_errors = 0
         self.last_cycle_t = -math.inf
         self._plan_cycle()
 
-    def _check_encodings(self) -> None:
-        """``publish.encodings`` names streams this config publishes (the drivers' and
-        estimators' own included, known only once they are built), or ``wrench`` / ``contact``
-        for all of theirs: anything else is refused at its line."""
-        known = set(self.codecs) | {"wrench", "contact"}
-        bad = [k for k in self.settings.publish.encodings if k not in known]
-        if bad:
-            have = ", ".join(sorted(known))
-            raise ConfigError([self.settings.problem(("publish", "encodings", k),
-                                                     f"publish.encodings: no stream {k!r} in this config "
-                                                     f"(have: {have})") for k in bad])
-
-    def _add_stream(self, name: str, c: Any, kind: str | None = None) -> None:
-        enc = self.settings.encoding_of(kind or name)
-        self.codecs[name] = (c.binary if enc == "binary" else c.json)
-        self.encodings[name] = c.encoding if enc == "binary" else codec.JSON_ENCODING
-
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
-        from .zenohio import MetaServer, Streams
+        from .zenohio import MetaServer
         if self.live:
             sys.setswitchinterval(self.settings.runtime.gil_switch_interval_ms * 1e-3)
         if self.session is not None:
-            self.zid = codec.zid_hex(bytes(self.session.zid()))
-            self._attachment = codec.provenance_attachment(bytes(self.session.zid()))
-            self.streams = Streams(self.session, self.prefix, express=self.settings.publish.express)
-            for name, enc in self.encodings.items():
-                self.streams.declare(name, enc, realtime=name != "health")
+            self.publisher.open(self.session, [e.name for e in self.estimators])
             self.meta_server = MetaServer(self.session, f"{self.prefix}/meta",
                                           lambda: codec.encode_json(self.meta()))
             self.token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
-            if self.ros2.enabled:
-                for e in self.estimators:
-                    self._ros2_pubs[e.name] = self.streams.raw_publisher(
-                        self.ros2_key(e.name), "application/cdr")
         if self.live:
             for b in self.buses.values():
                 try:
@@ -286,13 +251,7 @@ class Runtime:
                 self.token.undeclare()
             except Exception:
                 pass
-        for p in self._ros2_pubs.values():
-            try:
-                p.undeclare()
-            except Exception:
-                pass
-        if self.streams is not None:
-            self.streams.close()
+        self.publisher.close()
 
     # -- receive-side hooks --------------------------------------------------------------------
     def _on_sync(self, msg: can.Message) -> None:
@@ -318,7 +277,9 @@ class Runtime:
     def _publish_cycle(self, now: float) -> None:
         """Validity, estimators and every cycle-rate stream of one cycle (the hot path: the
         per-stream encoders, keyword sets and input lists are built once, in _plan_cycle)."""
-        nseq, put = self._next_seq, self._put
+        pub = self.publisher
+        nseq, put = pub.next_seq, pub.put
+        mirror = pub.mirror_ros2 if pub.mirrors else None
         fresh_all, newest = self._fresh_all, self._newest
         for gname, g, stream, enc, kw, weights in self._group_plan:
             fresh = g.fresh(now)
@@ -360,8 +321,8 @@ class Runtime:
             self._last_out[e.name] = out        # health reads p_contact, contact, |F| from it
             put(w_name, w_enc(seq=nseq(w_name), t=w_.t, force=w_.force, torque=w_.torque, cov=w_.cov,
                               p_contact=c_.p_contact, contact=c_.contact, valid=ok))
-            if self._ros2_pubs:
-                self._mirror_ros2(e.name, w_)
+            if mirror is not None:
+                mirror(e.name, w_)
             put(c_name, c_enc(seq=nseq(c_name), t=w_.t, p_contact=c_.p_contact, contact=c_.contact,
                               threshold=c_.threshold, direction=c_.direction, valid=ok and c_.valid))
             extra = out.extra.get("streams") if out.extra else None
@@ -392,40 +353,9 @@ class Runtime:
             self._est_plan.append((e, inputs, len(inputs) == len(e.inputs), self.est_stats[e.name],
                                    w_name, self.codecs[w_name], c_name, self.codecs[c_name]))
 
-    def ros2_key(self, estimator: str) -> str:
-        """rmw_zenoh key of an estimator's WrenchStamped mirror (docs/topics.md)."""
-        r = self.ros2
-        topic = f"{r.topic_prefix or self.settings.robot}/wrench/{estimator}"
-        return codec.rmw_zenoh_key(r.domain_id, topic, codec.TYPE_HASH_NOT_SUPPORTED if r.humble
-                                   else codec.WRENCH_STAMPED_TYPE_HASH)
-
-    def _mirror_ros2(self, name: str, w: Any) -> None:
-        """The wrench as geometry_msgs/msg/WrenchStamped CDR, with the rmw_zenoh attachment."""
-        if not w.valid:
-            return                       # ROS 2 messages carry no validity: send only valid ones
-        self._ros2_seq += 1
-        try:
-            self._ros2_pubs[name].put(codec.wrench_stamped_cdr(w.t, w.frame, w.force, w.torque),
-                                      attachment=codec.rmw_zenoh_attachment(self._ros2_seq, w.t, self._gid))
-        except Exception as e:
-            log.debug("ros2 mirror: %s", e)
-
     def publish(self, name: str, payload_of_seq: Callable[[int], bytes]) -> None:
-        """Put one sample on ``<prefix>/<name>``, the payload built from the stream's next seq
-        (health, replay; the cycle's own streams go the same way, inlined)."""
-        self._put(name, payload_of_seq(self._next_seq(name)))
-
-    def _next_seq(self, name: str) -> int:
-        """The stream's next sequence number (one counter per stream, from 0)."""
-        s = self.seq[name]
-        self.seq[name] = s + 1
-        return s
-
-    def _put(self, name: str, payload: bytes) -> None:
-        if self.streams is not None:
-            self.streams.put(name, payload, self._attachment)     # provenance (codec)
-        if self.sink is not None:
-            self.sink(f"{self.prefix}/{name}", self.encodings[name], payload)
+        """Put one sample on ``<prefix>/<name>`` (health, replay): :meth:`Publisher.publish`."""
+        self.publisher.publish(name, payload_of_seq)
 
     # -- health -------------------------------------------------------------------------------
     def health(self, now: float | None = None) -> dict[str, Any]:
@@ -496,7 +426,7 @@ class Runtime:
         s = self.settings
         groups = {g.name: {"names": g.names, "fields": list(g.fields)} for g in self.state.groups.values()}
         return {
-            "version": __version__, "robot": s.robot, "prefix": self.prefix, "zid": self.zid,
+            "version": __version__, "robot": s.robot, "prefix": self.prefix, "zid": self.publisher.zid,
             "description": s.description,
             "cycle": {"rate_hz": s.cycle.rate_hz, "deadline_ms": s.cycle.deadline_s * 1e3,
                       "inputs": self.cycle_input_names},
