@@ -51,11 +51,15 @@ from .params import JOINT_FIELDS, DbcParams
 
 log = logging.getLogger("gatewayd.dbc")
 
-class _Slot:
-    """One used message: its layout, newest raw sample and counters."""
+class MessageState:
+    """One used message (opendbc's ``MessageState``): its layout, its checks, its newest sample
+    and counters. ``receive(msg)`` is the frame handler: length, checksum and rolling counter
+    are checked here, and a frame that fails one is counted and dropped before it is decoded
+    into the sample (raw, t, seq, epoch) the cycle reads."""
 
     __slots__ = ("spec", "sample", "frames", "malformed", "checksum_errors", "counter_errors",
-                 "dropped", "gaps", "last_counter", "last_counter_t", "seq", "epoch")
+                 "dropped", "gaps", "last_counter", "last_counter_t", "seq", "epoch",
+                 "_check_crc", "_check_counter", "_max_jump", "_max_age", "_arrived")
 
     def __init__(self, spec: MessageSpec):
         self.spec = spec
@@ -70,6 +74,57 @@ class _Slot:
         self.last_counter_t = -math.inf
         self.seq = 0          # message periods since start (counter steps, or frames)
         self.epoch = 0        # +1 at every resynchronisation (derivatives restart)
+        self.configure(check_checksum=True, check_counter=True, max_counter_jump=1, max_age_s=math.inf)
+
+    def configure(self, *, check_checksum: bool, check_counter: bool, max_counter_jump: int,
+                  max_age_s: float, arrived: Arrived | None = None) -> None:
+        spec = self.spec
+        self._check_crc = check_checksum and spec.checksum is not None
+        self._check_counter = check_counter and spec.counter is not None
+        self._max_jump = min(max_counter_jump, spec.counter_mod - 1)
+        self._max_age = max_age_s
+        self._arrived = arrived
+
+    def receive(self, msg: can.Message) -> None:
+        """The frame handler (receive thread, hot path)."""
+        spec = self.spec
+        data = msg.data
+        if len(data) != spec.length or msg.is_remote_frame:
+            self.malformed += 1
+            return
+        if self._check_crc and not spec.checksum_ok(data):
+            self.checksum_errors += 1
+            self.malformed += 1
+            return
+        try:
+            raw = spec.message.decode_simple(bytes(data), False, False)
+        except Exception:
+            self.malformed += 1
+            return
+        t = msg.timestamp
+        step = 1
+        if spec.counter is not None:
+            c = raw[spec.counter]
+            if self.last_counter >= 0 and t - self.last_counter_t <= self._max_age:
+                step = (c - self.last_counter) % spec.counter_mod
+                self.last_counter, self.last_counter_t = c, t
+                if self._check_counter and (step == 0 or step > self._max_jump):
+                    self.counter_errors += 1
+                    self.dropped += 1
+                    self.epoch += 1            # the time base is lost: restart derivatives
+                    return
+                if step == 0:
+                    step = 1
+                elif step > 1:
+                    self.gaps += step - 1
+            else:                              # first frame, or after a silence: resynchronise
+                self.last_counter, self.last_counter_t = c, t
+                self.epoch += 1
+        self.seq += step
+        self.frames += 1
+        self.sample = (raw, t, self.seq, self.epoch)
+        if self._arrived is not None:
+            self._arrived(t)
 
 
 class DbcDriver(Driver):
@@ -79,7 +134,7 @@ class DbcDriver(Driver):
         super().__init__(name, params, ctx)
         p = params
         self.db = load_dbc(p.dbc_path(ctx.config_dir), ctx.config_dir)
-        self.slots = [_Slot(message_spec(self.db.get_message_by_name(m), self.db)) for m in p.used_messages()]
+        self.slots = [MessageState(message_spec(self.db.get_message_by_name(m), self.db)) for m in p.used_messages()]
         index = {sl.spec.name: k for k, sl in enumerate(self.slots)}
         periods = [sl.spec.period_s for sl in self.slots]
         self.max_age_s = p.max_age_ms * 1e-3 if p.max_age_ms is not None else 3 * max(periods)
@@ -149,57 +204,12 @@ class DbcDriver(Driver):
             bus.register(sl.spec.frame_id, self.handler(sl, arrived[k] if self.params.cycle else None))
 
     # -- receive path (hot) ----------------------------------------------------------------
-    def handler(self, sl: _Slot, arrived: Arrived | None) -> Callable[[can.Message], None]:
-        spec = sl.spec
-        length = spec.length
-        decode = spec.message.decode_simple
-        check_crc = self.params.check_checksum and spec.checksum is not None
-        checksum_ok = spec.checksum_ok
-        counter = spec.counter if self.params.check_counter else None
-        seq_by_counter = spec.counter is not None
-        mod = spec.counter_mod
-        max_jump = min(self.params.max_counter_jump, mod - 1)
-        max_age = self.max_age_s
-
-        def on_frame(msg: can.Message) -> None:
-            data = msg.data
-            if len(data) != length or msg.is_remote_frame:
-                sl.malformed += 1
-                return
-            if check_crc and not checksum_ok(data):
-                sl.checksum_errors += 1
-                sl.malformed += 1
-                return
-            try:
-                raw = decode(bytes(data), False, False)
-            except Exception:
-                sl.malformed += 1
-                return
-            t = msg.timestamp
-            step = 1
-            if seq_by_counter:
-                c = raw[spec.counter]
-                if sl.last_counter >= 0 and t - sl.last_counter_t <= max_age:
-                    step = (c - sl.last_counter) % mod
-                    sl.last_counter, sl.last_counter_t = c, t
-                    if counter is not None and (step == 0 or step > max_jump):
-                        sl.counter_errors += 1
-                        sl.dropped += 1
-                        sl.epoch += 1          # the time base is lost: restart derivatives
-                        return
-                    if step == 0:
-                        step = 1
-                    elif step > 1:
-                        sl.gaps += step - 1
-                else:                          # first frame, or after a silence: resynchronise
-                    sl.last_counter, sl.last_counter_t = c, t
-                    sl.epoch += 1
-            sl.seq += step
-            sl.frames += 1
-            sl.sample = (raw, t, sl.seq, sl.epoch)
-            if arrived is not None:
-                arrived(t)
-        return on_frame
+    def handler(self, sl: MessageState, arrived: Arrived | None) -> Callable[[can.Message], None]:
+        """The message's frame handler: its :class:`MessageState`, configured from the params."""
+        p = self.params
+        sl.configure(check_checksum=p.check_checksum, check_counter=p.check_counter,
+                     max_counter_jump=p.max_counter_jump, max_age_s=self.max_age_s, arrived=arrived)
+        return sl.receive
 
     # -- cycle -----------------------------------------------------------------------------
     def update(self, blocks: list[Any], now: float) -> None:
