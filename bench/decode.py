@@ -33,7 +33,6 @@ Targets (SPEC §6): gatewayd ≥ 100 000 frames/s on one core and ≥ 20× canop
 from __future__ import annotations
 
 import argparse
-import functools
 import gc
 import json
 import math
@@ -92,18 +91,12 @@ def load_drives_source(config: Path):
 
 
 def build_driver(settings, src, mark):
-    from gatewayd.drivers.base import DriverContext
-    from gatewayd.drivers.cia402.driver import Cia402Driver
-    from gatewayd.state import StateStore
+    """The source's driver as the runtime wires it (gatewayd/wiring.py), on a fake bus port."""
+    from gatewayd.wiring import build_sources
     port = FakeBusPort(src.params.bus)
-    ctx = DriverContext(bus=lambda name: port, cycle_period_s=settings.cycle.period_s,
-                        clock=time.time, config_dir=settings.config_dir)
-    drv = Cia402Driver(src.name, src.params, ctx)
-    drv.bind([functools.partial(mark, k) for k in range(len(drv.cycle_inputs()))])
-    store = StateStore()
-    blocks = store.blocks_for(drv.signals())
-    store.freeze()
-    return drv, port, blocks
+    wired = build_sources(settings, lambda name: port, sources=[src])
+    wired.bind(mark)
+    return wired.drivers[0], port, wired.blocks[0]
 
 
 def build_frames(src, n_cycles: int, t0: float, period: float) -> list[list[can.Message]]:

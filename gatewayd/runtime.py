@@ -8,8 +8,6 @@ daemon (``gatewayd run``), the demo, and log replay (``live=False``: no threads,
 """
 from __future__ import annotations
 
-import contextlib
-import functools
 import logging
 import math
 import sys
@@ -22,16 +20,15 @@ import numpy as np
 
 from . import __version__, codec, plugins
 from .cycle import CycleTrigger, TimerThread
-from .drivers.base import Driver, DriverContext
+from .drivers.base import Driver
 from .canbus import BusRunner, ReceiveLoop, open_bus
 from .canio import SYNC_ID
 from .estimators.base import SetupContext
 from .notify import LoopHeartbeat
-from .errors import ConfigError
 from .settings import BusConfig, Settings
 from .publisher import Publisher
 from .supervision import Ticker
-from .state import StateStore
+from .wiring import build_sources, located
 
 log = logging.getLogger("gatewayd.runtime")
 
@@ -88,7 +85,6 @@ class Runtime:
         self.live = live
         self.session = session
         self.heartbeat = LoopHeartbeat()
-        self.state = StateStore()
         self.started_at = clock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -107,29 +103,16 @@ class Runtime:
                                          rt_priority=s.runtime.realtime_priority)
         self._sync_task = None
         self.receiver: ReceiveLoop | None = None
-        ctx = DriverContext(bus=self.buses.__getitem__, cycle_period_s=s.cycle.period_s,
-                            clock=clock, config_dir=s.config_dir)
-        # drivers and their state blocks ------------------------------------------------
-        self.drivers = []
-        self.blocks: list[list[Any]] = []
-        for i, src in enumerate(s.sources):
-            cls = plugins.driver(src.driver)
-            with _located(s, ("sources", i), f"source {src.name!r}"):
-                drv = cls(src.name, src.params, ctx)
-            self.drivers.append(drv)
-            self.blocks.append(self.state.blocks_for(drv.signals()))
-        self.state.freeze()
+        # drivers and their state blocks (gatewayd/wiring.py) ---------------------------------
+        wired = build_sources(s, self.buses.__getitem__, clock=clock)
+        self.drivers, self.blocks, self.state = wired.drivers, wired.blocks, wired.state
         # cycle ---------------------------------------------------------------------------
-        inputs = [(d, d.cycle_inputs()) for d in self.drivers]
-        n_inputs = sum(len(i) for _, i in inputs)
-        self.trigger = CycleTrigger(max(n_inputs, 1) if n_inputs else 1, self._run_cycle,
+        n_inputs = len(wired.input_names)
+        self.trigger = CycleTrigger(max(n_inputs, 1), self._run_cycle,
                                     period_s=s.cycle.period_s, deadline_s=s.cycle.deadline_s,
                                     idle_rate_hz=s.cycle.idle_rate_hz, clock=clock)
-        bit = 0
-        for d, names in inputs:               # input k of a driver is a bit of the trigger
-            d.bind([functools.partial(self.trigger.mark, bit + k) for k in range(len(names))])
-            bit += len(names)
-        self.cycle_input_names = [n for _, names in inputs for n in names]
+        wired.bind(self.trigger.mark)         # input k of the set is bit k of the trigger
+        self.cycle_input_names = wired.input_names
         if sync_bus in self.buses:
             self.buses[sync_bus].register(SYNC_ID, self._on_sync)
             if s.cycle.sync_producer and live:
@@ -141,7 +124,7 @@ class Runtime:
                              cycle_period_s=s.cycle.period_s, shared={})
         self.estimators = []
         for i, e in enumerate(s.estimators):       # robot models, estimator set-up: FILE:LINE
-            with _located(s, ("estimators", i), f"estimator {e.name!r}"):
+            with located(s, ("estimators", i), f"estimator {e.name!r}"):
                 self.estimators.append(plugins.estimator(e.type).from_config(e.name, e.params, setup))
         # each estimator's input views, built once: they hold the state's arrays, updated in place
         self._est_inputs = [{g: GroupView(self.state.groups[g].values, names=self.state.groups[g].names)
@@ -440,18 +423,6 @@ class Runtime:
             "units": {"q": "rad", "dq": "rad/s", "tau": "N·m (joint)", "current": "A (motor)",
                       "force": "N", "torque": "N·m", "p": "Pa", "peaks": "nm", "t": "s since epoch"},
         }
-
-
-@contextlib.contextmanager
-def _located(settings: Settings, loc: tuple, what: str):
-    """Turn a plugin's failure to build (a missing URDF, a parameter of the wrong shape) into a
-    ConfigError at the config entry's line, so that check-config, run and demo say FILE:LINE."""
-    try:
-        yield
-    except ConfigError:
-        raise
-    except Exception as e:
-        raise ConfigError([settings.problem(loc, f"{what} cannot be built: {e}")]) from e
 
 
 _ORDER = {"ok": 0, "degraded": 1, "error": 2}

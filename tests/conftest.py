@@ -81,15 +81,16 @@ def wait_health(health, pred, timeout: float, what: str, *, show=lambda h: h, po
 
 
 def bound(drv, first_bit: int = 0):
-    """A driver wired as the runtime wires it, without the runtime: its state blocks in a frozen
-    StateStore, and ``bind`` to a cycle that records the (bit, time) marks. Returns
-    (blocks, store, marks)."""
+    """A driver wired as the runtime wires it (gatewayd/wiring.py), without the runtime: its state
+    blocks in a frozen StateStore, and its inputs bound to a cycle that records the (bit, time)
+    marks. Returns (blocks, store, marks)."""
     from gatewayd.state import StateStore
+    from gatewayd.wiring import bind_inputs
     store = StateStore()
     blocks = store.blocks_for(drv.signals())
     store.freeze()
     marks: list[tuple[int, float]] = []
-    drv.bind([lambda t, bit=first_bit + k: marks.append((bit, t)) for k in range(len(drv.cycle_inputs()))])
+    bind_inputs([drv], lambda bit, t: marks.append((bit, t)), first=first_bit)
     return blocks, store, marks
 
 
