@@ -70,6 +70,59 @@ class SourceHealth(TypedDict, total=False):
     nodes: dict[str, NodeHealth]
 
 
+_RANK = {"ok": 0, "degraded": 1, "error": 2}
+
+
+class HealthBuilder:
+    """One source's health record, assembled the same way by every driver.
+
+    Devices (drives, sensor nodes, bus addresses) are added with :meth:`node`: their
+    ``problems`` make them ``error``, their ``notes`` alone ``degraded``. The source's own
+    problems and notes (a link down, a setup warning) are added with :meth:`error` /
+    :meth:`degraded`. :meth:`build` returns the :class:`SourceHealth`: ``state`` the worst of
+    all, ``problems`` the source's own list, the devices under ``nodes_key``, the counters, and
+    any driver-specific fields.
+    """
+
+    def __init__(self) -> None:
+        self.state = "ok"
+        self.problems: list[str] = []
+        self.nodes: dict[str, dict[str, Any]] = {}
+
+    def _worse(self, state: str) -> None:
+        if _RANK[state] > _RANK[self.state]:
+            self.state = state
+
+    def error(self, problem: str) -> None:
+        self.problems.append(problem)
+        self._worse("error")
+
+    def degraded(self, note: str) -> None:
+        self.problems.append(note)
+        self._worse("degraded")
+
+    def node(self, name: str, problems: list[str], notes: Sequence[str] = (), *,
+             degraded: bool = False, **fields: Any) -> dict[str, Any]:
+        """Add device ``name``: ``error`` with problems, ``degraded`` with notes or ``degraded``,
+        else ``ok``; ``fields`` follow ``state`` and ``problems`` in its record."""
+        state = "error" if problems else "degraded" if (notes or degraded) else "ok"
+        self._worse(state)
+        rec: dict[str, Any] = {"state": state, "problems": list(problems) + list(notes), **fields}
+        self.nodes[name] = rec
+        return rec
+
+    def build(self, counters: dict[str, int], *, nodes_key: str | None = "nodes",
+              problems: bool = True, **extra: Any) -> "SourceHealth":
+        h: dict[str, Any] = {"state": self.state}
+        if problems:
+            h["problems"] = self.problems
+        if nodes_key is not None:
+            h[nodes_key] = self.nodes
+        h["counters"] = counters
+        h.update(extra)
+        return h  # type: ignore[return-value]
+
+
 class Driver(ABC):
     """The driver plugin interface; every method and attribute the core uses is declared here.
 

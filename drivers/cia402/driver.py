@@ -27,7 +27,7 @@ from gatewayd.resources import urdf_velocity_limits
 from gatewayd.state import is_fresh, sample_age
 from gatewayd.units import drive_scales
 
-from ..base import Arrived, Driver, DriverContext, SignalSpec, SourceHealth
+from ..base import Arrived, Driver, DriverContext, HealthBuilder, SignalSpec, SourceHealth
 from .params import Cia402Params, NodeParams
 from .frames import (
     CURRENT_UNIT, EMCY_BASE, HB_OPERATIONAL, HB_STATE_NAMES, HEARTBEAT_BASE, SDO_RESPONSE_BASE,
@@ -357,8 +357,7 @@ class Cia402Driver(Driver):
         return all(any(self.raw[s] is not None for s in slots) for slots in self._node_slots)
 
     def health(self, now: float) -> SourceHealth:
-        nodes = {}
-        worst = "ok"
+        hb = HealthBuilder()
         for j, nd in enumerate(self.nodes):
             age = sample_age(float(self._stamp[j]), now)
             fresh = is_fresh(age, self.max_age_s)
@@ -377,18 +376,14 @@ class Cia402Driver(Driver):
             if self._bad[j]:
                 problems.append("implausible position step")
             rep = self.setup.reports[nd.node_id] if self.setup is not None else None
-            state = "error" if problems else \
-                "degraded" if rep is not None and (rep.failed or rep.degraded) else "ok"
-            if state == "error" or (state == "degraded" and worst == "ok"):
-                worst = state
-            entry: dict[str, Any] = {
-                "node_id": nd.node_id, "state": state, "problems": problems,
-                "age_s": age, "nmt": HB_STATE_NAMES.get(nd.hb_state) if nd.hb_state is not None else None,
-                "heartbeat_age_s": now - nd.hb_t if math.isfinite(nd.hb_t) else None,
-                "statusword": sw, "drive_state": drive_state,
-                "frames": sum(self.slot_frames[s] for s in range(len(self.layouts)) if self.slot_node[s] == j),
-                "heartbeat_lost": nd.hb_lost, "implausible": nd.implausible,
-            }
+            entry = hb.node(
+                nd.name, problems, degraded=rep is not None and (rep.failed or rep.degraded),
+                node_id=nd.node_id, age_s=age,
+                nmt=HB_STATE_NAMES.get(nd.hb_state) if nd.hb_state is not None else None,
+                heartbeat_age_s=now - nd.hb_t if math.isfinite(nd.hb_t) else None,
+                statusword=sw, drive_state=drive_state,
+                frames=sum(self.slot_frames[s] for s in range(len(self.layouts)) if self.slot_node[s] == j),
+                heartbeat_lost=nd.hb_lost, implausible=nd.implausible)
             if rep is not None:
                 entry.update(rep.health())
             if nd.emcy_count or nd.emcy_code:
@@ -398,11 +393,9 @@ class Cia402Driver(Driver):
                                  "register_bits": error_register_names(nd.emcy_register),
                                  "count": nd.emcy_count,
                                  "age_s": now - nd.emcy_t if math.isfinite(nd.emcy_t) else None}
-            nodes[nd.name] = entry
-        return {"state": worst, "nodes": nodes,
-                "counters": {"frames": sum(self.slot_frames), "malformed": self.malformed,
-                             "emcy": self.emcy_frames, "implausible": self.implausible,
-                             "heartbeat_lost": sum(nd.hb_lost for nd in self.nodes)}}
+        return hb.build({"frames": sum(self.slot_frames), "malformed": self.malformed,
+                         "emcy": self.emcy_frames, "implausible": self.implausible,
+                         "heartbeat_lost": sum(nd.hb_lost for nd in self.nodes)}, problems=False)
 
     def frame_count(self) -> int:
         return sum(self.slot_frames)

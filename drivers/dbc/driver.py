@@ -44,7 +44,7 @@ import numpy as np
 
 from gatewayd.state import is_fresh, sample_age
 
-from ..base import Arrived, Driver, DriverContext, SignalSpec, SourceHealth
+from ..base import Arrived, Driver, DriverContext, HealthBuilder, SignalSpec, SourceHealth
 from .frames import MessageSpec, load_dbc, message_spec
 from ..sensor_units import angle_factor, pressure_factor
 from .params import JOINT_FIELDS, DbcParams
@@ -284,8 +284,7 @@ class DbcDriver(Driver):
         return all(sl.sample is not None for sl in self.slots)
 
     def health(self, now: float) -> SourceHealth:
-        nodes: dict[str, Any] = {}
-        worst = "ok"
+        hb = HealthBuilder()
         for node, idx in self.nodes.items():
             problems: list[str] = []
             msgs = {}
@@ -313,22 +312,15 @@ class DbcDriver(Driver):
                 problems.insert(0, "no data")
             elif len(ages) < len(idx):
                 problems.extend(f"no data: {self.slots[s].spec.name}" for s in idx if self.slots[s].sample is None)
-            state = "error" if problems else "ok"
-            if state == "error":
-                worst = "error"
-            nodes[node] = {
-                "state": state, "problems": problems, "age_s": max(ages) if ages else None,
-                "status": status,
-                "frames": sum(self.slots[s].frames for s in idx),
-                "malformed": sum(self.slots[s].malformed for s in idx),
-                "checksum_errors": sum(self.slots[s].checksum_errors for s in idx),
-                "counter_errors": sum(self.slots[s].counter_errors for s in idx),
-                "gaps": sum(self.slots[s].gaps for s in idx),
-                "messages": msgs,
-            }
+            hb.node(node, problems, age_s=max(ages) if ages else None, status=status,
+                    frames=sum(self.slots[s].frames for s in idx),
+                    malformed=sum(self.slots[s].malformed for s in idx),
+                    checksum_errors=sum(self.slots[s].checksum_errors for s in idx),
+                    counter_errors=sum(self.slots[s].counter_errors for s in idx),
+                    gaps=sum(self.slots[s].gaps for s in idx), messages=msgs)
         c = {k: sum(getattr(sl, k) for sl in self.slots)
              for k in ("frames", "malformed", "checksum_errors", "counter_errors", "dropped", "gaps")}
-        return {"state": worst, "nodes": nodes, "counters": c}
+        return hb.build(c, problems=False)
 
     def frame_count(self) -> int:
         return sum(sl.frames for sl in self.slots)

@@ -26,7 +26,7 @@ from gatewayd.state import is_fresh, sample_age
 from gatewayd.streams import StreamSpec
 from gatewayd.supervision import Backoff
 
-from ..base import Arrived, Driver, DriverContext, SignalSpec, SourceHealth
+from ..base import Arrived, Driver, DriverContext, HealthBuilder, SignalSpec, SourceHealth
 from .frames import ParseError, PeakAssigner, Scan
 from .params import FbgParams
 
@@ -172,38 +172,31 @@ class FbgDriver(Driver):
     def health(self, now: float) -> SourceHealth:
         lt = self._latest
         age = None if lt is None else sample_age(lt.stamp, now)
-        problems: list[str] = []
-        state = "ok"
+        hb = HealthBuilder()
         if not self.connected:
-            problems.append("disconnected" + (f": {self.last_error}" if self.last_error else ""))
-            state = "error"
+            hb.error("disconnected" + (f": {self.last_error}" if self.last_error else ""))
         if lt is None:
-            problems.append("no data")
-            state = "error"
+            hb.error("no data")
         elif not is_fresh(age, self.max_age_s):
-            problems.append(f"stale ({age * 1e3:.1f} ms > {self.max_age_s * 1e3:g} ms)")
-            state = "error"
-        degraded = list(self.setup_problems)
+            hb.error(f"stale ({age * 1e3:.1f} ms > {self.max_age_s * 1e3:g} ms)")
+        for note in self.setup_problems:
+            hb.degraded(note)
         missing: list[str] = []
         if lt is not None:
             if lt.missing:
                 missing = [n for n, f in zip(self.grating_names, lt.found) if not f]
-                degraded.append(f"{len(missing)} grating(s) without a peak")
+                hb.degraded(f"{len(missing)} grating(s) without a peak")
             if lt.error:
-                degraded.append(f"interrogator error code {lt.error}")
-        problems += degraded
-        if state == "ok" and degraded:
-            state = "degraded"
-        c = dict(self.counters)
-        return {
-            "state": state, "problems": problems, "counters": c,
-            "connected": self.connected, "last_error": self.last_error,
-            "age_s": age, "serial": None if lt is None else lt.serial,
-            "missing_gratings": missing, "device": dict(self.device),
-            "time_source": self.time_source,
-            "clock_offset_ms": None if self.clock_offset_s is None else self.clock_offset_s * 1e3,
-            "endpoint": self.endpoint(),
-        }
+                hb.degraded(f"interrogator error code {lt.error}")
+        return hb.build(
+            dict(self.counters), nodes_key=None,
+            connected=self.connected, last_error=self.last_error,
+            age_s=age, serial=None if lt is None else lt.serial,
+            missing_gratings=missing, device=dict(self.device),
+            time_source=self.time_source,
+            clock_offset_ms=None if self.clock_offset_s is None else self.clock_offset_s * 1e3,
+            endpoint=self.endpoint(),
+        )
 
     # -- for subclasses ----------------------------------------------------------------------
     def endpoint(self) -> str:

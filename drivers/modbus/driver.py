@@ -46,7 +46,7 @@ from gatewayd.state import is_fresh, sample_age
 from gatewayd.supervision import Backoff, Ticker
 
 from . import frames as mb
-from ..base import Arrived, Driver, DriverContext, SignalSpec, SourceHealth
+from ..base import Arrived, Driver, DriverContext, HealthBuilder, SignalSpec, SourceHealth
 from ..sensor_units import pressure_factor
 from .params import ReadBlock, SerialPressureParams
 
@@ -285,8 +285,7 @@ class SerialPressureDriver(Driver):
             stamp = self._stamp.copy()
             ok = self._ok.copy()
         chans = self.params.channels
-        devices = {}
-        worst = "ok"
+        hb = HealthBuilder()
         port_up = self.port_state == "up"
         for a, dev in self.devices.items():
             idx = [i for i, ch in enumerate(chans) if ch.address == a]
@@ -308,18 +307,12 @@ class SerialPressureDriver(Driver):
             bad = [chans[i].name for i in idx if math.isfinite(stamp[i]) and not ok[i]]
             if bad:
                 problems.append(f"invalid value: {', '.join(bad)}")
-            state = "error" if problems else "ok"
-            if state == "error":
-                worst = "error"
-            devices[f"slave{a}"] = {
-                "address": a, "state": state, "problems": problems,
-                "age_s": max(ages) if ages else None,
-                "requests": dev.requests, "responses": dev.responses, "timeouts": dev.timeouts,
-                "partial": dev.partial, "crc_errors": dev.crc_errors, "exceptions": dev.exceptions,
-                "last_exception": dev.last_exception, "invalid_values": dev.invalid_values,
-            }
+            hb.node(f"slave{a}", problems, address=a, age_s=max(ages) if ages else None,
+                    requests=dev.requests, responses=dev.responses, timeouts=dev.timeouts,
+                    partial=dev.partial, crc_errors=dev.crc_errors, exceptions=dev.exceptions,
+                    last_exception=dev.last_exception, invalid_values=dev.invalid_values)
         if not port_up:
-            worst = "error"
+            hb.error(f"port {self.port_state}")        # (the port record below says why)
         d = self.devices.values()
         counters = {
             "frames": sum(x.responses for x in d),
@@ -336,6 +329,6 @@ class SerialPressureDriver(Driver):
             "rounds": self.rounds,
             "overruns": self._ticker.overruns,
         }
-        return {"state": worst, "port": {"path": self.params.port, "state": self.port_state,
-                                         "last_error": self.last_error},
-                "devices": devices, "counters": counters}
+        return hb.build(counters, nodes_key="devices", problems=False,
+                        port={"path": self.params.port, "state": self.port_state,
+                              "last_error": self.last_error})

@@ -19,3 +19,18 @@ def test_one_rule_for_health_and_the_cycle():
     assert per_signal == [False, True, False, True]
     assert sample_age(-math.inf, now) is None
     np.testing.assert_array_equal(g.fresh(now), np.array(per_signal) & g.ok)
+
+
+def test_health_builder_takes_the_worst_state():
+    from gatewayd.drivers.base import HealthBuilder
+    hb = HealthBuilder()
+    hb.node("a", [], frames=3)
+    assert hb.build({})["state"] == "ok"
+    hb.node("b", [], ["2 gratings without a peak"])
+    assert hb.state == "degraded" and hb.nodes["b"]["problems"] == ["2 gratings without a peak"]
+    hb.node("c", ["stale"], degraded=True)
+    hb.degraded("setup warning")
+    h = hb.build({"frames": 3}, nodes_key="devices", port={"state": "up"})
+    assert h["state"] == "error" and h["devices"]["c"]["state"] == "error"
+    assert h["devices"]["a"] == {"state": "ok", "problems": [], "frames": 3}
+    assert h["problems"] == ["setup warning"] and h["port"] == {"state": "up"} and h["counters"] == {"frames": 3}
