@@ -73,6 +73,11 @@ class SourceHealth(TypedDict, total=False):
 _RANK = {"ok": 0, "degraded": 1, "error": 2}
 
 
+def worse(a: str, b: str) -> str:
+    """The worse of two health states (an unknown state counts as error)."""
+    return a if _RANK.get(a, 2) >= _RANK.get(b, 2) else b
+
+
 class HealthBuilder:
     """One source's health record, assembled the same way by every driver.
 
@@ -90,8 +95,7 @@ class HealthBuilder:
         self.nodes: dict[str, dict[str, Any]] = {}
 
     def _worse(self, state: str) -> None:
-        if _RANK[state] > _RANK[self.state]:
-            self.state = state
+        self.state = worse(self.state, state)
 
     def error(self, problem: str) -> None:
         self.problems.append(problem)

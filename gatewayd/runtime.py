@@ -18,7 +18,7 @@ from typing import Any, Callable
 import can
 import numpy as np
 
-from . import __version__, codec, plugins
+from . import codec, plugins
 from .cycle import CycleTrigger, TimerThread
 from .drivers.base import Driver
 from .canbus import BusRunner, ReceiveLoop, open_bus
@@ -26,6 +26,7 @@ from .canio import SYNC_ID
 from .estimators.base import SetupContext
 from .notify import LoopHeartbeat
 from .settings import BusConfig, Settings
+from .health import HealthReporter
 from .publisher import Publisher
 from .supervision import Ticker
 from .wiring import build_sources, located
@@ -59,21 +60,6 @@ class GroupView(dict):
             return self[k]
         except KeyError:
             raise AttributeError(k) from None
-
-
-class _Rate:
-    """Rate of a monotonically increasing counter between health reports."""
-
-    def __init__(self) -> None:
-        self.n = 0
-        self.t = math.nan
-        self.hz = 0.0
-
-    def update(self, n: int, now: float) -> float:
-        if math.isfinite(self.t) and now > self.t:
-            self.hz = (n - self.n) / (now - self.t)
-        self.n, self.t = n, now
-        return self.hz
 
 
 class Runtime:
@@ -152,13 +138,12 @@ class Runtime:
         pub.finish()                         # (publish.encodings checked against these: FILE:LINE)
         self.codecs, self.encodings = pub.codecs, pub.encodings
         self._weights = np.array([1 << i for i in range(64)], dtype=np.uint64)
-        self._src_rates = [_Rate() for _ in self.drivers]
-        self._cycle_rate = _Rate()
         self.meta_server = None
         self.token = None
         self.cycle_errors = 0
         self.last_cycle_t = -math.inf
         self._plan_cycle()
+        self.reporter = HealthReporter(self)
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -340,54 +325,12 @@ class Runtime:
         """Put one sample on ``<prefix>/<name>`` (health, replay): :meth:`Publisher.publish`."""
         self.publisher.publish(name, payload_of_seq)
 
-    # -- health -------------------------------------------------------------------------------
+    # -- health and meta (gatewayd/health.py) ---------------------------------------------------
     def health(self, now: float | None = None) -> dict[str, Any]:
-        now = self.clock() if now is None else now
-        sources = {}
-        worst = "ok"
-        for i, d in enumerate(self.drivers):
-            h = d.health(now)
-            bus = self.buses.get(d.bus) if d.bus else None
-            counters = dict(h.get("counters", {}))
-            counters["missed_cycles"] = self.trigger.missed
-            state = h.get("state", "ok")
-            entry: dict[str, Any] = {"state": state}
-            if bus is not None:
-                bh = bus.health()
-                counters["reconnects"] = bh["reconnects"]
-                counters["bus_errors"] = bh["bus_errors"] + bh["error_frames"]
-                entry["bus"] = {"name": bus.name, "state": bh["state"], "last_error": bh["last_error"]}
-                if self.live and bh["state"] != "up":
-                    entry["state"] = state = "error"
-            n_frames = counters.get("frames", 0)
-            n_in = max(1, sum(1 for _ in d.cycle_inputs()))
-            entry["rate_hz"] = round(self._src_rates[i].update(n_frames, now) / n_in, 2)
-            ages = [b.stamp for b in self.blocks[i]]
-            age = max((float(np.max(now - a)) for a in ages if len(a)), default=math.inf)
-            entry["age_s"] = age if math.isfinite(age) else None
-            entry["counters"] = counters
-            entry.update({k: v for k, v in h.items() if k not in ("state", "counters")})
-            sources[d.name] = entry
-            worst = _worse(worst, state)
-        ests = {}
-        for e in self.estimators:
-            st = self.est_stats[e.name]
-            est_state = "ok" if st["steps"] and not st["errors"] else ("error" if st["errors"] else "degraded")
-            ests[e.name] = {"state": est_state, **st, **self._output_summary(e.name)}
-            worst = _worse(worst, est_state)
-        return {"t": now, "state": worst, "uptime_s": now - self.started_at,
-                "cycle": {"rate_hz": round(self._cycle_rate.update(self.trigger.cycles, now), 2),
-                          "cycles": self.trigger.cycles, "missed": self.trigger.missed,
-                          "idle": self.trigger.idle, "errors": self.cycle_errors},
-                "sources": sources, "estimators": ests}
+        return self.reporter.health(self.clock() if now is None else now)
 
-    def _output_summary(self, name: str) -> dict[str, Any]:
-        """p_contact, contact and |F| of an estimator's last output (computed here, not per cycle)."""
-        out = self._last_out.get(name)
-        if out is None:
-            return {"p_contact": None, "contact": False, "force_norm": None}
-        return {"p_contact": float(out.contact.p_contact), "contact": bool(out.contact.contact),
-                "force_norm": float(np.linalg.norm(out.wrench.force))}
+    def meta(self) -> dict[str, Any]:
+        return self.reporter.meta()
 
     def _health_loop(self) -> None:
         ticker = Ticker(1.0 / self.settings.publish.health_rate_hz)
@@ -405,28 +348,3 @@ class Runtime:
                 log.exception("health report failed")
             ticker.wait(self._stop)
 
-    def meta(self) -> dict[str, Any]:
-        s = self.settings
-        groups = {g.name: {"names": g.names, "fields": list(g.fields)} for g in self.state.groups.values()}
-        return {
-            "version": __version__, "robot": s.robot, "prefix": self.prefix, "zid": self.publisher.zid,
-            "description": s.description,
-            "cycle": {"rate_hz": s.cycle.rate_hz, "deadline_ms": s.cycle.deadline_s * 1e3,
-                      "inputs": self.cycle_input_names},
-            "sources": [{"name": src.name, "driver": src.driver, "bus": Driver.bus_of(src.params)}
-                        for src in s.sources],
-            "estimators": [{"name": e.name, "type": st.type, "frame": e.frame,
-                            "convention": e.convention, "kernel": getattr(e, "kernel", None)}
-                           for e, st in zip(self.estimators, s.estimators)],
-            "signals": groups,
-            "streams": {f"{self.prefix}/{k}": v for k, v in self.encodings.items()},
-            "units": {"q": "rad", "dq": "rad/s", "tau": "N·m (joint)", "current": "A (motor)",
-                      "force": "N", "torque": "N·m", "p": "Pa", "peaks": "nm", "t": "s since epoch"},
-        }
-
-
-_ORDER = {"ok": 0, "degraded": 1, "error": 2}
-
-
-def _worse(a: str, b: str) -> str:
-    return a if _ORDER.get(a, 2) >= _ORDER.get(b, 2) else b
