@@ -1,5 +1,5 @@
-"""The two loops every supervised source repeats, written once: reconnect with backoff, and a
-fixed-rate loop on absolute deadlines.
+"""The two loops every supervised source repeats, written once: reconnect with backoff
+(``supervise``, ``Backoff``), and a fixed-rate loop on absolute deadlines (``Ticker``).
 
 Part of the plugin API (drivers and emulators import it; see docs/plugins.md).
 
@@ -33,6 +33,27 @@ class Backoff:
     def reset(self) -> None:
         """The link worked: the next failure waits min_s again."""
         self.delay = self.min_s
+
+
+def supervise(stop: threading.Event, session: Callable[[], None], backoff: Backoff,
+              on_end: Callable[[BaseException | None], bool]) -> None:
+    """The reconnect loop of a supervised link, until ``stop``: run ``session()`` (connect, then
+    serve until the link fails: it raises, or returns when ``stop`` is set); then
+    ``on_end(error)`` books the outcome (counters, log, state) and says whether the link had
+    worked (True: the next wait starts again at ``backoff.min_s``); wait the backoff; again.
+    Any exception ends only the session, never the loop (a bug must not kill the thread)."""
+    while not stop.is_set():
+        err: BaseException | None = None
+        try:
+            session()
+        except Exception as e:
+            err = e
+        if stop.is_set():
+            break
+        if on_end(err):
+            backoff.reset()
+        if stop.wait(backoff.failed()):
+            break
 
 
 class Ticker:

@@ -24,7 +24,7 @@ import numpy as np
 from gatewayd.errors import DeviceError, LinkDown
 from gatewayd.state import is_fresh, sample_age
 from gatewayd.streams import StreamSpec
-from gatewayd.supervision import Backoff
+from gatewayd.supervision import Backoff, supervise
 
 from ..base import Arrived, Driver, DriverContext, HealthBuilder, SignalSpec, SourceHealth
 from .frames import ParseError, PeakAssigner, Scan
@@ -108,6 +108,7 @@ class FbgDriver(Driver):
         self.clock_offset_s: float | None = None
         self.time_source: str | None = None
         self.connected = False
+        self._scans_before = 0
         self.connects = 0
         self.last_error: str | None = None
         self.device: dict[str, Any] = {}
@@ -243,37 +244,39 @@ class FbgDriver(Driver):
     # -- I/O thread ----------------------------------------------------------------------------
     def _run(self) -> None:
         b = self.params.reconnect_backoff_ms
-        backoff = Backoff(b.min * 1e-3, b.max * 1e-3)
-        while not self._stop.is_set():
-            scans_before = self.counters["scans"]
-            err: str | None = None
-            try:
-                self._session()
-            except (TimeoutError, socket.timeout) as e:
-                self.counters["timeouts"] += 1
-                err = f"timeout ({e or 'no reply'})"
-            except (OSError, ParseError, ValueError, DeviceError) as e:   # LinkDown: OSError
-                err = f"{type(e).__name__}: {e}"
-            except Exception as e:                              # a bug: keep the thread alive
-                log.exception("%s: I/O thread", self.name)
-                err = f"{type(e).__name__}: {e}"
-            finally:
-                self._close_all()
-            was_up = self.connected
-            self.connected = False
+        supervise(self._stop, self._one_session, Backoff(b.min * 1e-3, b.max * 1e-3), self._session_ended)
+
+    def _one_session(self) -> None:
+        self._scans_before = self.counters["scans"]
+        try:
+            self._session()
+        finally:
+            self._close_all()
             if self._stop.is_set():
-                break
-            if not was_up:
-                self.counters["connect_failures"] += 1
-            self.last_error = err
-            if was_up:
-                log.warning("%s: link to %s lost: %s", self.name, self.endpoint(), err)
-            else:
-                log.debug("%s: connecting to %s failed: %s", self.name, self.endpoint(), err)
-            if self.counters["scans"] > scans_before:
-                backoff.reset()                     # the link worked: start over at min
-            if self._stop.wait(backoff.failed()):
-                break
+                self.connected = False              # (stopped: no end of session is booked)
+
+    def _session_ended(self, e: BaseException | None) -> bool:
+        """Book a session's end; True when it delivered scans (the backoff starts over)."""
+        if isinstance(e, (TimeoutError, socket.timeout)):
+            self.counters["timeouts"] += 1
+            err: str | None = f"timeout ({e or 'no reply'})"
+        elif isinstance(e, (OSError, ParseError, ValueError, DeviceError)):   # LinkDown: OSError
+            err = f"{type(e).__name__}: {e}"
+        elif e is not None:                                     # a bug: keep the thread alive
+            log.error("%s: I/O thread", self.name, exc_info=e)
+            err = f"{type(e).__name__}: {e}"
+        else:
+            err = None
+        was_up = self.connected
+        self.connected = False
+        if not was_up:
+            self.counters["connect_failures"] += 1
+        self.last_error = err
+        if was_up:
+            log.warning("%s: link to %s lost: %s", self.name, self.endpoint(), err)
+        else:
+            log.debug("%s: connecting to %s failed: %s", self.name, self.endpoint(), err)
+        return self.counters["scans"] > self._scans_before
 
     def _serial_delta(self, serial: int, last: int) -> int:
         bits = self.serial_bits

@@ -43,7 +43,7 @@ import numpy as np
 
 
 from gatewayd.state import is_fresh, sample_age
-from gatewayd.supervision import Backoff, Ticker
+from gatewayd.supervision import Backoff, Ticker, supervise
 
 from . import frames as mb
 from ..base import Arrived, Driver, DriverContext, HealthBuilder, SignalSpec, SourceHealth
@@ -154,33 +154,32 @@ class SerialPressureDriver(Driver):
                 pass
 
     def _run(self) -> None:
-        backoff, ticker = Backoff(0.05, 2.0), self._ticker
+        supervise(self._stop, self._serve, Backoff(0.05, 2.0), self._port_ended)
+
+    def _serve(self) -> None:
+        """Open the port, then poll rounds at the configured rate until it fails (raises)."""
+        self._open()                        # SerialException, OSError, ValueError (bad URL)
+        if self._opened_once:
+            self.reconnects += 1
+            log.warning("%s: serial port %s reopened", self.name, self.params.port)
+        self._opened_once = True
+        self.port_state = "up"
+        ticker = self._ticker
+        ticker.restart()
         while not self._stop.is_set():
-            if self._ser is None:
-                try:
-                    self._open()
-                except Exception as e:      # SerialException, OSError, ValueError (bad URL)
-                    self.port_state = "reconnecting"
-                    self.last_error = str(e)
-                    self._stop.wait(backoff.failed())
-                    continue
-                if self._opened_once:
-                    self.reconnects += 1
-                    log.warning("%s: serial port %s reopened", self.name, self.params.port)
-                self._opened_once = True
-                self.port_state = "up"
-                backoff.reset()
-                ticker.restart()
-            try:
-                self._round()
-            except Exception as e:          # port vanished mid-round
-                self.port_errors += 1
-                self.last_error = str(e)
-                self.port_state = "reconnecting"
-                log.warning("%s: serial port %s failed (%s); reopening", self.name, self.params.port, e)
-                self._close()
-                continue
+            self._round()
             ticker.wait(self._stop)         # a round past its deadline counts as an overrun
+
+    def _port_ended(self, e: BaseException | None) -> bool:
+        """Book the end of a port session; True when the port had been open (backoff from min)."""
+        was_open = self._ser is not None
+        self.port_state = "reconnecting"
+        self.last_error = str(e) if e is not None else ""
+        if was_open:                        # the port vanished mid-round
+            self.port_errors += 1
+            log.warning("%s: serial port %s failed (%s); reopening", self.name, self.params.port, e)
+            self._close()
+        return was_open
 
     def _round(self) -> None:
         ser = self._ser

@@ -56,3 +56,26 @@ def test_ticker_keeps_absolute_deadlines_and_does_not_burst():
     assert tk.overruns == 2 and tk.next_t == pytest.approx(c.t)
     stop.set()
     assert tk.wait(stop) is True
+
+
+def test_supervise_books_each_end_and_backs_off():
+    from gatewayd.supervision import supervise
+    c = _Clock()
+    stop = _Stop(c)
+    ends: list = []
+    runs = iter([OSError("refused"), OSError("refused"), None, KeyError("bug"), "stop"])
+
+    def session():
+        r = next(runs)
+        if r == "stop":
+            stop.set()
+            return
+        if r is not None:
+            raise r
+
+    def on_end(e):
+        ends.append(type(e).__name__ if e else None)
+        return e is None                       # a session that returned had worked
+    supervise(stop, session, Backoff(0.1, 1.0), on_end)
+    assert ends == ["OSError", "OSError", None, "KeyError"]     # a bug ends only its session
+    assert c.waits == [0.1, 0.2, 0.1, 0.2]                      # reset after the good session
