@@ -30,14 +30,33 @@ def is_fresh(age: float | None, max_age: float) -> bool:
 
 @dataclass
 class Block:
-    """A contiguous slice of a group that one driver fills."""
+    """A contiguous slice of a group that one driver fills.
+
+    Typed by its group: the group's declared fields are attributes (``blk.q``, ``blk.p``; also
+    ``blk.field("q")``), each a float64 view of this block's signals, plus ``stamp`` (source
+    times) and ``ok`` (driver-side health); a field the group does not declare is an
+    AttributeError, not a new array."""
 
     group: "SignalGroup"
     start: int
     stop: int
 
     def field(self, name: str) -> np.ndarray:
+        if name not in self.group.fields:
+            raise KeyError(f"group {self.group.name!r} has no field {name!r} "
+                           f"(fields: {', '.join(self.group.fields)})")
         return self.group.values[name][self.start:self.stop]
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        group = self.__dict__.get("group")
+        if group is not None and name in group.fields:
+            return group.values[name][self.start:self.stop]
+        raise AttributeError(f"block of group {getattr(group, 'name', '?')!r} has no field {name!r}")
+
+    @property
+    def names(self) -> list[str]:
+        """The names of this block's signals."""
+        return self.group.names[self.start:self.stop]
 
     @property
     def stamp(self) -> np.ndarray:

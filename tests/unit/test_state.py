@@ -34,3 +34,20 @@ def test_health_builder_takes_the_worst_state():
     assert h["state"] == "error" and h["devices"]["c"]["state"] == "error"
     assert h["devices"]["a"] == {"state": "ok", "problems": [], "frames": 3}
     assert h["problems"] == ["setup warning"] and h["port"] == {"state": "up"} and h["counters"] == {"frames": 3}
+
+
+def test_blocks_are_typed_by_their_group():
+    import pytest
+    from gatewayd.state import StateStore
+    from gatewayd.drivers.base import SignalSpec
+    store = StateStore()
+    a, = store.blocks_for([SignalSpec("joints", ["j1", "j2"], ("q", "dq", "tau", "current"), 0.005)])
+    b, = store.blocks_for([SignalSpec("joints", ["j3"], ("q", "dq", "tau", "current"), 0.005)])
+    store.freeze()
+    b.q[:] = [1.5]
+    assert store.groups["joints"].values["q"][2] == 1.5 and b.field("q") is not None
+    assert a.names == ["j1", "j2"] and b.names == ["j3"] and a.dq.shape == (2,)
+    with pytest.raises(AttributeError, match="no field 'p'"):
+        a.p
+    with pytest.raises(KeyError, match="no field 'p'"):
+        a.field("p")
