@@ -48,6 +48,6 @@ def test_blocks_are_typed_by_their_group():
     assert store.groups["joints"].values["q"][2] == 1.5 and b.field("q") is not None
     assert a.names == ["j1", "j2"] and b.names == ["j3"] and a.dq.shape == (2,)
     with pytest.raises(AttributeError, match="no field 'p'"):
-        a.p
+        _ = a.p
     with pytest.raises(KeyError, match="no field 'p'"):
         a.field("p")
