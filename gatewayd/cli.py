@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import signal
 import sys
@@ -358,29 +359,33 @@ def cmd_echo(args) -> int:
 
 class _SourceCheck:
     """``echo --verify``: the Zenoh id of the daemon behind each ``gatewayd/<robot>`` prefix,
-    from its ``meta`` reply (asked once per prefix; samples seen before it answers are dropped)."""
+    from its ``meta`` reply (asked at its first sample, again every second while no daemon has
+    answered; samples seen meanwhile are dropped)."""
+
+    RETRY_S = 1.0
 
     def __init__(self, session):
         self.session = session
-        self.zid: dict[str, str | None] = {}
+        self.zid: dict[str, tuple[str | None, float]] = {}     # prefix → (zid, when asked)
         self.dropped = 0
 
     def daemon_of(self, key: str) -> str | None:
         prefix = "/".join(key.split("/")[:2])
-        if prefix not in self.zid:
+        zid, asked = self.zid.get(prefix, (None, -math.inf))
+        now = time.monotonic()
+        if zid is None and now - asked >= self.RETRY_S:
             from . import codec
-            zid = None
             for reply in self.session.get(f"{prefix}/meta", timeout=1.0):
                 if reply.ok is not None:
                     try:
                         zid = codec.decode(reply.ok.encoding, reply.ok.payload.to_bytes()).get("zid")
                     except Exception:
                         zid = None
-            self.zid[prefix] = zid
-            if zid is None:
-                print(f"gatewayd echo: no meta from {prefix}: its samples cannot be verified",
-                      file=sys.stderr)
-        return self.zid[prefix] or "?"
+            if zid is None and asked == -math.inf:
+                print(f"gatewayd echo: no meta from {prefix} yet: its samples are dropped until "
+                      f"its daemon answers", file=sys.stderr)
+            self.zid[prefix] = (zid, now)
+        return zid or "?"
 
     def foreign(self, key: str, source: str | None) -> None:
         self.dropped += 1

@@ -73,12 +73,7 @@ class Publisher:
                 self._ros2_gid[e] = os.urandom(16)     # one rmw_zenoh publisher GID per topic
 
     def close(self) -> None:
-        for p in self._ros2_pubs.values():
-            try:
-                p.undeclare()
-            except Exception:
-                pass
-        self._ros2_pubs.clear()
+        self._ros2_pubs.clear()              # (declared through streams: closed with them)
         if self.streams is not None:
             self.streams.close()
 

@@ -147,9 +147,12 @@ class Streams:
             log.debug("put %s failed: %s", name, e)
 
     def raw_publisher(self, key: str, encoding: str):
-        return self.session.declare_publisher(key, encoding=zenoh.Encoding(encoding),
-                                              congestion_control=zenoh.CongestionControl.DROP,
-                                              express=self.express)
+        """A publisher on a key outside the prefix (the ROS 2 mirror), closed with the others."""
+        p = self.session.declare_publisher(key, encoding=zenoh.Encoding(encoding),
+                                           congestion_control=zenoh.CongestionControl.DROP,
+                                           express=self.express)
+        self._pubs[f"raw:{key}"] = p
+        return p
 
     def close(self) -> None:
         for p in self._pubs.values():

@@ -250,3 +250,52 @@ def test_provenance_attributes_every_sample_to_its_daemon(tmp_path, mcast, zport
     assert {x["source"] for x in own} == {zid} and all(x["source"] != zid for x in spoofed)
     assert verified and all(x["source"] == zid and x["force"][0] != SPOOF_N for x in verified)
     assert "not from the daemon dropped" in err
+
+
+def test_echo_verify_asks_meta_again_until_the_daemon_answers(tmp_path, zport):
+    """``echo --verify`` while the publisher's ``meta`` does not answer yet (a daemon starting):
+    those samples are dropped, and once ``meta`` answers the publisher's samples are printed —
+    the first unanswered query is not taken as the last word."""
+    from gatewayd import codec
+    session = zenoh.open(zenoh.Config.from_json5(json.dumps({
+        "mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{zport}"]},
+        "scouting": {"multicast": {"enabled": False}}})))
+    zid = bytes(session.zid())
+    pub = session.declare_publisher("gatewayd/fake/health", encoding=zenoh.Encoding("application/json"))
+    echo = subprocess.Popen([sys.executable, "-m", "gatewayd.cli", "echo", "gatewayd/fake/health",
+                             "--connect", f"tcp/127.0.0.1:{zport}", "--verify", "--duration", "9"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    stop = threading.Event()
+    meta_at = time.monotonic() + 4.0
+
+    def serve():
+        q = None
+        while not stop.is_set():
+            if q is None and time.monotonic() >= meta_at:
+                q = session.declare_queryable("gatewayd/fake/meta")
+            if q is not None:
+                query = q.try_recv()
+                if query is not None:
+                    query.reply("gatewayd/fake/meta", codec.encode_json({"zid": codec.zid_hex(zid)}),
+                                encoding=zenoh.Encoding("application/json"))
+                    continue
+            time.sleep(0.01)
+        if q is not None:
+            q.undeclare()
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    try:
+        k = 0
+        while echo.poll() is None:
+            pub.put(codec.encode_json({"state": "ok", "k": k}), attachment=codec.provenance_attachment(zid))
+            k += 1
+            time.sleep(0.05)
+        out, err = echo.communicate(timeout=10)
+    finally:
+        stop.set()
+        th.join(2)
+        session.close()
+    printed = [json.loads(line) for line in out.splitlines()]
+    assert printed, f"nothing printed after meta answered; stderr: {err}"
+    assert {x["source"] for x in printed} == {codec.zid_hex(zid)}
+    assert "no meta from gatewayd/fake yet" in err and printed[0]["k"] > 20    # the early ones dropped
