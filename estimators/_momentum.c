@@ -216,16 +216,44 @@ cholesky_solve(const double *L, const double *dinv, double *B, Py_ssize_t n, Py_
 /* ---------------------------------------------------------------------------------------------
  * Gauss–Markov wrench discretization (kalman.gauss_markov_coefficients, line for line)
  * ------------------------------------------------------------------------------------------- */
+#define GM_SERIES_X 0.2             /* kalman.GM_SERIES_X */
+#define GM_TERMS 16                 /* kalman.GM_TERMS */
+static double gm_series[4][GM_TERMS];   /* kalman._GM_SERIES, filled by gm_series_init */
+
+static void
+gm_series_init(void)
+{
+    double fact[GM_TERMS + 3];
+    fact[0] = 1.0;
+    for (int k = 1; k < GM_TERMS + 3; k++)
+        fact[k] = fact[k - 1] * k;
+    for (int k = 0; k < GM_TERMS; k++) {
+        double sgn = (k % 2) ? -1.0 : 1.0, p2 = ldexp(1.0, k);
+        gm_series[0][k] = sgn / fact[k + 1];
+        gm_series[1][k] = sgn * p2 / fact[k + 1];
+        gm_series[2][k] = sgn * (2.0 * p2 - 1.0) / fact[k + 2];
+        gm_series[3][k] = sgn * (4.0 * p2 - 2.0) / fact[k + 3];
+    }
+}
+
+static double
+gm_horner(const double *c, double x)
+{
+    double s = 0.0;
+    for (int k = GM_TERMS - 1; k >= 0; k--)
+        s = s * x + c[k];
+    return s;
+}
+
 static void
 gm_coefficients(double a, double T, double *g1, double *e, double *c1, double *c2, double *c3)
 {
     double x = a * T;
-    if (x < 1e-3) {                   /* series: the closed-form c₃ cancels digits here */
-        double T2 = T * T;
-        *g1 = T * (1.0 - 0.5 * x + x * x / 6.0);
-        *c1 = T * (1.0 - x + 2.0 * x * x / 3.0);
-        *c2 = T2 * (0.5 - 0.5 * x + 7.0 * x * x / 24.0);
-        *c3 = T2 * T * (1.0 / 3.0 - 0.25 * x + 7.0 * x * x / 60.0);
+    if (x < GM_SERIES_X) {            /* series: the closed-form c₂, c₃ cancel digits here */
+        *g1 = T * gm_horner(gm_series[0], x);
+        *c1 = T * gm_horner(gm_series[1], x);
+        *c2 = T * T * gm_horner(gm_series[2], x);
+        *c3 = T * T * T * gm_horner(gm_series[3], x);
         *e = exp(-x);
         return;
     }
@@ -656,5 +684,6 @@ static struct PyModuleDef momentum_module = {
 PyMODINIT_FUNC
 PyInit__momentum(void)
 {
+    gm_series_init();
     return PyModuleDef_Init(&momentum_module);
 }

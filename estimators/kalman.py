@@ -112,23 +112,41 @@ def discretize_expm(A_c: np.ndarray, B_c: np.ndarray, Q_c: np.ndarray, T: float)
     return A_k, B_k, Q_k
 
 
+GM_SERIES_X = 0.2          # below this aT the coefficients come from their Taylor series …
+GM_TERMS = 16              # … of this many terms (truncation < 1e-17 relative at aT = 0.2)
+# g₁/T = Σ_{k≥0} (−x)^k/(k+1)!, c₁/T = Σ (−2x)^k/(k+1)!, c₂/T² = Σ_{k≥1} (−1)^{k+1}(2^k − 1) x^{k−1}/(k+1)!,
+# c₃/T³ = Σ_{k≥2} (−1)^k (2^k − 2) x^{k−2}/(k+1)!   (x = aT)
+_GM_SERIES = tuple(
+    tuple(f(k) for k in range(GM_TERMS))
+    for f in (lambda k: (-1) ** k / math.factorial(k + 1),
+              lambda k: (-2) ** k / math.factorial(k + 1),
+              lambda k: (-1) ** k * (2 ** (k + 1) - 1) / math.factorial(k + 2),
+              lambda k: (-1) ** k * (2 ** (k + 2) - 2) / math.factorial(k + 3)))
+
+
+def _series(coeffs: tuple[float, ...], x: float) -> float:
+    s = 0.0
+    for c in reversed(coeffs):
+        s = s * x + c
+    return s
+
+
 def gauss_markov_coefficients(a: float, T: float) -> tuple[float, float, float, float, float]:
     """(g₁, e, c₁, c₂, c₃) of the discretization over T of ḟ = −a·f + w_f coupled into ṗ by Jᵀ.
 
     With e^{A_c t} = [[I, s·φ(t)·Jᵀ], [0, ε(t)·I]], ε(t) = e^{−at}, φ(t) = (1 − e^{−at})/a:
     A_k = [[I, s·g₁·Jᵀ], [0, e·I]] with g₁ = φ(T), e = ε(T), and Q_k = ∫₀ᵀ e^{A_c t} Q_c e^{A_cᵀ t} dt
     has the blocks T·Q_c,p + c₃·Jᵀ Q_c,f J, s·c₂·Jᵀ Q_c,f, c₁·Q_c,f with c₁ = ∫ε², c₂ = ∫φε,
-    c₃ = ∫φ². a = 0 gives the random walk's (T, 1, T, T²/2, T³/3). For aT < 10⁻³ the series
-    (three terms) replaces the closed form, whose c₃ loses digits to cancellation there.
+    c₃ = ∫φ². a = 0 gives the random walk's (T, 1, T, T²/2, T³/3). The closed forms of c₂ and
+    c₃ cancel digits for small aT (c₃ loses ≈ log₁₀(3/(aT)²) of them), so below aT = 0.2 all
+    four come from their Taylor series (``GM_TERMS`` terms); both branches are within 2e-14
+    relative of the exact values for every aT (tests/unit/test_kalman.py, against 60-digit
+    decimal arithmetic).
     """
     x = a * T
-    if x < 1e-3:
-        T2 = T * T
-        g1 = T * (1.0 - 0.5 * x + x * x / 6.0)
-        c1 = T * (1.0 - x + 2.0 * x * x / 3.0)
-        c2 = T2 * (0.5 - 0.5 * x + 7.0 * x * x / 24.0)
-        c3 = T2 * T * (1.0 / 3.0 - 0.25 * x + 7.0 * x * x / 60.0)
-        return g1, math.exp(-x), c1, c2, c3
+    if x < GM_SERIES_X:
+        sg, sc1, sc2, sc3 = (_series(c, x) for c in _GM_SERIES)
+        return T * sg, math.exp(-x), T * sc1, T * T * sc2, T * T * T * sc3
     g1 = -math.expm1(-x) / a
     c1 = -math.expm1(-2.0 * x) / (2.0 * a)
     c2 = (g1 - c1) / a

@@ -549,10 +549,41 @@ def test_gauss_markov_coefficients_limits():
     g1, e, c1, c2, c3 = gauss_markov_coefficients(0.0, T)
     assert (g1, e, c1) == (pytest.approx(T), 1.0, pytest.approx(T))
     assert c2 == pytest.approx(T * T / 2) and c3 == pytest.approx(T ** 3 / 3)
-    # both sides of the series / closed-form switch (aT = 1e-3) agree
-    lo = np.array(gauss_markov_coefficients(0.999, T))
-    hi = np.array(gauss_markov_coefficients(1.001, T))
-    np.testing.assert_allclose(lo, hi, rtol=5e-3)
+    # both sides of the series / closed-form switch (aT = 0.2) agree
+    lo = np.array(gauss_markov_coefficients(0.2 / T * (1 - 1e-12), T))
+    hi = np.array(gauss_markov_coefficients(0.2 / T, T))
+    np.testing.assert_allclose(lo, hi, rtol=1e-11)
+
+
+def _exact_gauss_markov(a: float, T: float):
+    """(g₁, e, c₁, c₂, c₃) in 60-digit decimal arithmetic (the closed forms cancel nothing there)."""
+    from decimal import Decimal, localcontext
+    with localcontext() as ctx:
+        ctx.prec = 60
+        a, T = Decimal(a), Decimal(T)
+        g1 = (1 - (-a * T).exp()) / a
+        c1 = (1 - (-2 * a * T).exp()) / (2 * a)
+        return g1, (-a * T).exp(), c1, (g1 - c1) / a, (T - 2 * g1 + c1) / (a * a)
+
+
+@pytest.mark.parametrize("impl", ["python", "c"])
+def test_gauss_markov_coefficients_are_exact_for_every_aT(impl):
+    """Within 2e-14 relative of the exact values from aT = 1e-8 to 10 — the docs' claim. (The
+    earlier three-term series below aT = 1e-3 and the closed form above it were off by up to
+    7.7e-10 there.)"""
+    from decimal import Decimal
+    if impl == "c":
+        kern = pytest.importorskip("gatewayd.estimators._momentum")
+        f = kern.gauss_markov_coefficients
+    else:
+        f = gauss_markov_coefficients
+    T = 1e-3
+    worst = 0.0
+    for x in np.concatenate([np.logspace(-8, 1, 181), [0.999e-3, 1e-3, 1.001e-3, 0.2, 0.2 + 1e-12]]):
+        got = f(x / T, T)
+        for g, e in zip(got, _exact_gauss_markov(x / T, T)):
+            worst = max(worst, abs(float((Decimal(g) - e) / e)))
+    assert worst < 2e-14, worst
 
 
 def test_gauss_markov_stationary_covariance():
