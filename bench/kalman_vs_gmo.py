@@ -12,10 +12,14 @@ two joints stopped at a time, as in a manipulation task that keeps moving during
 1.5 s of every 6.5 s (there every joint sits in its stiction band and the friction is
 unobservable from the currents).
 
-1. Calibration (paper III-B): free-motion runs (``free_motion_scenario``) → per run
-   ``estimators.calibration.calibrate`` with the nominal model (URDF + ARM7_ARMATURE) and the
-   nominal friction (FrictionParams.arm7_nominal); β per joint = median of the runs' change
-   points, then the variances re-estimated with that β and pooled over the runs.
+1. Calibration (paper III-B): free-motion runs (``free_motion_scenario``) →
+   ``estimators.free_motion.calibrate_free_motion``, the function ``gatewayd calibrate`` runs on
+   logs: the dynamic model identified (link parameters with pinocchio's regressor, physically
+   consistent, armature, eq. 15 friction; prior: the URDF + ARM7_ARMATURE and
+   FrictionParams.arm7_nominal), then the noise per run with that model, β per joint = median of
+   the runs' change points, the variances re-estimated with that β and pooled over the runs.
+   ``--no-identify`` keeps the URDF model (the calibration before model identification).
+   Its warnings, and tuned knobs at the edge of their search range, are printed as flags.
 2. Tuning (paper III-B3): wrench runs (``default_scenario``, their own seeds): Q_f of the
    Kalman filter (force and torque level) and its wrench model (random walk, eq. 6, or
    Gauss–Markov with a tuned τ_f) and K_O of each momentum observer by a small
@@ -65,6 +69,8 @@ Benchmarks print; they never assert.  Runs in about 3 min on the 2-core dev mach
 ``--quick`` in about 1 min.
 
     .venv/bin/python bench/kalman_vs_gmo.py [--quick] [--out config/arm7_estimators.generated.yaml]
+    .venv/bin/python bench/kalman_vs_gmo.py --seed-offset 10000 --robot-seed 11 \
+        --inertia-mismatch 0.15 --friction-error 0.30 0.30       # off-model, held-out seeds
 """
 from __future__ import annotations
 
@@ -92,9 +98,8 @@ if str(ROOT) not in sys.path:      # pragma: no cover - run as a script from any
     sys.path.insert(0, str(ROOT))
 
 from gatewayd.estimators.base import SetupContext                      # noqa: E402
-from gatewayd.estimators.calibration import NoiseCalibration, calibrate  # noqa: E402
+from gatewayd.estimators.free_motion import FreeMotionCalibration, calibrate_free_motion  # noqa: E402
 from gatewayd.estimators.contact import ContactDetector, ContactParams  # noqa: E402
-from gatewayd.estimators.friction import FrictionModel                  # noqa: E402
 from gatewayd.estimators.friction import FrictionParams as EstFrictionParams  # noqa: E402
 from gatewayd.estimators.kalman import (KalmanWrenchEstimator,  # noqa: E402
                                         MomentumObserverEstimator,
@@ -176,42 +181,6 @@ def nominal_friction() -> EstFrictionParams:
                              c_V=f.c_V.tolist())
 
 
-def pooled_calibration(runs: list[dict], model, friction: EstFrictionParams,
-                       names: tuple[str, ...]) -> tuple[NoiseCalibration, list[NoiseCalibration]]:
-    """Calibrate each free-motion run; β = median change point; variances pooled by counts."""
-    first = [calibrate(r["t"], r["q"], r["dq"], r["tau"], model, friction, joint_names=names)
-             for r in runs]
-    beta = np.median([c.beta for c in first], axis=0)
-    cals = [calibrate(r["t"], r["q"], r["dq"], r["tau"], model, friction, beta=beta,
-                      joint_names=names) for r in runs]
-    n_st = np.array([c.n_standstill for c in cals], float)
-    n_mv = np.array([c.n_moving for c in cals], float)
-    w_run = np.array([r["t"].size for r in runs], float)[:, None]
-
-    def pool(vals, w):
-        w = np.asarray(w, float)
-        tot = w.sum(axis=0)
-        return np.where(tot > 0, (np.asarray(vals) * w).sum(axis=0) / np.where(tot > 0, tot, 1), 0.0)
-
-    Q_qdot = pool([c.Q_qdot for c in cals], np.broadcast_to(w_run, n_st.shape))
-    v_st = pool([c.Q_p_standstill for c in cals], n_st)
-    v_mv = pool([c.Q_p_moving for c in cals], n_mv)
-    # a joint with no standstill samples anywhere gets the moving variance (and vice versa)
-    v_st = np.where(n_st.sum(0) > 0, v_st, v_mv)
-    v_mv = np.where(n_mv.sum(0) > 0, v_mv, v_st)
-    m_st = pool([c.mean_standstill for c in cals], n_st)
-    m_mv = pool([c.mean_moving for c in cals], n_mv)
-    c_st = pool([c.corr_standstill for c in cals], n_st)
-    c_mv = pool([c.corr_moving for c in cals], n_mv)
-    T0 = cals[0].sample_period_s
-    c_st = np.where(n_st.sum(0) > 0, c_st, T0)
-    c_mv = np.where(n_mv.sum(0) > 0, c_mv, T0)
-    cal = NoiseCalibration(Q_qdot, v_st, v_mv, beta, T0,
-                           FrictionModel.from_params(friction, len(names)), False, m_st, m_mv,
-                           n_st.sum(0).astype(int), n_mv.sum(0).astype(int), names, c_st, c_mv)
-    return cal, first
-
-
 # --------------------------------------------------------------------------------------------
 # estimators
 # --------------------------------------------------------------------------------------------
@@ -227,7 +196,9 @@ def rounded(x: Any, sig: int = 6) -> Any:
     return x
 
 
-def base_params(cal: NoiseCalibration) -> dict[str, Any]:
+def base_params(cal: FreeMotionCalibration) -> dict[str, Any]:
+    """The estimators' shared params: the URDF (+ the identified links, armature and friction
+    unless --no-identify) and the calibrated noise model."""
     p = {"urdf": URDF_SPEC, "tcp_frame": "tcp", "armature": [float(a) for a in ARM7_ARMATURE]}
     p.update(cal.to_config())
     p["contact"] = dict(CONTACT)
@@ -573,7 +544,9 @@ def tune_kalman(base: dict, runs: list[dict], setup: SetupContext, quick: bool, 
     y = pattern_search(J, [x[0] + 0.5, x[1] + 0.5, -0.5], [(-1.0, 7.0), (-5.0, 4.0), (-2.0, 0.5)],
                        step=0.5, max_evals=12 if quick else 30)
     if J(y) < J(x):
+        edge(y, [(-1.0, 7.0), (-5.0, 4.0), (-2.0, 0.5)], ("Q_f force", "Q_f torque", "τ_f"), "kf")
         return ([10.0 ** y[0]] * 3 + [10.0 ** y[1]] * 3, 10.0 ** y[2]), cache
+    edge(x, [(-1.0, 7.0), (-5.0, 4.0)], ("Q_f force", "Q_f torque"), "kf")
     return ([10.0 ** x[0]] * 3 + [10.0 ** x[1]] * 3, None), cache
 
 
@@ -593,7 +566,19 @@ def tune_gmo(kind: str, base: dict, runs: list[dict], setup: SetupContext, quick
     grid = [0.5, 1.0, 1.5, 2.0] if quick else [0.0, 0.5, 1.0, 1.5, 2.0, 2.5]
     lk = min(grid, key=lambda e: J([e]))
     x = pattern_search(J, [lk], [(-1.0, 2.95)], step=0.25, max_evals=4 if quick else 8)
+    edge(x, [(-1.0, 2.95)], ("K_O",), kind)
     return 10.0 ** x[0], cache
+
+
+FLAGS: list[str] = []      # calibration and tuning outcomes that make no sense (printed, JSON)
+
+
+def edge(x: list[float], bounds: list[tuple[float, float]], what: tuple[str, ...], who: str) -> None:
+    """Flag a tuned knob (log10) that ended on the edge of its search range."""
+    for v, (lo, hi), w in zip(x, bounds, what):
+        if v <= lo + 1e-9 or v >= hi - 1e-9:
+            FLAGS.append(f"{who}: tuned {w} = {10.0 ** v:.3g} is at the edge of its search range "
+                         f"[{10.0 ** lo:.3g}, {10.0 ** hi:.3g}]")
 
 
 # --------------------------------------------------------------------------------------------
@@ -671,6 +656,11 @@ def main(argv: list[str] | None = None) -> int:
                          "(not written by default with the diagnostic options below)")
     ap.add_argument("--no-write", action="store_true", help="do not write the config")
     ap.add_argument("--json", metavar="FILE", help="also write the results as JSON (bench/run_all.py)")
+    ap.add_argument("--seed-offset", type=int, default=0, metavar="N",
+                    help="add N to every phase's seeds (calibration, tuning, evaluation, protocol): a seed "
+                         "family the defaults never used, e.g. 10000")
+    ap.add_argument("--no-identify", action="store_true",
+                    help="keep the URDF model (no model identification; noise calibration only), as before")
     diag = ap.add_argument_group("diagnostics (change the simulated robot; every phase alike)")
     diag.add_argument("--robot-seed", type=int, default=ROBOT_SEED, help="physical robot (default %(default)s)")
     diag.add_argument("--inertia-mismatch", type=float, default=None,
@@ -683,10 +673,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="paper-protocol runs on a trajectory without standstill stretches (pure multi-sine) "
                          "instead of the bench's trajectory; calibration, tuning and the config are unchanged")
     args = ap.parse_args(argv)
-    plan = QUICK if args.quick else FULL
+    plan = {k: ([s + args.seed_offset for s in seeds], dur)
+            for k, (seeds, dur) in (QUICK if args.quick else FULL).items()}
     SIM_KW["robot_seed"] = args.robot_seed
     diagnostic = (args.robot_seed != ROBOT_SEED or args.inertia_mismatch is not None or args.friction_error
-                  or args.synchronous_standstill)
+                  or args.synchronous_standstill or args.seed_offset or args.no_identify)
     TRAJ_KW["stagger"] = not args.synchronous_standstill
     if args.inertia_mismatch is not None:
         SIM_KW["inertia_mismatch"] = args.inertia_mismatch
@@ -721,11 +712,13 @@ def main(argv: list[str] | None = None) -> int:
     # 1. calibration ---------------------------------------------------------------------------
     seeds, dur = plan["calibration"]
     cal_runs = [simulate(s, dur, free_motion_scenario, drives) for s in seeds]
-    cal, per_run = pooled_calibration(cal_runs, model, friction, names)
-    log("calibration (pooled over the free-motion runs; β = median change point "
-        f"{np.array2string(np.median([c.beta for c in per_run], axis=0), precision=4)} rad/s):")
-    print(cal.report())
-    base = base_params(cal)
+    fm = calibrate_free_motion(cal_runs, model, friction, joint_names=names, identify_model=not args.no_identify)
+    log(("model identified, then noise " if fm.identification is not None else "URDF model kept (--no-identify); ")
+        + "calibration pooled over the free-motion runs; β = median change point "
+        f"{np.array2string(fm.noise.beta, precision=4)} rad/s:")
+    print(fm.report())
+    FLAGS.extend(f"calibration: {w}" for w in fm.warnings)
+    base = base_params(fm)
     del cal_runs
 
     # 2. tuning ---------------------------------------------------------------------------------
@@ -890,6 +883,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {label}, kf lower per run: min {min(sp):.0%}, median {float(np.median(sp)):.0%}, max {max(sp):.0%}; "
               f"{sum(v >= goal for v in sp)} of {len(sp)} runs ≥ {goal:.0%}")
     print()
+    print("flags (calibration and tuning outcomes that make no sense): "
+          + ("none" if not FLAGS else "\n" + "\n".join(f"  FLAG  {f}" for f in FLAGS)))
+    print()
     print("targets (SPEC §6)")
     checks = [
         (f"paper protocol, force experiment: RMS f_y error kf vs gmo {prot_imp['paper_force'] * 100:+.1f} % lower",
@@ -955,7 +951,7 @@ def main(argv: list[str] | None = None) -> int:
                                            "rms_T": math.sqrt(v[2] / v[0]) if v[0] else None}
                                        for k, v in parts[n].items()}
         Path(args.json).write_text(json.dumps({
-            "summary": summary, "metrics": details, "plan": plan, "sim": SIM_KW, "trajectory": TRAJ_KW,
+            "summary": summary, "flags": FLAGS, "metrics": details, "plan": plan, "sim": SIM_KW, "trajectory": TRAJ_KW,
             "tuned": {"Q_f": Q_f, "wrench_time_constant_s": tau_f, "K_O": K_O, "contact": {n: tuned[n]["contact"] for n in ESTIMATORS},
                       "covariance_scale": {n: tuned[n]["covariance_scale"] for n in ESTIMATORS}},
             "paper_protocol": {exp: {**{n: {"samples": int(v[0]), "rms_axis": math.sqrt(v[1] / v[0]),

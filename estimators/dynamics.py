@@ -38,17 +38,18 @@ import json
 
 from abc import abstractmethod
 from collections.abc import Mapping
-from typing import Any, ClassVar, Sequence
+from typing import Annotated, Any, ClassVar, Sequence
 
 import numpy as np
 import pinocchio as pin
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PositiveFloat
 from scipy.linalg.lapack import dposv as _dposv
 
 from .base import ON_ROBOT, ContactEstimate, Estimator, EstimatorOutput, GaussianWrench, SetupContext
 from .contact import ContactDetector, ContactParams
 from .friction import (FrictionModel, FrictionParams, NonNegPerJoint, PosPerJoint, per_joint,  # noqa: F401
                        speed_dependent_variance)
+from .identification import consistency_problem, with_inertial
 from .model import frame_id, load_model
 
 T_CLAMP = (0.2, 5.0)   # the sample period is clamped to this multiple of the nominal period
@@ -275,6 +276,16 @@ def input_index_for(model: pin.Model, joint_names: Sequence[str]) -> np.ndarray 
     return None if np.array_equal(index, np.arange(model.nv)) else index
 
 
+def _physical_link(pi: list[float]) -> list[float]:
+    why = consistency_problem(pi)
+    if why:
+        raise ValueError(why)
+    return pi
+
+
+PhysicalLink = Annotated[list[float], AfterValidator(_physical_link)]   # 10 dynamic parameters
+
+
 class MomentumParams(BaseModel):
     """Parameters shared by the momentum estimators (units in comments; see module docstring)."""
 
@@ -283,6 +294,10 @@ class MomentumParams(BaseModel):
     urdf: str = "package:robots/arm7.urdf"     # path (relative to the config dir) or package:…
     tcp_frame: str = "tcp"                      # frame whose origin the wrench acts at
     armature: NonNegPerJoint | None = None      # kg·m², reflected rotor inertia per joint (added to M)
+    # identified link parameters (``gatewayd calibrate``, estimators/identification.py), replacing the
+    # URDF's: joint name → [m, m·c_x, m·c_y, m·c_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz] in that joint's
+    # frame (kg, kg·m, kg·m²; inertia about the frame origin); each must be a physical rigid body
+    inertial: dict[str, PhysicalLink] | None = None
     point_contact: bool = False                 # True: n_ext = 3, forces only
     friction: FrictionParams = Field(default_factory=FrictionParams)   # eq. (15)
     Q_qdot: PosPerJoint = 1e-6                  # (rad/s)², variance of measured q̇ samples
@@ -300,6 +315,14 @@ class MomentumParams(BaseModel):
     # (bench/kalman_vs_gmo.py); 1 reports the filter's covariance as it is. See docs/estimators.md.
     covariance_scale: PositiveFloat = 1.0
     contact: ContactParams = Field(default_factory=ContactParams)
+
+
+def robot_model(params: MomentumParams, config_dir: Any = None) -> pin.Model:
+    """The estimator's robot model: the URDF, with the identified ``inertial`` links and the
+    ``armature`` of the params (the one place a momentum config becomes a ``pin.Model``)."""
+    model = load_model(params.urdf, config_dir)
+    arm = None if params.armature is None else per_joint(params.armature, model.nv, "armature")
+    return with_inertial(model, params.inertial, arm)
 
 
 class MomentumEstimator(Estimator):
@@ -377,15 +400,13 @@ class MomentumEstimator(Estimator):
     def from_config(cls, name: str, params: Any, setup: SetupContext) -> "MomentumEstimator":
         if isinstance(params, Mapping):
             params = cls.params_model.model_validate(params)
-        model = load_model(params.urdf, setup.config_dir)
-        if params.armature is not None:
-            model.armature = per_joint(params.armature, model.nv, "armature")
+        model = robot_model(params, setup.config_dir)
         index = input_index_for(model, setup.joint_names)
         key, terms = None, None
         if setup.shared is not None:            # one terms workspace per identical robot model
             key = ("momentum_terms", setup.config_dir, tuple(setup.joint_names), json.dumps(
-                params.model_dump(mode="json", include={"urdf", "tcp_frame", "armature", "point_contact",
-                                                        "friction"}), sort_keys=True))
+                params.model_dump(mode="json", include={"urdf", "tcp_frame", "armature", "inertial",
+                                                        "point_contact", "friction"}), sort_keys=True))
             terms = setup.shared.get(key)
         est = cls(name, model, params, cycle_period_s=setup.cycle_period_s, input_index=index,
                   terms=terms)

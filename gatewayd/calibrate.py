@@ -1,10 +1,15 @@
-"""``gatewayd calibrate``: identify an estimator's noise model from recorded free-motion data.
+"""``gatewayd calibrate``: identify a momentum estimator's dynamic model and noise from free motion.
 
-The log (e.g. from ``gatewayd run --record free.log`` while the robot moves freely, without
+Each log (e.g. from ``gatewayd run --record free.log`` while the robot moves freely, without
 contact) is replayed through the configured drivers exactly as the daemon would decode it; the
-valid joint samples go to :func:`gatewayd.estimators.calibration.calibrate` (Wahrburg eqs. 13,
-14, 16): Q_q̇, the friction-model error variances at standstill and moving, and β per joint.
-The result is written as a config fragment (the estimator's entry with updated params).
+valid joint samples of all logs go to
+:func:`gatewayd.estimators.free_motion.calibrate_free_motion` — the same function
+``bench/kalman_vs_gmo.py`` calibrates with: the link parameters (pinocchio's joint-torque
+regressor, physically consistent), armature and eq. (15) friction identified with the
+configured model as the prior (``--no-identify`` keeps it), then Wahrburg eqs. 13, 14, 16:
+Q_q̇, the friction-model error variances at standstill and moving, and β per joint. Outcomes
+that make no sense are printed as warnings. The result is written as a config fragment (the
+estimator's entry with updated params: ``inertial``, ``armature``, ``friction`` and the noise).
 """
 from __future__ import annotations
 
@@ -13,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from .estimators.calibration import calibrate
-from .estimators.model import load_model
+from .estimators.free_motion import calibrate_free_motion
+from .estimators.dynamics import robot_model
 from .replay import _LogClock, feed_log
 from .runtime import Runtime
 from .yamlconf import write_estimators_fragment
@@ -68,22 +73,31 @@ def uniform_grid(rows: list[tuple], period_s: float) -> dict[str, np.ndarray]:
     return out
 
 
-def cmd_calibrate(settings: Any, log_path: str, estimator: str | None, out: str | None,
-                  refit: bool = False) -> int:
+def cmd_calibrate(settings: Any, log_paths: str | list[str], estimator: str | None, out: str | None,
+                  refit: bool = False, identify: bool = True) -> int:
     cands = [e for e in settings.estimators if estimator in (None, e.name)]
     cands = [e for e in cands if hasattr(e.params, "friction")]
     if not cands:
         print(f"{settings.path}: no momentum estimator {estimator or ''} to calibrate", file=sys.stderr)
         return 2
     est = cands[0]
-    data = record_joints(settings, log_path)
-    model = load_model(est.params.urdf, settings.config_dir)
-    if getattr(est.params, "armature", None) is not None:
-        from .estimators.friction import per_joint
-        model.armature = per_joint(est.params.armature, model.nv, "armature")
-    cal = calibrate(data["t"], data["q"], data["dq"], data["tau"], model, est.params.friction,
-                    refit=refit, joint_names=data["names"])
-    print(f"{len(data['t'])} cycles ({int(data['filled'])} missed cycles interpolated)", file=sys.stderr)
+    paths = [log_paths] if isinstance(log_paths, str) else list(log_paths)
+    runs = [record_joints(settings, p) for p in paths]
+    names = runs[0]["names"]
+    if any(r["names"] != names for r in runs):
+        print("the logs carry different joints", file=sys.stderr)
+        return 2
+    model = robot_model(est.params, settings.config_dir)
+    friction = est.params.friction
+    try:
+        cal = calibrate_free_motion(runs, model, friction, joint_names=names, identify_model=identify,
+                                    refit_friction=refit)
+    except ValueError as e:
+        print(f"calibrate: {e}", file=sys.stderr)
+        return 1
+    cycles = sum(len(r["t"]) for r in runs)
+    filled = sum(int(r["filled"]) for r in runs)
+    print(f"{cycles} cycles in {len(runs)} log(s) ({filled} missed cycles interpolated)", file=sys.stderr)
     print(cal.report(), file=sys.stderr)
     params = est.params.model_dump(mode="json", exclude_none=True)
     params.update(cal.to_config())
@@ -92,5 +106,5 @@ def cmd_calibrate(settings: Any, log_path: str, estimator: str | None, out: str 
               "with the previous noise model: recalibrate it on runs with a known wrench (docs/estimators.md)",
               file=sys.stderr)
     write_estimators_fragment([{"name": est.name, "type": est.type, **params}],
-                              f"# gatewayd calibrate: {len(data['t'])} free-motion samples of {log_path}\n", out)
+                              f"# gatewayd calibrate: {cycles} free-motion samples of {', '.join(paths)}\n", out)
     return 0

@@ -81,11 +81,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-zenoh", action="store_true", help="do not open a Zenoh session")
 
     p = sub.add_parser("calibrate", parents=[z],
-                       help="identify a momentum estimator's noise model from a free-motion CAN log")
-    p.add_argument("log", help="CAN log of free motion (e.g. from `gatewayd run --record`)")
+                       help="identify a momentum estimator's dynamic model and noise from free-motion CAN logs")
+    p.add_argument("log", nargs="+", help="CAN log(s) of free motion (e.g. from `gatewayd run --record`)")
     p.add_argument("-c", "--config", required=True)
     p.add_argument("--estimator", help="name of the estimator to calibrate (default: the first)")
-    p.add_argument("--refit-friction", action="store_true", help="also refit the eq. 15 friction model")
+    p.add_argument("--no-identify", action="store_true",
+                   help="keep the configured model (URDF, armature, friction); calibrate the noise only")
+    p.add_argument("--refit-friction", action="store_true",
+                   help="with --no-identify: still fit the eq. 15 friction (alone); identification fits it anyway")
     p.add_argument("-o", "--out", help="write the config fragment here (default: stdout)")
 
     p = sub.add_parser("fbg-calibrate", parents=[z],
@@ -404,7 +407,7 @@ def cmd_replay(args) -> int:
 def cmd_calibrate(args) -> int:
     from .calibrate import cmd_calibrate as run
     s = _load_or_exit(args.config, args.bus)
-    return run(s, args.log, args.estimator, args.out, refit=args.refit_friction)
+    return run(s, args.log, args.estimator, args.out, refit=args.refit_friction, identify=not args.no_identify)
 
 
 def cmd_fbg_calibrate(args) -> int:

@@ -19,10 +19,10 @@ from gatewayd.settings import load_settings
 from gatewayd.sim.arm7 import Arm7Plant, Arm7SimParams, free_motion_scenario
 
 
-def write_free_motion_log(path, seconds: float, seed: int = 11) -> None:
+def write_free_motion_log(path, seconds: float, seed: int = 11, **robot) -> None:
     s = load_settings(CONFIG / "arm7.yaml")
     drives = [EmulatedDrive(n) for n in s.sources[0].params.nodes]
-    plant = Arm7Plant(Arm7SimParams(seed=seed, robot_seed=7, wrench=free_motion_scenario(seconds)))
+    plant = Arm7Plant(Arm7SimParams(seed=seed, robot_seed=7, wrench=free_motion_scenario(seconds), **robot))
     writer = can.Logger(str(path))
     t0 = 1.8e9
     for k in range(int(seconds * 1000)):
@@ -66,5 +66,44 @@ def test_calibrate_writes_a_valid_fragment(tmp_path):
     ratio = np.asarray(params.Q_qdot) / np.asarray(ref.Q_qdot)
     assert np.all((ratio > 0.3) & (ratio < 3.0)), ratio
     # κ is not identifiable from free motion (docs/estimators.md): kept, and said so
-    assert params.covariance_scale == ref.covariance_scale == 1.853
-    assert "covariance_scale 1.853 is kept from the config" in r.stderr
+    assert params.covariance_scale == ref.covariance_scale != 1.0
+    assert f"covariance_scale {ref.covariance_scale:g} is kept from the config" in r.stderr
+    # the model was identified too: a physical link per joint, the armature and the friction
+    assert "model identification" in r.stderr
+    assert sorted(params.inertial) == [f"joint{i}" for i in range(1, 8)] and len(params.armature) == 7
+
+
+def calibrate(logs, out, *extra):
+    return subprocess.run([sys.executable, "-m", "gatewayd.cli", "calibrate", *map(str, logs), "-c",
+                           str(CONFIG / "arm7.yaml"), "--estimator", "kf", "-o", str(out), *extra],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+
+def test_calibrate_identifies_a_robot_heavier_than_its_urdf(tmp_path):
+    """Two logs of a robot whose links are 15 % heavier than the URDF says: without
+    identification the noise model is left with a gravity bias and `calibrate` warns; with it
+    (the default) the bias is gone and the fragment runs — check-config accepts it."""
+    logs = [tmp_path / f"free{i}.log" for i in (1, 2)]
+    heavy = np.full(7, 1.15)
+    for i, log in enumerate(logs):
+        write_free_motion_log(log, 9.0, seed=21 + i, mass_scale=heavy, inertia_scale=heavy)
+    r = calibrate(logs, tmp_path / "kept.yaml", "--no-identify")
+    assert r.returncode == 0, r.stderr
+    assert "warning: joint2: the moving friction-model error has a mean" in r.stderr, r.stderr
+    assert "inertial" not in (tmp_path / "kept.yaml").read_text()
+    out = tmp_path / "kf.yaml"
+    r = calibrate(logs, out)
+    assert r.returncode == 0, r.stderr
+    assert "in 2 log(s)" in r.stderr and "mean" not in "".join(
+        ln for ln in r.stderr.splitlines() if ln.startswith("warning: joint2")), r.stderr
+    (entry,) = yaml.safe_load(out.read_text())["estimators"]
+    masses = [entry["inertial"][f"joint{i}"][0] for i in (2, 3, 4)]
+    nominal = [4.0, 3.2, 3.3]                                     # the URDF's links 2–4
+    assert all(m > n for m, n in zip(masses, nominal)), masses      # heavier, as the robot is
+    # the fragment is a config: pasted under `estimators:` it passes check-config
+    cfg = yaml.safe_load((CONFIG / "arm7.yaml").read_text())
+    cfg["estimators"] = [entry]
+    (tmp_path / "arm7.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    r = subprocess.run([sys.executable, "-m", "gatewayd.cli", "check-config", str(tmp_path / "arm7.yaml")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr

@@ -156,7 +156,9 @@ def _set(path, value):
      "estimator 'gmo' cannot be built: robot model '/nonexistent/arm7.urdf': no such file"),
     (("estimators", 0, "armature"), [0.3, 0.3, 0.2],
      "estimator 'kf' cannot be built: armature: expected one value or 7 values"),
-], ids=["missing-urdf", "armature-shape"])
+    (("estimators", 0, "inertial"), {"joint9": [1.0, 0, 0, 0.1, 0.02, 0, 0.02, 0, 0, 0.01]},
+     "estimator 'kf' cannot be built: inertial: no joint 'joint9' in the robot model (joints: joint1, joint2"),
+], ids=["missing-urdf", "armature-shape", "inertial-joint"])
 def test_check_config_builds_what_run_builds(tmp_path, zport, loc, value, says):
     """A config that `run` cannot build fails check-config too, with FILE:LINE and exit 2 — and
     `run` itself refuses it the same way instead of exiting 1 without a location."""
@@ -190,3 +192,17 @@ def test_publish_encodings_name_streams_of_this_config(tmp_path):
     assert rc == 2, out
     line = next(i for i, l in enumerate(bad.read_text().splitlines(), 1) if "jionts" in l)
     assert f"{bad}:{line}: " in out and "no stream 'jionts'" in out, out
+
+
+def test_an_unphysical_identified_link_is_refused_at_its_line(tmp_path):
+    """`inertial` (written by `gatewayd calibrate`) must be a physical rigid body: here
+    I_xx > I_yy + I_zz (the triangle inequality) — FILE:LINE of the link, exit 2."""
+    text = (CONFIG / "arm7.yaml").read_text().splitlines()
+    i = next(k for k, ln in enumerate(text) if ln.strip().startswith("- name: kf"))
+    indent = " " * (len(text[i + 1]) - len(text[i + 1].lstrip()))
+    text[i + 1:i + 1] = [f"{indent}inertial:", f"{indent}  joint2: [4.0, 0, 0, 0.4, 0.5, 0, 0.05, 0, 0, 0.05]"]
+    p = tmp_path / "arm7.yaml"
+    p.write_text("\n".join(text) + "\n")
+    rc, out = check(p)
+    assert rc == 2, out
+    assert re.search(rf"{re.escape(str(p))}:{i + 3}: .*inertial.joint2: .*not a physical rigid body", out), out
