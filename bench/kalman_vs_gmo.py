@@ -24,7 +24,7 @@ unobservable from the currents).
    Kalman filter (force and torque level) and its wrench model (random walk, eq. 6, or
    Gauss–Markov with a tuned τ_f) and K_O of each momentum observer by a small
    coordinate grid search minimising J = RMS_F / RMS(F_true) + RMS_T / RMS(T_true) on the
-   tuning runs only. Then, per estimator and on the same tuning runs, the output covariance scale
+   tuning runs only. Then, per estimator and on runs of their own (``kappa`` seeds), the output covariance scale
    κ (``covariance_scale``: mean NEES of the estimator's own covariance over 6, so that the
    reported κ·Σ has mean NEES 6 there), and the contact gate (min_force) on κ·Σ.
 3. Evaluation on held-out wrench runs (other seeds): for kf (Kalman), gmo (Jᵀ⁺) and
@@ -120,11 +120,13 @@ WARMUP_S = 0.5
 # (seeds, seconds per run) of each phase; the seed sets are disjoint
 FULL = {"calibration": (list(range(1001, 1005)), 30.0),
         "tuning": (list(range(2001, 2003)), 25.0),
+        "kappa": (list(range(6001, 6007)), 25.0),
         "evaluation": (list(range(3001, 3007)), 40.0),
         "paper_force": (list(range(4001, 4009)), 8.0),
         "paper_torque": (list(range(5001, 5009)), 8.0)}
 QUICK = {"calibration": (list(range(1001, 1003)), 15.0),
          "tuning": ([2001], 15.0),
+         "kappa": ([6001, 6002], 15.0),
          "evaluation": (list(range(3001, 3003)), 15.0),
          "paper_force": ([4001, 4002], 8.0),
          "paper_torque": ([5001, 5002], 8.0)}
@@ -475,11 +477,20 @@ def breakdown_sums(data: dict, res: dict, beta: np.ndarray) -> dict[str, np.ndar
 
 
 def score(kind: str, params: dict, runs: list[dict], setup: SetupContext) -> dict[str, float]:
-    sums = []
+    """RMS errors and J on ``runs``, and the median held-step ratio of the force steps (ss_F)."""
+    sums, held = [], []
     for d in runs:
         est = make_estimator("tune", kind, params, setup)
-        sums.append(error_sums(d, run_estimator(est, d)))
-    return rms_from_sums(sums)
+        res = run_estimator(est, d)
+        sums.append(error_sums(d, res))
+        held += rise_times(d, res)["ss_force"]
+    out = rms_from_sums(sums)
+    out["ss_F"] = float(np.median(held)) if held else 1.0
+    return out
+
+
+HELD_MIN = 0.95        # tuning: a wrench model that holds force steps below this share is penalised
+HELD_PENALTY = 5.0     # J + HELD_PENALTY · (HELD_MIN − held ratio) below it
 
 
 # --------------------------------------------------------------------------------------------
@@ -523,7 +534,8 @@ def tune_kalman(base: dict, runs: list[dict], setup: SetupContext, quick: bool, 
     """Q_f = [a, a, a, b, b, b] and the wrench model. Random walk (eq. 6): a decade grid over a
     (b = 1), then a half-decade pattern search over (log a, log b). Gauss–Markov wrench: a
     pattern search over (log a, log b, log τ_f) from the random walk's (a, b)·√10 and τ_f = 0.32 s.
-    The one with the lower J is kept."""
+    The one with the lower J is kept; J gets a penalty where the median held force step is below
+    HELD_MIN (the Gauss–Markov model's shrinkage)."""
     cache: dict[tuple, dict] = {}
 
     def J(x: list[float]) -> float:
@@ -532,11 +544,16 @@ def tune_kalman(base: dict, runs: list[dict], setup: SetupContext, quick: bool, 
             a, b = 10.0 ** key[0], 10.0 ** key[1]
             tau = 10.0 ** key[2] if len(key) > 2 else None
             s = score("kalman", estimator_params("kalman", base, ([a] * 3 + [b] * 3, tau)), runs, setup)
+            # the Gauss–Markov model shrinks sustained wrenches (K/(K + 1/τ_f)): a candidate that
+            # holds the tuning runs' force steps below HELD_MIN is penalised, so that a short
+            # tuning set cannot trade the steady state for RMS (SPEC: held steps ≥ 0.9)
+            s["J_tuned"] = s["J"] + HELD_PENALTY * max(0.0, HELD_MIN - s["ss_F"])
             cache[key] = s
             log(f"    Q_f force {a:9.4g} N²/s, torque {b:9.4g} (N·m)²/s, "
                 + (f"τ_f {tau:7.4g} s" if tau else "random walk") +
-                f": RMS F {s['rms_F']:6.3f} N, T {s['rms_T']:6.3f} N·m, J {s['J']:.4f}")
-        return cache[key]["J"]
+                f": RMS F {s['rms_F']:6.3f} N, T {s['rms_T']:6.3f} N·m, held {s['ss_F']:.3f}, "
+                f"J {s['J']:.4f} → {s['J_tuned']:.4f}")
+        return cache[key]["J_tuned"]
 
     grid = [1.0, 2.0, 3.0, 4.0] if quick else [1.0, 2.0, 3.0, 4.0, 5.0]
     la = min(grid, key=lambda e: J([e, 0.0]))
@@ -737,12 +754,19 @@ def main(argv: list[str] | None = None) -> int:
     tau_f = tuned["kf"].get("wrench_time_constant_s")    # the rounded values that are used and written
     Q_f = tuned["kf"]["Q_f"]
     K_O = {n: tuned[n]["K_O"] for n in ("gmo", "gmo_weighted")}
+    del tune_runs
+    # κ and the contact gates on runs of their own: the mean NEES is heavy-tailed (a wrench jump
+    # the filter has not caught up with), so two tuning runs gave κ within a factor of 3 of the
+    # held-out value; six more runs pin it down
+    seeds, dur = plan["kappa"]
+    tune_runs = [simulate(s, dur, default_scenario, drives) for s in seeds]
+    log(f"covariance scale and contact gates on {len(tune_runs)} run(s), {sum(r['t'].size for r in tune_runs) * DT:g} s")
     kappa_raw: dict[str, float] = {}
     for name, (kind, _) in ESTIMATORS.items():
         results = [run_estimator(make_estimator(name, kind, tuned[name], setup), d) for d in tune_runs]
         kappa_raw[name] = covariance_scale(tune_runs, results)
         tuned[name]["covariance_scale"] = kappa = rounded(kappa_raw[name], 4)
-        log(f"  {name}: covariance_scale κ = {kappa:g} (mean NEES of its own covariance on the tuning runs "
+        log(f"  {name}: covariance_scale κ = {kappa:g} (mean NEES of its own covariance on the κ runs "
             f"{6 * kappa_raw[name]:.3g}, over 6)")
         for r in results:
             r["C"] *= kappa                                   # what the estimator with κ reports
@@ -829,7 +853,7 @@ def main(argv: list[str] | None = None) -> int:
         ("  on, % of settled free time", *(f"{m['contact']['false_on'] * 100:.1f} %" for m in (kf, gmo, gw))),
         ("  bare 3σ rule: false/min, on %", *(f"{m['contact_3sigma']['false_per_min']:.1f}, "
                                               f"{m['contact_3sigma']['false_on'] * 100:.0f} %" for m in (kf, gmo, gw))),
-        ("covariance_scale κ (tuning runs)", *(f"{tuned[n]['covariance_scale']:.4g}" for n in ESTIMATORS)),
+        ("covariance_scale κ (κ runs)", *(f"{tuned[n]['covariance_scale']:.4g}" for n in ESTIMATORS)),
         ("NEES mean (6-D; ideal 6)", *(f"{m['nees']:.3g}" for m in (kf, gmo, gw))),
         ("NEES mean of the own Σ (κ = 1)", *(f"{m['nees'] * tuned[n]['covariance_scale']:.3g}"
                                              for n, m in zip(ESTIMATORS, (kf, gmo, gw)))),
@@ -896,7 +920,7 @@ def main(argv: list[str] | None = None) -> int:
          f"≥ {TARGET_FORCE_IMPROVEMENT * 100:.0f} %", imp_F >= TARGET_FORCE_IMPROVEMENT),
         (f"mixed scenarios, RMS torque error kf vs gmo: {imp_T * 100:+.1f} % lower (kf vs gmo_weighted {imp_Tw * 100:+.1f} %)",
          f"≥ {TARGET_TORQUE_IMPROVEMENT * 100:.0f} %", imp_T >= TARGET_TORQUE_IMPROVEMENT),
-        (f"mixed scenarios, kf NEES mean {kf['nees']:.3g} (κ = {tuned['kf']['covariance_scale']:.4g} from the tuning "
+        (f"mixed scenarios, kf NEES mean {kf['nees']:.3g} (κ = {tuned['kf']['covariance_scale']:.4g} from the κ "
          f"runs; its own Σ: {kf['nees'] * tuned['kf']['covariance_scale']:.3g})",
          f"{nees_lo:.1f}–{nees_hi:.1f}", nees_lo <= kf["nees"] <= nees_hi),
         (f"kf step: mean {kt.mean():.1f} µs, median {np.median(kt):.1f} µs, 10th pct {np.percentile(kt, 10):.1f} µs "
@@ -967,7 +991,7 @@ def main(argv: list[str] | None = None) -> int:
         header = (f"# Generated by bench/kalman_vs_gmo.py{' --quick' if args.quick else ''}: arm7 estimators, "
                   f"noise calibrated on free-motion runs\n# (robot_seed {SIM_KW['robot_seed']}, seeds "
                   f"{plan['calibration'][0]}), Q_f / K_O tuned, covariance_scale and contact gates calibrated on wrench runs\n"
-                  f"# (seeds {plan['tuning'][0]}); trajectory: {'staggered' if TRAJ_KW['stagger'] else 'synchronous'} standstills.\n"
+                  f"# (seeds {plan['tuning'][0]}; κ and gates: {plan['kappa'][0]}); trajectory: {'staggered' if TRAJ_KW['stagger'] else 'synchronous'} standstills.\n"
                   "# The `estimators:` list of a config (paste under `estimators:`). Do not edit by hand.\n")
         write_config(args.out, entries, header)
         ok = validate_config(args.out, setup, tuned)

@@ -51,7 +51,7 @@ BENCHES: list[Bench] = [
     # discretization timing); --quick ≈ 1 min; --no-write keeps config/arm7_estimators.generated.yaml
     Bench("kalman_vs_gmo", "kalman_vs_gmo.py", lambda a: ["--quick", "--no-write"], timeout_s=600),
     Bench("fbg", "fbg.py", lambda a: ["--quick"], timeout_s=600),   # FBG tip force + shape (≈ 30 s)
-    Bench("soft_arm", "soft_arm.py", lambda a: ["--quick"], timeout_s=600),   # quasi-static (≈ 30 s)
+    Bench("soft_arm", "soft_arm.py", lambda a: ["--quick"], timeout_s=600),   # quasi-static (≈ 1.5 min)
     Bench("estimator_step", "estimator_step.py", lambda a: [], timeout_s=600),  # Kalman/GMO step, expm ratio
 ]
 

@@ -1,6 +1,8 @@
 # fbg_tendon — 210 mm tendon-driven continuum manipulator: 3 fibres × 8 FBGs on a Hyperion
 # interrogator, 4 tendons on Maxon motors driven by Elmo drives (tendon tension from the motor
 # current). Estimators: FBG shape + rigid-link and Cosserat tip force (docs/estimators.md).
+# tendons.tension_range_N: per-tendon tension range the models are validated over (0.5 N
+# pretension … 8 N above 1.5 N, ≈ the Elmo drives' rated current): bench/fbg.py's simulator spans it.
 robot: fbg_tendon
 description: continuum manipulator, Hyperion FBG stream + 4 Elmo tendon drives on can0
 
@@ -65,14 +67,14 @@ sources:
 estimators:
   - name: fbg_rigid             # rigid-link model, eqs. 3-14
     type: fbg_rigid
-    tendons: {pulley_radius_m: 0.005, tension_std_N: 0.02}
+    tendons: {pulley_radius_m: 0.005, tension_std_N: 0.02, tension_range_N: [0.5, 9.5]}
   - name: fbg_cosserat          # Cosserat model, eqs. 15-21; also publishes fbg/shape
     type: fbg_cosserat
-    tendons: {pulley_radius_m: 0.005, tension_std_N: 0.02}
+    tendons: {pulley_radius_m: 0.005, tension_std_N: 0.02, tension_range_N: [0.5, 9.5]}
 
 zenoh:
   mode: peer
-  listen: ["tcp/127.0.0.1:7447"]
+  listen: ["tcp/127.0.0.1:7450"]
   multicast_scouting: false
 
 publish:

@@ -23,9 +23,23 @@ where the geometry (q, J_cp, R, Δr) comes from the FBG shape alone. The paramet
 bounded linear least squares (``scipy.optimize.lsq_linear``, the paper's MATLAB ``lsqlin``):
 per joint / per site (default) or one shared value. Standard errors from the residual variance.
 
-``calibrate_radii(...)`` → :class:`RadiiCalibration`, ``calibrate_stiffness(...)`` →
-:class:`StiffnessCalibration`; both have ``to_config()`` (the estimator params to merge into the
-config) and ``report()`` (a text table).
+**Self-calibration from free tendon motion** (``calibrate_free``; not in the paper). With the
+tip free and the tendon tensions measured, the rod's curvature is known: the follower moment
+m_ac = M_T T (eqs. 5–7) bends a free rod uniformly, u = K⁻¹ m_ac (eq. 17 with m = 0). Per site k
+and sample n the bending strain per unit radius b_f(n) = κx sin α_f − κy cos α_f is then known, and
+eq. (1') ε_f,k(n) = r_f,k b_f(n) + ε0_k(n) is linear in the three radii once the unknown common mode
+ε0_k(n) (temperature, axial strain) is removed by centring over the three fibres
+(C = I − 11ᵀ/3, C ε(n) = C diag(b(n)) r_k), solved by least squares over samples that bend the rod
+in at least two directions (with 120° fibres, one direction leaves r_k determined too, but
+poorly). What is calibrated is r/(EI/ρ) — the radii in units of the tendon moment: with EI off by
+a factor the radii absorb it and the moments EI κ, hence the forces, stay right (the shape's scale
+does not). Standard errors from the residual variance; they become ``radii_std_um`` (Σ's σ_r).
+Model limits: tendon friction and the O(ρκ) path terms (neglected by the plant and the models)
+would bias it on hardware; record with the tip free and the tendons moving slowly.
+
+``calibrate_radii(...)`` → :class:`RadiiCalibration` (slots or, ``calibrate_free``, free motion),
+``calibrate_stiffness(...)`` → :class:`StiffnessCalibration`; both have ``to_config()`` (the
+estimator params to merge into the config) and ``report()`` (a text table).
 """
 from __future__ import annotations
 
@@ -36,7 +50,8 @@ import numpy as np
 
 from .fbg_shape import P_E, ShapeParams, default_nominal_nm, strain_from_wavelength
 
-__all__ = ["RadiiCalibration", "calibrate_radii", "StiffnessCalibration", "calibrate_stiffness"]
+__all__ = ["RadiiCalibration", "calibrate_radii", "calibrate_free", "StiffnessCalibration",
+           "calibrate_stiffness"]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -124,6 +139,55 @@ def calibrate_radii(curvature_1pm: Sequence[float], aligned_fibre: Sequence[int]
             s2 = (res ** 2).sum(0) / dof
             std[f] = np.sqrt(s2 * np.linalg.inv(X.T @ X)[0, 0])
     return RadiiCalibration(radii * 1e6, std * 1e6, counts, per_slot, method)
+
+
+def calibrate_free(wavelengths_nm: np.ndarray, tensions_N: np.ndarray, *,
+                   params: Mapping[str, Any] | None = None, min_bend_1pm: float = 0.05) -> RadiiCalibration:
+    """Fibre radii from free tendon motion (module docstring): ``wavelengths_nm`` (N × 24, grating
+    order), ``tensions_N`` (N × n_tendons, measured), tip free. ``params``: estimator params (shape
+    geometry, ``EI``, ``tendons``; the radii in it are ignored). Samples bending the rod by less
+    than ``min_bend_1pm`` are dropped (they carry no radius information)."""
+    from .fbg_force import FbgForceParams, TendonParams, tendon_moment_matrix
+    from .fbg_shape import FbgShape, per_site
+
+    keys = set(FbgForceParams.model_fields)
+    p = FbgForceParams.model_validate({k: v for k, v in dict(params or {}).items() if k in keys})
+    lam = np.atleast_2d(np.asarray(wavelengths_nm, float))
+    Tm = np.atleast_2d(np.asarray(tensions_N, float))
+    if Tm.shape[0] != lam.shape[0]:
+        raise ValueError("tensions_N: one row per sample")
+    sh = FbgShape(p)
+    if lam.shape[1] != sh.n_gratings:
+        raise ValueError(f"wavelengths_nm: rows of {sh.n_gratings} values (grating order)")
+    tp = p.tendons if p.tendons is not None else TendonParams()
+    M_T = tendon_moment_matrix(tp)
+    if Tm.shape[1] != M_T.shape[1]:
+        raise ValueError(f"tensions_N: {M_T.shape[1]} tensions per sample")
+    ok = np.isfinite(lam).all(1) & np.isfinite(Tm).all(1)
+    m_ac = Tm[ok] @ M_T.T                                                  # (N, 2), (5)–(7)
+    eps = strain_from_wavelength(lam[ok], sh.lam0, sh.p_e).reshape(-1, 3, sh.n_sites)
+    EI = per_site(p.EI, sh.n_sites, "EI")
+    n_s = sh.n_sites
+    radii = np.full((3, n_s), np.nan)
+    std = np.full((3, n_s), np.nan)
+    C = np.eye(3) - 1.0 / 3.0                                              # removes ε0 (common mode)
+    used = 0
+    for k in range(n_s):
+        kap = m_ac / EI[k]                                                 # u = K⁻¹ m_ac (free rod)
+        sel = np.hypot(kap[:, 0], kap[:, 1]) >= min_bend_1pm
+        if sel.sum() < 3:
+            raise ValueError(f"free motion: {int(sel.sum())} samples bend the rod by ≥ {min_bend_1pm} 1/m")
+        b = np.outer(kap[sel, 0], np.sin(sh.alpha)) - np.outer(kap[sel, 1], np.cos(sh.alpha))   # (n, 3)
+        X = (C[None, :, :] * b[:, None, :]).reshape(-1, 3)                 # C diag(b(n)), stacked
+        y = (eps[sel, :, k] @ C.T).reshape(-1)                             # C ε(n)
+        coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+        res = y - X @ coef
+        dof = max(2 * int(sel.sum()) - 3, 1)                               # rank 2 per sample
+        s2 = float(res @ res) / dof
+        radii[:, k] = coef
+        std[:, k] = np.sqrt(s2 * np.diag(np.linalg.inv(X.T @ X)))
+        used = max(used, int(sel.sum()))
+    return RadiiCalibration(radii * 1e6, std * 1e6, np.full(3, used), [], "free")
 
 
 # ------------------------------------------------------------------------------------------------

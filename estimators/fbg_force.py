@@ -56,27 +56,39 @@ one s alone leaves F's component along Δr(s) unobserved (the skew matrix has ra
 rows are **stacked at the sensor sites s_k**, where u(s_k) is measured directly (no
 interpolation), and solved together (the paper's pseudo-inverse of the stack).
 
+Torsion (not in the paper): K = diag(EI, EI, GJ), u_z = tᵀ m_F / GJ with m_F(s) = Δr(s) × F, so a
+force with a moment about the tangent twists the rod by ψ(s) = ∫₀ˢ u_z. The fibres measure κ in the
+material frame R = Q R_z(ψ), Q the twist-free frame of the integrated shape, and (20) becomes
+E Qᵀ(Δr × F) = R_z(ψ)(E K u − m_ac). ψ(F) by ``twist_iterations`` fixed-point passes (same rows,
+so one product F = P b each); ``twist_shape`` also re-integrates the shape with κ̃ = R_z(ψ) κ
+(changes F by < 0.01 %). The rigid-link model has no twist.
+
 Least squares (both models). Rows A F = b (2 per joint / site) are weighted with W = diag of the
 rows' inverse wavelength-noise variance (precomputed), with a prior precision
 
-      Λ = σ_F⁻² I + (σ_ax⁻² − σ_F⁻²) t tᵀ,   F = P b,   P = (Aᵀ W A + Λ)⁻¹ Aᵀ W           (14), (20)
+      Λ = σ_F⁻² I + (σ_ax⁻² − σ_F⁻²) a aᵀ,   F = P b,   P = (Aᵀ W A + Λ)⁻¹ Aᵀ W           (14), (20)
 
-(t: tip tangent). σ_F (``force_prior_std_N``, 1 N) only regularises; σ_ax
-(``axial_force_std_N``, 5 mN) is the paper's "no axial force" assumption: a force along the rod
-bends it only through the rod's own curvature and is nearly unobservable (tens of mN of noise
-per sample on a straight rod), so its component along t is shrunk towards 0. Implemented as four
-extra rows of A (√Λ) so that one product gives N = AᵀWA + Λ.
+σ_F (``force_prior_std_N``, 1 N) only regularises; σ_ax (``axial_force_std_N``, 2 mN) is the
+paper's "no axial force" assumption along a = ``axial_prior``: ``base`` (default) the base z axis
+(the load is lateral, ⊥ the manipulator's axis at the clamp) or ``tangent`` the tip tangent t —
+which on a tendon-bent rod is tilted by the actuation and so rotates a lateral load (docs). A force
+along the rod bends it only through the rod's own curvature and is nearly unobservable (tens of
+mN of noise per sample), so its component along a is shrunk towards 0; ``axial_observed`` =
+1 − aᵀN⁻¹a σ_ax⁻² tells how much of it the data saw. Implemented as four extra rows of A (√Λ) so
+that one product gives N = AᵀWA + Λ.
 
 Covariance by linearisation, Σ_F = H diag(d) Hᵀ with H = P [∂b/∂ε | ∂b/∂T | I_prior]: d holds
 the fibre-strain variances (wavelength noise σ_λ, plus the radius calibration σ_r of Table I at
 the current bending: δε_* = b_* δr_*, b_* = κx sin α_* − κy cos α_*), the tension variances
 (``tendons.tension_std_N``) and 1 for the prior rows (that block is N⁻¹ΛN⁻¹, the prior's bias
-for F ~ N(0, Λ⁻¹), ≈ σ_ax² t tᵀ where the data do not observe F); ``stiffness_rel_std`` adds
+for F ~ N(0, Λ⁻¹), ≈ σ_ax² a aᵀ where the data do not observe F); ``stiffness_rel_std`` adds
 σ_K² (P K q)(P K q)ᵀ. With ``covariance: full`` (Cosserat default) ∂b/∂ε is replaced by the full
 first-order derivative of b − A F through the shape: a curvature change at s rotates everything
 distal of s, which moves the lever arms and rotates the frames the rows are resolved in; with
 ``covariance: direct`` (rigid-link default, to stay within 100 µs) only ∂b/∂ε is kept — the
-geometric part is O(F L²/EI) of it (< 0.5 % of σ in the fbg_tendon regime).
+geometric part is O(F L²/EI) of it (< 0.5 % of σ in the fbg_tendon regime). ``model_rel_std``
+σ_m adds the model error σ_m² ‖F̂‖² I (rigid link: 0.004, its measured noise-free vector error
+on rod solutions — eight joints, no twist; Cosserat: 0).
 
 Output: a force-only :class:`GaussianWrench` in frame ``tip`` (origin at the tip, base axes,
 ``on_robot``), a :class:`ContactEstimate` from :mod:`.contact` (P_C along the estimated
@@ -119,6 +131,10 @@ class TendonParams(BaseModel):
     pulley_radius_m: float = Field(0.005, gt=0.0)           # r_p: T = τ / r_p
     tension_std_N: float | list[float] = 0.02               # 1σ of each T_i (covariance)
     filter_s: float = Field(0.0, ge=0.0)                    # first-order low-pass on T (0: off)
+    # [T_min, T_max] per tendon the models are validated over (the simulator spans it; outside:
+    # extra["tension_in_range"] False). Default: 0.5 N pretension … 8 N above the top pretension
+    # (≈ the Elmo drives' rated current through the 5 mm pulley)
+    tension_range_N: list[float] = Field(default_factory=lambda: [0.5, 9.5])
 
     @model_validator(mode="after")
     def _check(self):
@@ -131,6 +147,9 @@ class TendonParams(BaseModel):
             v = getattr(self, key)
             if isinstance(v, list) and len(v) != n:
                 raise ValueError(f"{key}: a number or one per tendon")
+        r = self.tension_range_N
+        if len(r) != 2 or not (0.0 <= r[0] < r[1]):
+            raise ValueError("tension_range_N: [T_min, T_max] with 0 <= T_min < T_max (N)")
         return self
 
 
@@ -147,11 +166,13 @@ class FbgForceParams(ShapeParams):
 
     EI: float | list[float] = EI_DEFAULT                    # N·m²: scalar or one per site
     stiffness_rel_std: float = Field(0.0, ge=0.0)           # σ_K: relative stiffness uncertainty
+    model_rel_std: float = Field(0.0, ge=0.0)               # σ_m: model error, Σ += σ_m² ‖F̂‖² I
     tendons: TendonParams | None = Field(default_factory=TendonParams)   # None: no actuation input
     frame: str = TIP_FRAME
     calibration_cov: bool = True                            # include σ_r (Table I) in Σ_F
     force_prior_std_N: float = Field(1.0, gt=0.0)           # σ_F of the weak prior, eq. (14)
-    axial_force_std_N: float = Field(0.005, gt=0.0)         # σ_ax: prior along the tip tangent
+    axial_force_std_N: float = Field(0.002, gt=0.0)         # σ_ax: "no axial force" prior
+    axial_prior: Literal["base", "tangent"] = "base"       # its direction: base z axis / tip tangent
     covariance: Literal["full", "direct"] = "full"         # rigid-link default: direct
     shape_stream: str | None = None                         # e.g. "fbg/shape": publish the shape
     shape_every: int = Field(1, ge=1)                       # publish every n-th step
@@ -170,6 +191,7 @@ class FbgForceParams(ShapeParams):
 
 class RigidLinkParams(FbgForceParams):
     n_links: int = Field(8, ge=2, le=64)                    # joints at the centres of n cells
+    model_rel_std: float = Field(0.004, ge=0.0)             # discretisation + no twist (measured)
     K_theta: list[float] | None = None                      # N·m/rad per joint; None: EI/ℓ_i
     covariance: Literal["full", "direct"] = "direct"
 
@@ -182,6 +204,9 @@ class RigidLinkParams(FbgForceParams):
 
 class CosseratParams(FbgForceParams):
     shape_stream: str | None = "fbg/shape"
+    GJ: float | None = Field(None, gt=0.0)                  # N·m², torsion; None: 0.75 × mean EI
+    twist_iterations: int = Field(1, ge=0, le=4)            # fixed-point passes for ψ(F); 0: no twist
+    twist_shape: bool = False                               # also re-integrate the shape with ψ
 
 
 # ------------------------------------------------------------------------------------------------
@@ -297,6 +322,10 @@ class _FbgForceEstimator(Estimator):
         self._prior = 1.0 / p.force_prior_std_N ** 2
         self._prior_ax = 1.0 / p.axial_force_std_N ** 2
         self._sq_ax = math.sqrt(self._prior_ax - self._prior) if self._prior_ax > self._prior else 0.0
+        self._ax_tangent = p.axial_prior == "tangent"
+        self.e_ax = np.array([0.0, 0.0, 1.0])                 # prior direction (base z or tip tangent)
+        self.axial_observed = 0.0
+        self._T_range = (tp.tension_range_N if tp is not None else [0.0, math.inf])
         self._Ninv = np.eye(3)
         self._full = p.covariance == "full"
         self._shape_every = p.shape_every
@@ -388,6 +417,7 @@ class _FbgForceEstimator(Estimator):
         na = nrow + 4
         A = np.zeros((na, 3))
         A[nrow:nrow + 3] = math.sqrt(self._prior) * np.eye(3)
+        A[nrow + 3] = self._sq_ax * self.e_ax                               # base z (fixed) or t
         w = np.ones((na, 1))
         w[:nrow, 0] = w_rows
         Ablk = np.zeros((2 * nv, 3 * nv))
@@ -412,14 +442,21 @@ class _FbgForceEstimator(Estimator):
     # -- least squares and covariance ---------------------------------------------------------
     def _lsq(self, nd: dict, t_tip: np.ndarray) -> None:
         """F = P b with P = (AᵀWA + Λ)⁻¹AᵀW (rows stacked, prior rows appended), eqs. (14)/(20);
-        Λ = σ_F⁻² I + (σ_ax⁻² − σ_F⁻²) t tᵀ (t: tip tangent; the paper's "no axial force")."""
-        np.multiply(t_tip, self._sq_ax, out=nd["t_row"])
+        Λ = σ_F⁻² I + (σ_ax⁻² − σ_F⁻²) a aᵀ, the paper's "no axial force" along a = e3 of the
+        base (``axial_prior: base``: the load is lateral, ⊥ the manipulator's axis) or a = t,
+        the tip tangent (``tangent``: rotates lateral loads on a tendon-bent rod, see the docs)."""
+        if self._ax_tangent:
+            np.multiply(t_tip, self._sq_ax, out=nd["t_row"])
+            self.e_ax = t_tip
         A, AW = nd["A_aug"], nd["AW"]
         np.multiply(A, nd["w"], out=AW)
         self._Ninv = Ninv = _inv3_sym(AW.T @ A)
         P = self._P = nd["P"]
         np.dot(Ninv, AW.T, out=P)
         np.dot(P, nd["b_aug"], out=self.F)
+        # share of the axial information that comes from the data: 1 − aᵀN⁻¹a σ_ax⁻²
+        va = float(self.e_ax @ Ninv @ self.e_ax) if self._ax_tangent else Ninv[2, 2]
+        self.axial_observed = max(0.0, 1.0 - va * self._prior_ax)
 
     def _covariance(self, nd: dict, kv: np.ndarray, Bbig: np.ndarray | None = None,
                     Kq: np.ndarray | None = None) -> None:
@@ -439,6 +476,9 @@ class _FbgForceEstimator(Estimator):
         if sk > 0.0 and Kq is not None:
             fK = self._P[:, :nd["nrow"]] @ Kq
             cov += (sk * sk) * np.outer(fK, fK)
+        sm = self.params.model_rel_std                                     # model error, isotropic
+        if sm > 0.0:
+            cov.flat[::4] += (sm * sm) * float(self.F @ self.F)
         self.cov = cov
 
     def _solve(self, lay: Layout) -> None:  # pragma: no cover - abstract
@@ -461,7 +501,12 @@ class _FbgForceEstimator(Estimator):
         cov = self.cov.copy()
         c = self.detector.update(F, cov, ok_all)
         extra: dict[str, Any] = {"kappa": self.shape.kappa_sites, "eps0": self.shape.eps0,
-                                 "sites_valid": self.shape.valid_sites}
+                                 "sites_valid": self.shape.valid_sites,
+                                 "axial_observed": self.axial_observed}
+        if self.n_tendons:
+            lo, hi = self._T_range
+            T = self.tension.tolist()
+            extra["tension_in_range"] = lo <= min(T) and max(T) <= hi
         if self._shape_done:
             extra["tip"] = self.shape.r[-1]
         if publish:
@@ -646,6 +691,17 @@ class CosseratForceEstimator(_FbgForceEstimator):
         self._sk_r = np.zeros((sh.M, 3, 3))
         self._sk_c = np.zeros((sh.n_sites, 3, 3))
         self.u_star = self.m_ac / self.EI_sites.mean()
+        p: CosseratParams = self.params
+        self.GJ = float(p.GJ) if p.GJ is not None else 0.75 * float(self.EI_sites.mean())
+        self._n_twist = p.twist_iterations
+        self._ds_half = 0.5 * sh.h / self.GJ                               # trapezoid weights / GJ
+        self.psi = np.zeros(sh.M + 1)                                      # ψ(s) at the nodes
+        self._psi_mid = np.zeros(sh.M)
+        self._mF = np.zeros((sh.M + 1, 3))
+        self._dR = np.zeros((sh.M + 1, 3))
+        self._tau = np.zeros(sh.M + 1)
+        self._tw = False                                                   # ψ ≠ 0 in the last step
+        self._reint = p.twist_shape
 
     def _layout_data(self, lay: Layout) -> dict:
         d = lay.cache.get(self)
@@ -672,13 +728,25 @@ class CosseratForceEstimator(_FbgForceEstimator):
             d["b2"] = d["b_aug"][:2 * nv].reshape(nv, 2)
         return d
 
-    def _solve(self, lay: Layout) -> None:
-        sh = self.shape
-        d = self._layout_data(lay)
-        sh.integrate(lay)                                                  # (15)–(16)
-        R, r = sh.R, sh.r
+    def _twist(self, R: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """ψ(s) = ∫₀ˢ u_z, u_z = tᵀ m_F / GJ with m_F(s) = (r(L) − r(s)) × F (the tip force's
+        moment about the tangent: torsion, K = diag(EI, EI, GJ) in eq. 17)."""
+        mF, dR = self._mF, self._dR
+        np.subtract(r[-1], r, out=dR)                                      # Δr(s)
+        np.dot(dR, _skew3(self.F), out=mF)                                 # Δr × F (rows: Δr F̂)
+        tau = self._tau
+        np.einsum("ji,ji->j", R[:, :, 2], mF, out=tau)                     # GJ u_z
+        psi = self.psi
+        psi[0] = 0.0
+        np.cumsum(self._ds_half * (tau[1:] + tau[:-1]), out=psi[1:])      # trapezoid, / GJ
+        np.add(psi[1:], psi[:-1], out=self._psi_mid)
+        self._psi_mid *= 0.5
+        return self._psi_mid
+
+    def _rows(self, d: dict, lay: Layout, kv: np.ndarray) -> None:
+        """Rows A F = b of eq. (20) at the sites (frames and lever arms of the current shape)."""
+        R, r = self.shape.R, self.shape.r
         nodes = d["nodes"]
-        kv = sh.kappa_sites if lay.n == sh.n_sites else sh.kappa_sites[lay.idx]
         Rk = R[nodes]
         dr = d["dr"]
         np.subtract(r[-1], r[nodes], out=dr)                               # Δr(s_k), (21)
@@ -686,9 +754,43 @@ class CosseratForceEstimator(_FbgForceEstimator):
         b = d["b2"]
         np.multiply(kv, d["EI_col"], out=b)                                # E K u(s_k), (17)
         b -= self.m_ac                                                     # − E K u* = − m_ac
+
+    def _rotate_b(self, d: dict, b0: np.ndarray) -> None:
+        """b = R_z(ψ_k) (E K u − m_ac): with twist ψ the shape's frames are Q = R R_z(−ψ) and the
+        material-frame balance E R_z(ψ)ᵀ Qᵀ (Δr × F) = E K u − m_ac (17)–(20) is rotated by R_z(ψ)."""
+        ps = self.psi[d["nodes"]]
+        c, s = np.cos(ps), np.sin(ps)
+        b = d["b2"]
+        b[:, 0] = c * b0[:, 0] - s * b0[:, 1]
+        b[:, 1] = s * b0[:, 0] + c * b0[:, 1]
+
+    def _solve(self, lay: Layout) -> None:
+        sh = self.shape
+        d = self._layout_data(lay)
+        sh.integrate(lay)                                                  # (15)–(16)
+        nodes = d["nodes"]
+        kv = sh.kappa_sites if lay.n == sh.n_sites else sh.kappa_sites[lay.idx]
+        nt = self._n_twist
+        self._rows(d, lay, kv)
+        self._lsq(d, sh.R[-1, :, 2])                                       # (20), stacked
+        if nt:
+            b0 = d["b2"].copy()
+            for _ in range(nt):                                            # torsion: ψ(F) fixed point
+                self._twist(sh.R, sh.r)
+                if self._reint:                                            # shape with κ̃ = R_z(ψ) κ
+                    sh.integrate(lay, self._psi_mid)
+                    self._rows(d, lay, kv)
+                    self._rotate_b(d, d["b2"].copy())
+                    self._lsq(d, sh.R[-1, :, 2])
+                else:                                                      # same A (and P): F = P b
+                    self._rotate_b(d, b0)
+                    np.dot(self._P, d["b_aug"], out=self.F)
+        self._tw = nt > 0
+        R = sh.R
+        Rk = R[nodes]
+        dr = d["dr"]
         nrow = 2 * lay.n
         self.t_tip = R[-1, :, 2]
-        self._lsq(d, self.t_tip)                                           # (20), stacked
         Bbig = self._full_jacobian(d, R, Rk, dr, nodes) if self._full else None
         self._covariance(d, kv, Bbig, None if self.params.stiffness_rel_std == 0 else
                          (d["b_aug"][:nrow] + np.tile(self.m_ac, lay.n)))
@@ -700,7 +802,14 @@ class CosseratForceEstimator(_FbgForceEstimator):
         A_k F per valid site k (eqs. 17–20, q = u(s_k)), for the stiffness calibration."""
         lay = self.shape.current
         d = self._layout_data(lay)
-        return d["A3"].copy(), self.shape.kappa_sites[lay.idx].copy(), lay.idx.copy()
+        A = d["A3"].copy()
+        if self._tw:                                                       # back to the material frame
+            ps = self.psi[d["nodes"]]
+            c, s = np.cos(ps), np.sin(ps)
+            A0 = A[:, 0].copy()
+            A[:, 0] = c[:, None] * A0 + s[:, None] * A[:, 1]
+            A[:, 1] = -s[:, None] * A0 + c[:, None] * A[:, 1]
+        return A, self.shape.kappa_sites[lay.idx].copy(), lay.idx.copy()
 
     def _full_jacobian(self, d: dict, R, Rk, dr, nodes) -> np.ndarray:
         sh = self.shape

@@ -503,11 +503,21 @@ class FbgShape:
         self.eps *= self._scale
         return self.eps
 
-    def integrate(self, layout: Layout | None = None) -> None:
-        """Interpolate κ (step 3) and integrate the shape (15)–(16) into ``R``, ``r``."""
+    def integrate(self, layout: Layout | None = None, psi_mid: np.ndarray | None = None) -> None:
+        """Interpolate κ (step 3) and integrate the shape (15)–(16) into ``R``, ``r``.
+
+        ``psi_mid`` (M,): twist angle ψ(s) = ∫₀ˢ u_z at the step midpoints (None: no torsion).
+        With torsion the material frame is R = Q R_z(ψ) and Q' = Q (R_z(ψ) u)^ has no twist, so
+        the same in-plane integration runs on the rotated curvature κ̃ = R_z(ψ) κ; ``R`` then
+        holds Q (same tangent and centre line as the material frame)."""
         lay = layout or self.current
         km, w = self.kappa_mid, self._w
         np.dot(lay.W_mid, self.kappa_sites[lay.idx] if lay.n < self.n_sites else self.kappa_sites, out=km)
+        if psi_mid is not None:                                              # κ̃ = R_z(ψ) κ
+            c, s = np.cos(psi_mid), np.sin(psi_mid)
+            kx = km[:, 0].copy()
+            km[:, 0] = c * kx - s * km[:, 1]
+            km[:, 1] = s * kx + c * km[:, 1]
         np.multiply(km, self.h[:, None], out=w)                              # ω_j = h_j u_j
         ex = self._ex
         ex(w)                                                                # exp(h û), (16)

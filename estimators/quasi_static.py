@@ -138,6 +138,50 @@ def force_distribution(Gamma: np.ndarray, tau_ext: np.ndarray, Sigma: np.ndarray
     return P @ np.asarray(tau_ext, dtype=float), P @ Sigma @ P.T
 
 
+def calibrate_delta_model(tau_ext: np.ndarray, delta_fric: np.ndarray, bound_sigmas: float = 3.0,
+                          delta_max: float | None = None) -> np.ndarray:
+    r"""δ_model,⋆ per joint from free-motion samples (F = 0), by maximum likelihood under (8).
+
+    Without contact τ̂_ext (2) is the deviation alone, which (7)–(8) model per joint i as
+    τ̂_ext,i ~ N(0, s_i²), s_i = (δ_fric,i(p) + δ_model,i)/3. Given samples k (rows) of τ̂_ext and
+    of δ_fric(p) (the same joint order), δ_model,i minimises the negative log-likelihood
+
+        ℓ_i(δ) = Σ_k ln(δ_fric,ik + δ) + 9 τ̂²_ext,ik / (2 (δ_fric,ik + δ)²),   δ ≥ 0
+
+    (3 = ``bound_sigmas``); with δ_fric constant this is δ = 3·rms(τ̂_ext,i) − δ_fric. Samples are
+    taken as independent (correlated samples leave the estimate unbiased but make it noisier than
+    their number suggests). Use samples of one state only: at rest for δ_model,stat, moving for
+    δ_model,dyn. The bound stays the 3σ reading of eq. (8), so a calibrated δ is a smaller bound
+    only where the data's spread is smaller.
+    """
+    from scipy.optimize import minimize_scalar
+
+    r = np.asarray(tau_ext, dtype=float)
+    a = np.asarray(delta_fric, dtype=float)
+    if r.ndim != 2 or r.shape != a.shape or r.shape[0] < 2:
+        raise ValueError("tau_ext and delta_fric: the same shape (samples, joints), ≥ 2 samples")
+    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(a)) and np.all(a >= 0)):
+        raise ValueError("tau_ext, delta_fric: finite; delta_fric ≥ 0")
+    k2 = float(bound_sigmas) ** 2
+    out = np.zeros(r.shape[1])
+    for i in range(r.shape[1]):
+        ri2, ai = r[:, i] ** 2, a[:, i]
+        hi = delta_max if delta_max is not None else float(bound_sigmas * np.sqrt(ri2.max()) + 1e-9)
+
+        def nll(d: float, ri2=ri2, ai=ai) -> float:
+            s = ai + d
+            return float(np.sum(np.log(s) + k2 * ri2 / (2.0 * s * s)))
+
+        lo = 1e-12 if np.any(ai <= 0) else 0.0          # ln(0) at δ = 0 with a friction-free joint
+        s0 = ai + lo
+        if float(np.sum(1.0 / s0 - k2 * ri2 / s0 ** 3)) >= 0.0:   # ∂ℓ/∂δ ≥ 0 at 0: δ = 0
+            continue
+        res = minimize_scalar(nll, bounds=(lo, max(hi, 2 * lo)), method="bounded",
+                              options={"xatol": 1e-7})
+        out[i] = float(res.x)
+    return out
+
+
 # ------------------------------------------------------------------------------------------------
 # Parameters
 # ------------------------------------------------------------------------------------------------
@@ -314,6 +358,11 @@ class QuasiStaticEstimator(Estimator):
             if not np.allclose(R, ref.oMf[fid].rotation, rtol=0.0, atol=1e-12):
                 return None
         return R
+
+    @property
+    def delta_fric(self) -> np.ndarray:
+        """δ_fric(p) of the last step (model order), N·m."""
+        return self._dfric_k * float(self.params.bound_sigmas)
 
     def tcp_rotation(self) -> np.ndarray:
         """Rotation base ← TCP at the last step's q."""

@@ -1,13 +1,17 @@
-"""``gatewayd fbg-calibrate radii|stiffness DATA.json -c CONFIG``: the FBG calibrations of the
-paper (Table I radii from slots of known curvature; stiffness by bounded linear least squares from
-load experiments), from recorded data, writing the config fragment and a report.
+"""``gatewayd fbg-calibrate radii|stiffness|free DATA.json -c CONFIG``: the FBG calibrations of
+the paper (Table I radii from slots of known curvature; stiffness by bounded linear least squares
+from load experiments) and the radii self-calibration from free tendon motion, from recorded data,
+writing the config fragment and a report.
 
 DATA.json (wavelengths in the grating order of the config's FBG source, f1_s1 … f3_s8):
 
 * radii: ``{"curvature_1pm": [κ_j…], "aligned_fibre": [0|1|2 …], "wavelengths_nm": [[24]…],
   "reference_nm": [[24]…] (straight rod, optional)}`` — one row per slot placement;
 * stiffness: ``{"wavelengths_nm": [[24]…], "tensions_N": [[4]…] | null, "forces_N": [[3]…]}`` —
-  one row per sample of a load experiment (known tip force ON the robot, base axes).
+  one row per sample of a load experiment (known tip force ON the robot, base axes);
+* free: ``{"wavelengths_nm": [[24]…], "tensions_N": [[4]…]}`` — self-calibration of the radii
+  from free tendon motion (tip free, tensions measured; ``fbg_calibration.calibrate_free``), one
+  row per sample; the tendons should bend the rod in several directions.
 """
 from __future__ import annotations
 
@@ -31,7 +35,7 @@ def _fbg_nominal(settings: Any) -> list[float] | None:
 
 
 def cmd_fbg_calibrate(settings: Any, what: str, data_path: str, out: str | None) -> int:
-    from .estimators.fbg_calibration import calibrate_radii, calibrate_stiffness
+    from .estimators.fbg_calibration import calibrate_free, calibrate_radii, calibrate_stiffness
     ests = [e for e in settings.estimators if e.type in FBG_TYPES]
     if not ests:
         print(f"{settings.path}: no FBG estimator ({', '.join(FBG_TYPES)}) to calibrate", file=sys.stderr)
@@ -44,6 +48,11 @@ def cmd_fbg_calibrate(settings: Any, what: str, data_path: str, out: str | None)
                                   wavelengths_nm=np.asarray(data["wavelengths_nm"], float),
                                   nominal_nm=_fbg_nominal(settings),
                                   reference_nm=data.get("reference_nm"))
+            per_type = {t: cal.to_config() for t in FBG_TYPES}
+        elif what == "free":
+            base = ests[0].params.model_dump(mode="json", exclude_none=True)
+            cal = calibrate_free(np.asarray(data["wavelengths_nm"], float),
+                                 np.asarray(data["tensions_N"], float), params=base)
             per_type = {t: cal.to_config() for t in FBG_TYPES}
         else:
             base = ests[0].params.model_dump(mode="json", exclude_none=True)

@@ -64,7 +64,7 @@ def _joints(sim: Any) -> Any:
 
 
 PLANTS["joints"] = _joints                 # synthetic N-joint plant (scaling runs)
-SCENARIOS["fbg_tendon"] = ("default", "free")
+SCENARIOS["fbg_tendon"] = ("default", "free", "random")   # = fbg_tendon.SCENARIOS (heavy: not imported here)
 SCENARIOS["soft_arm"] = ("default", "free", "contacts")
 
 

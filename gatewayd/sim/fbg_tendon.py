@@ -14,9 +14,10 @@ m_F(s) = (r(L) − r(s)) × F of the tip force (what the distal part exerts on t
 with m_F(L) = 0 at the free tip. **Shooting**: the unknown base moment m_F(0) (3) is found by
 ``scipy.optimize.least_squares`` (Levenberg–Marquardt) on the tip condition m_F(L) = 0, each
 residual an integration by ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-11). Torsion is
-included (GJ = EI/(1 + ν), ν = 0.35): the estimators assume none, so a force out of the bending
-plane twists the rod a little and that is part of the model error they see. No gravity (the
-paper neglects the rod's weight).
+included (GJ = EI/(1 + ν), ν = 1/3: GJ = 0.75 EI): a tip force with a moment about the tangent
+(out of the bending plane of a tendon-bent rod) twists the rod; the Cosserat estimator models it
+(``twist_iterations``), the rigid-link model does not. No gravity (the paper neglects the rod's
+weight).
 
 **Sensors.** Fibre f at site k sits at r_fk [cos α_f, sin α_f, 0] (Table I radii, α = 0°, 120°,
 240°); its strain is ε = |e3 + u × p| − 1 + (F·t − ΣT)/EA (exact fibre stretch for the rod's
@@ -31,8 +32,18 @@ along α_ft = 0°, 90°, 180° in the base x-y plane (10 per direction, interlea
 straight or bent towards +x by tendon 1 (three actuation levels, 0 / 2.5 / 5 N above a 1 N
 pretension: tip angle up to 6°), force ramps (cosine ramp up 1 s, hold 0.5 s, down 1 s) or steps
 (1.5 s), peak 0.06–0.16 N, separated by free stretches in which the tendons move to the next
-level. The cycle of 30 trials (≈ 111 s) repeats. Scenario "free": tendons only (random bending
-directions and levels, cosine transitions), no tip force.
+level. The cycle of 30 trials (≈ 111 s) repeats. Scenario "free": tendons only, no tip force:
+40 tension sets drawn like "random"'s (cosine transitions, 1 s hold each) — the data of the
+self-calibration (:func:`gatewayd.estimators.fbg_calibration.calibrate_free`).
+
+**Scenario "random"** (held-out load cases over the drives' range): ``n_random`` trials, each a
+step load (``step_hold_s``) with its own tendon tensions — every tendon U(pretension_range_N),
+plus U(0, T_max − pretension max) on none, one or two neighbouring tendons (equally likely;
+T_max = ``tension_range_N[1]``, i.e. up to ≈ 8 N above the pretension) — and its own tip force:
+magnitude log-uniform in ``force_log_range_N`` (20–400 mN), azimuth uniform, in the base x-y
+plane; with ``axial_share`` > 0 that share of the loads gets an elevation U(−60°, 60°) out of
+the plane (an axial component along the base z axis). One rod solve per trial (amplitude nodes
+0 and 1: step loads only).
 
 **Never solving the rod in step().** With the tendons fixed during a trial, the solution is a
 smooth function of the force amplitude along the trial's direction: each (actuation level,
@@ -68,12 +79,12 @@ from gatewayd.estimators.fbg_shape import (K_T, LENGTH_M, P_E, TABLE_I_RADII_UM,
                                            default_nominal_nm, default_sites)
 
 __all__ = ["RodParams", "RodSolution", "solve_rod", "FbgTendonSimParams", "FbgTendonPlant",
-           "make_plant", "SCENARIOS", "JOINT_NAMES", "F_MAX_N"]
+           "make_plant", "SCENARIOS", "JOINT_NAMES", "F_MAX_N", "draw_tensions", "draw_radii_error_um"]
 
-SCENARIOS = ("default", "free")
+SCENARIOS = ("default", "free", "random")
 JOINT_NAMES = tuple(f"tendon{i + 1}" for i in range(4))
 F_MAX_N = 0.14                   # largest tip force of the default scenario (amplitude grid top)
-SOLVER_VERSION = 1               # bump when the solver or the cached quantities change
+SOLVER_VERSION = 2               # bump when the solver or the cached quantities change
 
 
 # ------------------------------------------------------------------------------------------------
@@ -83,7 +94,7 @@ SOLVER_VERSION = 1               # bump when the solver or the cached quantities
 class RodParams:
     length_m: float = LENGTH_M
     EI: float = EI_DEFAULT                    # N·m², bending stiffness
-    nu: float = 0.35                          # GJ = EI / (1 + ν)
+    nu: float = 1.0 / 3.0                     # GJ = EI / (1 + ν) = 0.75 EI
     EA: float = 2.0e4                         # N, axial stiffness (fibre axial strain only)
     EI_profile: tuple[float, ...] | None = None   # relative EI at the sensor sites (linear in s)
     sites_m: tuple[float, ...] | None = None  # for EI_profile (default sites)
@@ -235,6 +246,12 @@ class FbgTendonSimParams:
     tau_noise_Nm: float = 5e-5                # motor torque noise after the gear (0.01 N tension)
     # experiment
     actuation_levels_N: tuple = (0.0, 2.0, 4.0)   # extra tension on tendon 1 (bends towards +x)
+    # scenarios "random" / "free": tensions over the drives' range (config tendons.tension_range_N)
+    tension_range_N: tuple = (0.5, 9.5)       # [T_min, T_max] per tendon
+    pretension_range_N: tuple = (0.5, 1.5)    # every tendon; the extra goes up to T_max − 1.5 N
+    n_random: int = 40                        # trials of scenario "random"
+    force_log_range_N: tuple = (0.02, 0.4)    # log-uniform tip-force magnitude ("random")
+    axial_share: float = 0.0                  # share of "random" loads with an axial component
     directions_deg: tuple = (0.0, 90.0, 180.0)    # α_ft in the base x-y plane
     repetitions: int = 10
     force_range_N: tuple = (0.05, 0.14)
@@ -252,6 +269,10 @@ class FbgTendonSimParams:
             self.rod = RodParams(**self.rod)
         if self.scenario not in SCENARIOS:
             raise ValueError(f"fbg_tendon has no scenario {self.scenario!r} ({', '.join(SCENARIOS)})")
+        lo, hi = self.tension_range_N
+        plo, phi = self.pretension_range_N
+        if not (0.0 <= lo <= plo <= phi <= hi):
+            raise ValueError("tension_range_N / pretension_range_N: T_min <= pretension range <= T_max")
 
 
 @dataclass
@@ -275,6 +296,27 @@ def _smooth(x: float) -> float:
     if x >= 1.0:
         return 1.0
     return 0.5 - 0.5 * math.cos(math.pi * x)
+
+
+def draw_tensions(rng: np.random.Generator, tension_range_N=(0.5, 9.5),
+                  pretension_range_N=(0.5, 1.5)) -> np.ndarray:
+    """Four tendon tensions over the drives' range: every tendon U(pretension range), plus
+    U(0, T_max − pretension max) on none, one or two neighbouring tendons (equally likely)."""
+    T = rng.uniform(pretension_range_N[0], pretension_range_N[1], 4)
+    k = int(rng.integers(0, 3))
+    i = int(rng.integers(0, 4))
+    extra = float(tension_range_N[1]) - float(pretension_range_N[1])
+    for j in range(k):
+        T[(i + j) % 4] += rng.uniform(0.0, extra)
+    return T
+
+
+def draw_radii_error_um(seed: int, std_um=None) -> tuple:
+    """True-minus-Table-I fibre radii (3 × 8, µm) drawn from N(0, Table I σ) (calibration-error
+    studies: ``radii_error_um``); ``seed`` picks the draw."""
+    from gatewayd.estimators.fbg_shape import TABLE_I_STD_UM
+    sd = TABLE_I_STD_UM if std_um is None else np.asarray(std_um, float)
+    return tuple(map(tuple, (np.random.default_rng(seed).normal(0.0, 1.0, sd.shape) * sd).tolist()))
 
 
 def _lobatto(n: int) -> np.ndarray:
@@ -328,10 +370,14 @@ class FbgTendonPlant:
         inv = 1.0 / rod.EI_at(self._s_fine)
         self._g_fine = np.concatenate(([0.0], np.cumsum(0.5 * (inv[1:] + inv[:-1]) * np.diff(self._s_fine))))
         # scenario
-        self.segments, self.families = self._build_scenario()
+        self.segments, fams = self._build_scenario()
+        self.families = [(T, d) for T, d, _, _ in fams]                  # (tensions, azimuth °)
+        self._fam_dir = [np.asarray(v, float) for _, _, v, _ in fams]     # unit load directions
+        self._fam_fmax = [fm for _, _, _, fm in fams]                      # amplitude 1 ↔ this force
         self.cycle_s = self.segments[-1].t0 + self.segments[-1].dur
-        self._amp_nodes = _lobatto(p.n_amp)
-        self._bw = _bary_weights(p.n_amp)
+        n_amp = 2 if p.scenario == "random" else p.n_amp                  # step loads only: 0, 1
+        self._amp_nodes = _lobatto(n_amp)
+        self._bw = _bary_weights(n_amp)
         self._fmax = self._fmax_family()
         self.cache_hit = False
         self._Y = self._precompute()
@@ -374,7 +420,7 @@ class FbgTendonPlant:
         rng = np.random.default_rng(p.seed + 7919)
         pre = p.pretension_N
         segs: list[_Segment] = []
-        fams: list[tuple[np.ndarray, float]] = []       # (tensions, direction_deg)
+        fams: list[tuple] = []                          # (tensions, azimuth °, unit direction, F max)
         t = 0.0
 
         def tens(level):
@@ -383,12 +429,28 @@ class FbgTendonPlant:
             return T
 
         T_cur = tens(0.0)
+        if p.scenario == "random":
+            fmax_all = float(p.force_log_range_N[1])
+            for trial in range(p.n_random):
+                T_new = draw_tensions(rng, p.tension_range_N, p.pretension_range_N)
+                f = math.exp(rng.uniform(math.log(p.force_log_range_N[0]), math.log(fmax_all)))
+                az = rng.uniform(0.0, 2 * math.pi)
+                el = rng.uniform(-math.pi / 3, math.pi / 3) if rng.uniform() < p.axial_share else 0.0
+                dirv = (math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el))
+                fams.append((T_new, math.degrees(az), dirv, f))
+                segs.append(_Segment(t, p.free_move_s, "free", T_cur, T_new))
+                t += p.free_move_s
+                segs.append(_Segment(t, p.free_hold_s, "free", T_new, T_new))
+                t += p.free_hold_s
+                segs.append(_Segment(t, p.step_hold_s, "load", T_new, T_new, trial, f, "step",
+                                     math.degrees(az), trial))
+                t += p.step_hold_s
+                T_cur = T_new
+            segs.append(_Segment(t, p.free_move_s, "free", T_cur, segs[0].T_from))
+            return segs, fams
         if p.scenario == "free":
             for _ in range(40):
-                psi = rng.uniform(0, 2 * np.pi)
-                mag = rng.uniform(0.0, max(p.actuation_levels_N))
-                c, s_ = mag * math.cos(psi), mag * math.sin(psi)
-                T_new = pre + np.array([max(c, 0), max(s_, 0), max(-c, 0), max(-s_, 0)])
+                T_new = draw_tensions(rng, p.tension_range_N, p.pretension_range_N)
                 segs.append(_Segment(t, 1.0, "free", T_cur, T_new))
                 t += 1.0
                 segs.append(_Segment(t, 1.0, "free", T_new, T_new))
@@ -408,7 +470,8 @@ class FbgTendonPlant:
                 key = (li, p.directions_deg.index(d))
                 if key not in fam_index:
                     fam_index[key] = len(fams)
-                    fams.append((T_new, float(d)))
+                    fams.append((T_new, float(d), (math.cos(math.radians(d)), math.sin(math.radians(d)), 0.0),
+                                 self._fmax_family()))
                 segs.append(_Segment(t, p.free_move_s, "free", T_cur, T_new))
                 t += p.free_move_s
                 segs.append(_Segment(t, p.free_hold_s, "free", T_new, T_new))
@@ -452,7 +515,8 @@ class FbgTendonPlant:
         p = self.params
         d = {"v": SOLVER_VERSION, "rod": asdict(p.rod), "radii": self.radii.tolist(),
              "fib": self._fib.tolist(), "sites": self.s_sites.tolist(), "MT": self.M_T.tolist(),
-             "fams": [(T.tolist(), dd) for T, dd in self.families], "fmax": self._fmax_family(),
+             "fams": [(T.tolist(), dd, list(v), fm) for (T, dd), v, fm
+                      in zip(self.families, self._fam_dir, self._fam_fmax)],
              "nodes": self._amp_nodes.tolist(), "shape": self.s_shape.tolist()}
         return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:20]
 
@@ -474,11 +538,9 @@ class FbgTendonPlant:
                 return Y
             except Exception:
                 pass
-        fmax = self._fmax_family()
         out = []
-        for T, d in self.families:
+        for (T, d), dirv, fmax in zip(self.families, self._fam_dir, self._fam_fmax):
             m_ac = self.M_T @ T
-            dirv = np.array([math.cos(math.radians(d)), math.sin(math.radians(d)), 0.0])
             rows = []
             prev = None                                   # continuation: m0 ≈ ∝ amplitude
             for a in self._amp_nodes:
@@ -568,16 +630,16 @@ class FbgTendonPlant:
         seg, x = self._segment(t)
         if seg.kind == "load":
             T = seg.T_to
-            a = self._amplitude(seg, x) * seg.f_max / self._fmax
+            fm = self._fam_fmax[seg.family]
+            a = self._amplitude(seg, x) * seg.f_max / fm
             w = self._weights(a)
             y = w @ self._Y_eps[seg.family]
             ne = len(y) - 2
             eps = y[:ne]
             self._U = y[ne:]
             self._interp_state = (seg.family, w)
-            d = math.radians(seg.direction_deg)
-            f = a * self._fmax
-            self.f_true = np.array([f * math.cos(d), f * math.sin(d), 0.0])
+            f = a * fm
+            self.f_true = f * self._fam_dir[seg.family]
             self.loaded = f > 0.0
             self.direction_deg = seg.direction_deg
             self.trial = seg.trial
@@ -641,8 +703,7 @@ class FbgTendonPlant:
     def family_solution(self, fam: int, amplitude: float, s_eval=None) -> RodSolution:
         """Direct rod solve of a family's case (tests: check the interpolation)."""
         T, d = self.families[fam]
-        dirv = np.array([math.cos(math.radians(d)), math.sin(math.radians(d)), 0.0])
-        return solve_rod(dirv * amplitude * self._fmax_family(), self.M_T @ T, self.params.rod,
+        return solve_rod(self._fam_dir[fam] * amplitude * self._fam_fmax[fam], self.M_T @ T, self.params.rod,
                          self._s_eval if s_eval is None else s_eval)
 
 

@@ -63,7 +63,8 @@ from gatewayd.estimators.model import load_model
 from gatewayd.estimators.quasi_static import DELTA_MODEL_DYN, DELTA_MODEL_STAT
 from gatewayd.estimators.soft_arm_actuation import PAPER_JOINTS, Actuation, ActuationParams
 
-__all__ = ["ContactEvent", "Segment", "SoftArmSimParams", "SoftArmPlant", "run", "SCENARIOS"]
+__all__ = ["ContactEvent", "Segment", "SoftArmSimParams", "SoftArmPlant", "HybridPush", "HybridPushParams",
+           "run", "SCENARIOS"]
 
 TCP_FRAME = "tcp"
 
@@ -371,7 +372,13 @@ class SoftArmPlant:
             self.q[:] = seg.q0
             self.dq.fill(0.0)
             self.level[:] = seg.level0
-        # motion state (the estimator's default criterion, on the true q̇)
+        self._update_motion()
+        self._evaluate(tau)
+        self._measure()
+
+    def _update_motion(self) -> None:
+        """Motion state (the estimator's default criterion, on the true q̇) and the deviations'
+        time course: OU while moving, a fresh static draw on coming to rest."""
         was_moving = self.moving
         if float(np.max(np.abs(self.dq))) > self.params.motion_threshold:
             self._moving_until = self.t + self.params.motion_hold_s
@@ -382,7 +389,29 @@ class SoftArmPlant:
             self._advance_dynamic()
         elif was_moving:
             self._draw_static()                     # came to rest: a new static friction state
-        self._evaluate(tau)
+
+    def drive(self, q: np.ndarray, dq: np.ndarray, force: np.ndarray | None,
+              contact_id: int = 0) -> None:
+        """Advance by dt along an externally given path (a controller's, e.g.
+        :class:`HybridPush`) instead of the scripted scenario: true q, q̇ (MODEL order) and the TCP
+        force (ON the robot, base axes; None or 0: free). Deviations, pressures and measurements as
+        in :meth:`step`; ``contact_id`` is reported while the force is non-zero."""
+        self.k += 1
+        self.t = self.k * self.dt
+        np.clip(q, self._lo, self._hi, out=self.q)
+        self.dq[:] = dq
+        self._update_motion()
+        g = pin.computeGeneralizedGravity(self.model, self.data, self.q)
+        J = pin.computeFrameJacobian(self.model, self.data, self.q, self.tcp_frame_id,
+                                     pin.LOCAL_WORLD_ALIGNED)
+        if force is not None and np.any(force):
+            self.f_true[:] = force
+            self.contact_id = contact_id
+        else:
+            self.f_true.fill(0.0)
+            self.contact_id = -1
+        self.contact = None
+        self._balance(g, J)
         self._measure()
 
     def _evaluate(self, tau: float = 0.0) -> None:
@@ -400,6 +429,10 @@ class SoftArmPlant:
         else:
             self.f_true.fill(0.0)
             self.contact, self.contact_id = None, -1
+        self._balance(g, J)
+
+    def _balance(self, g: np.ndarray, J: np.ndarray) -> None:
+        """τ_act = N(q) − Jᵀ F_true + τ_dev and the pressures that give it (module docstring)."""
         tau0 = g - J[:3].T @ self.f_true                                     # N(q) − Jᵀ F
         act = self.actuation
         lvl = self.level
@@ -492,6 +525,168 @@ class SoftArmPlant:
         q = self.q if q is None else q
         return pin.computeFrameJacobian(self.model, self.data, q, self.tcp_frame_id,
                                         pin.LOCAL_WORLD_ALIGNED).copy()
+
+
+@dataclass
+class HybridPushParams:
+    """The paper's hybrid force-position push (Sec. IV-B, Figs. 5–6); see :class:`HybridPush`."""
+
+    settle_s: float = 3.0                # s at rest at the start pose
+    gap: float = 0.04                    # m, TCP → object surface along z^T at the start
+    approach_speed: float = 0.0087       # m/s, the reference's speed along z^T (Fig. 6: 2 cm in 2.3 s)
+    ramp_in_s: float = 1.0               # s, cosine ramp of the reference speed from 0
+    stiffness: float = 100.0             # N/m, F = k·(s_d − s_c) once the TCP is blocked (see class doc)
+    max_overtravel: float = 0.1          # m, the approach reference stops this far past the surface
+    force_ref: tuple[float, ...] = (3.0, 5.0, 7.0, 4.0)   # N, reference steps after the switch
+    force_ref_s: float = 8.0             # s per reference step
+    force_gain: float = 0.01             # m/(N·s): ṡ_d = k_f·(F_ref − μ_C,ctrl), integral force loop
+    ik_damping: float = 1e-6             # damped least squares of the pose IK
+
+
+class HybridPush:
+    r"""The validation procedure of the paper's hybrid force-position control (Sec. IV-B, Fig. 5,
+    measured in Fig. 6) on the quasi-static plant, with the estimator in the loop.
+
+    Procedure. The arm rests (``settle_s``) at a pose with the tool pointing down (the scenario's
+    push poses: z^T within ``push_cone_deg`` of −z^W); an object's surface lies ``gap`` ahead
+    along z^T, normal to it (in Fig. 6 the push is along z^W, "parallel to z^T"; here the line of
+    the push is z^T at the start pose, within the cone of the vertical). Position control moves the TCP
+    reference s_d towards it along z^T at ``approach_speed`` (orientation and the other two
+    position coordinates held: 6-D IK on the 7 joints, one damped Newton step per period). The
+    TCP reaches the surface at s_c = ``gap`` and is stopped there (rigid object: q freezes), while
+    the reference goes on; the position loop then presses with F = k·(s_d − s_c), k =
+    ``stiffness`` (the closed loop's stiffness along z^T in series with the object's), so the
+    force grows at k·v — the surface pushes the robot along −(z^T at onset). As soon as the
+    estimator reports P_C,ctrl ≥ 99.73 % (its decision, ``publish: ctrl``) hybrid control takes
+    over (the switch of Fig. 6): along z^T an integral force loop on μ_C,ctrl, ṡ_d = k_f·(F_ref −
+    μ_C,ctrl), tracks ``force_ref`` (steps of ``force_ref_s``), the other directions hold
+    position ("no desired motion during contact": the arm rests, Σ_stat).
+
+    Not from the paper: the paper gives neither the closed-loop stiffness nor the force reference.
+    ``approach_speed`` is the slope of Fig. 6's reference (it passes the contact height by 2 cm,
+    −0.18 → −0.20 m, during the 2.3 s delay), ``stiffness`` 100 N/m makes those 2 cm the "> 2 N"
+    the paper says detection needs; both are parameters, and the delay scales as
+    F_detect / (k·v).
+
+    Loop: ``step(detected, mu_ctrl)`` with the estimator's output of the previous period, then
+    run the estimator on ``plant``'s measurements. ``t_contact`` (first period with F > 0),
+    ``t_switch`` (first period the controller saw ``detected``), ``phase`` (settle, approach,
+    force, done), ``f_normal`` (the true force along −z^T at onset), ``ik_residual`` (m).
+    """
+
+    def __init__(self, seed: int, dt: float = 0.01, params: HybridPushParams | None = None,
+                 **sim: Any):
+        self.params = hp = params or HybridPushParams()
+        self.plant = plant = SoftArmPlant(SoftArmSimParams(seed=seed, dt=dt, scenario="free", **sim))
+        self.dt = plant.dt
+        m = plant.model
+        self._data = m.createData()
+        self._lam = float(hp.ik_damping)
+        self._dq = np.zeros(7)
+        for _ in range(20):                # a push pose from which the TCP can reach the surface
+            q_paper = plant.random_pose(push=True)
+            if self._reachable(q_paper[plant.paper_of_model]):
+                break
+        plant.pose(q_paper)                                   # at rest, a static deviation draw
+        self.q = plant.q.copy()                               # model order
+        pin.framesForwardKinematics(m, self._data, self.q)
+        T0 = self._data.oMf[plant.tcp_frame_id]
+        self.x0 = T0.translation.copy()
+        self.R0 = T0.rotation.copy()
+        self.axis = self.R0[:, 2].copy()                      # z^T at the start: towards the object
+        self.s_c = float(hp.gap)
+        self.s_d = 0.0                                        # reference along z^T
+        self.s = 0.0                                          # TCP along z^T (≤ s_c)
+        self.phase = "settle"
+        self.t_approach: float | None = None
+        self.t_contact: float | None = None
+        self.t_switch: float | None = None
+        self.f_normal = 0.0
+        self.f_ref = 0.0
+        self.ik_residual = 0.0
+        self._force = np.zeros(3)
+
+    @property
+    def t(self) -> float:
+        return self.plant.t
+
+    @property
+    def duration(self) -> float:
+        """Upper bound of the experiment's length (s) if detection comes at the latest."""
+        hp = self.params
+        return (hp.settle_s + hp.ramp_in_s + (hp.gap + hp.max_overtravel) / hp.approach_speed
+                + len(hp.force_ref) * hp.force_ref_s)
+
+    def _speed(self, t: float) -> float:
+        hp = self.params
+        x = t - (self.t_approach or 0.0)
+        if x < hp.ramp_in_s:
+            return hp.approach_speed * 0.5 * (1.0 - math.cos(math.pi * x / hp.ramp_in_s))
+        return hp.approach_speed
+
+    def _reachable(self, q: np.ndarray, tol: float = 1e-3) -> bool:
+        """Whether the IK follows the straight approach from q to the surface within ``tol`` (m)
+        inside the joint limits (1 mm steps)."""
+        m, d = self.plant.model, self._data
+        self.q = q.copy()
+        pin.framesForwardKinematics(m, d, self.q)
+        T0 = d.oMf[self.plant.tcp_frame_id]
+        self.x0, self.R0, self.axis = T0.translation.copy(), T0.rotation.copy(), T0.rotation[:, 2].copy()
+        for s in np.arange(1, int(round(self.params.gap * 1000)) + 1) * 1e-3:
+            for _ in range(3):
+                self._ik(float(s))
+            if self.ik_residual > tol:
+                return False
+        return True
+
+    def _ik(self, s: float) -> None:
+        """One damped Newton step of q towards TCP pose (x0 + s·axis, R0); sets q and q̇.
+        ``ik_residual``: the position error before the step."""
+        m, d, fid = self.plant.model, self._data, self.plant.tcp_frame_id
+        pin.framesForwardKinematics(m, d, self.q)
+        T = d.oMf[fid]
+        e = np.empty(6)
+        e[:3] = self.x0 + s * self.axis - T.translation
+        e[3:] = pin.log3(self.R0 @ T.rotation.T)                # world-axes rotation error
+        J = pin.computeFrameJacobian(m, d, self.q, fid, pin.LOCAL_WORLD_ALIGNED)
+        dq = J.T @ np.linalg.solve(J @ J.T + self._lam * np.eye(6), e)
+        q_new = np.clip(self.q + dq, self.plant._lo, self.plant._hi)
+        np.subtract(q_new, self.q, out=self._dq)
+        self._dq /= self.dt
+        self.q[:] = q_new
+        self.ik_residual = float(np.linalg.norm(e[:3]))
+
+    def step(self, detected: bool, mu_ctrl: float) -> None:
+        """One period: the controller acts on the estimator's last output (``detected``: its
+        P_C,ctrl decision; ``mu_ctrl``: μ_C,ctrl, N), then the plant advances."""
+        hp = self.params
+        dt = self.dt
+        t = self.plant.t + dt
+        if self.phase == "settle" and t >= hp.settle_s:
+            self.phase, self.t_approach = "approach", t
+        if self.phase == "approach" and detected:
+            self.phase, self.t_switch = "force", t            # hybrid force-position control on
+        if self.phase == "approach":
+            self.s_d = min(self.s_d + self._speed(t) * dt, self.s_c + hp.max_overtravel)
+        elif self.phase == "force":
+            k = int((t - self.t_switch) / hp.force_ref_s)
+            if k >= len(hp.force_ref):
+                self.phase = "done"
+            else:
+                self.f_ref = hp.force_ref[k]
+                if math.isfinite(mu_ctrl):
+                    self.s_d += hp.force_gain * (self.f_ref - mu_ctrl) * dt     # integral force loop
+        s_new = min(self.s_d, self.s_c)                       # the object stops the TCP
+        if s_new != self.s:
+            self._ik(s_new)
+            self.s = s_new
+        else:
+            self._dq.fill(0.0)                                # blocked: the arm rests
+        self.f_normal = hp.stiffness * max(0.0, self.s_d - self.s_c)
+        if self.f_normal > 0.0 and self.t_contact is None:
+            self.t_contact = t
+        np.multiply(self.axis, -self.f_normal, out=self._force)   # ON the robot: along −z^T
+        self.plant.drive(self.q, self._dq, self._force)
 
 
 def run(plant: SoftArmPlant, n_steps: int) -> dict[str, np.ndarray]:

@@ -1,9 +1,11 @@
 """HIL on the soft arm: DBC sensor-node emulators (`gatewayd sim`) and the daemon (`gatewayd run`)
 in two processes over udp_multicast; the quasi-static estimate against the plant's truth.
 
-SPEC asks P_C,dyn ≥ 99 % for every contact ≥ 2 N; with the paper's δ_model,dyn on this arm the
-dynamic covariance only allows that from about 8 N (bench/soft_arm.py, docs/estimators.md
-"Limits"), so that is what is checked here, and that free stretches do not read as contact.
+SPEC §6 asks P_C,dyn ≥ 99 % during every contact above 3σ_C,dyn along its direction (the former
+"every contact ≥ 2 N" is unreachable with the paper's δ_model,dyn: σ_C,dyn ≥ 0.61 N in the best
+direction); bench/soft_arm.py measures that bound. Here, through the daemon: a clearly
+detectable contact (about 8 N, docs/estimators.md "Limits") is detected, and free stretches do
+not read as contact.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`gatewayd fbg-calibrate radii|stiffness`: recorded data in, config fragment and report out."""
+"""`gatewayd fbg-calibrate radii|stiffness|free`: recorded data in, config fragment and report out."""
 from __future__ import annotations
 
 import json
@@ -58,4 +58,31 @@ def test_stiffness_from_load_experiments(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text('{"wavelengths_nm": [[1]]}')
     r = run("stiffness", bad)
+    assert r.returncode == 2 and "bad.json" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_free_motion_self_calibration(tmp_path):
+    """``fbg-calibrate free``: radii from free tendon motion (tip free, tensions measured) on a
+    plant whose true radii are off Table I; the fragment carries the radii and their σ."""
+    err = np.random.default_rng(4).normal(0, 15, (3, 8))
+    plant = FbgTendonPlant(FbgTendonSimParams(seed=6, scenario="free", dt=0.004, cache=False,
+                                              radii_error_um=tuple(map(tuple, err.tolist()))))
+    lam, T = [], []
+    for k in range(int(plant.cycle_s / plant.dt)):
+        plant.step()
+        if k % 5 == 0:
+            lam.append(plant.wavelengths_nm.tolist())
+            T.append((plant.tau_joint_meas / plant.params.pulley_radius_m).tolist())
+    f = tmp_path / "free.json"
+    f.write_text(json.dumps({"wavelengths_nm": lam, "tensions_N": T}))
+    r = run("free", f, "-o", tmp_path / "free.yaml")
+    assert r.returncode == 0, r.stderr
+    assert "[free]" in r.stderr
+    entries = yaml.safe_load((tmp_path / "free.yaml").read_text())["estimators"]
+    assert {e["name"] for e in entries} == {"fbg_rigid", "fbg_cosserat"}
+    np.testing.assert_allclose(entries[0]["radii_um"], TABLE_I_RADII_UM + err, atol=0.5)
+    assert np.max(entries[0]["radii_std_um"]) < 0.5
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"wavelengths_nm": lam[:2], "tensions_N": T[:1]}))
+    r = run("free", bad)
     assert r.returncode == 2 and "bad.json" in r.stderr and "Traceback" not in r.stderr

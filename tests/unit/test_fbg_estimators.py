@@ -118,10 +118,9 @@ def test_rigid_link_estimator_chain_matches_reference_and_cantilever_force():
     np.testing.assert_allclose(est.p[:-1], p, atol=1e-14)
     np.testing.assert_allclose(est.tip_chain, tip, atol=1e-14)
     assert out.wrench.valid and out.wrench.frame == "tip" and out.wrench.convention == "on_robot"
-    # x, y: the lateral force; z: the estimators assume no axial force along the tip tangent t
-    # (prior σ_ax), so F̂ ⊥ t up to the data: F̂_z ≈ −(F·t) t_z-ish, small for small tip angles
-    np.testing.assert_allclose(out.wrench.force[:2], F[:2], atol=1e-3 * np.linalg.norm(F))
-    assert abs(out.wrench.force @ est.t_tip) < 1e-3 * np.linalg.norm(F)
+    # the "no axial force" prior acts along the base z axis (axial_prior: base): the lateral
+    # force is recovered in all three components (the tangent prior rotated it: F̂ ⊥ t)
+    np.testing.assert_allclose(out.wrench.force, F, atol=1e-3 * np.linalg.norm(F))
     assert np.linalg.norm(out.wrench.force) == pytest.approx(np.linalg.norm(F), rel=1e-3)
     # the paper's joint angles: q_θ = ‖θ‖, q_φ the bending direction, eq. (3)
     R3 = Rotation.from_euler("ZYZ", np.c_[est.q_phi, est.q_theta, -est.q_phi]).as_matrix()
@@ -251,12 +250,13 @@ def test_make_plant_registry_and_free_scenario():
     plant = make_plant(SimpleNamespace(plant="fbg_tendon", seed=1, scenario="free", rate_hz=1000.0,
                                        params={"wavelength_noise_pm": 0.5}))
     assert plant.dt == pytest.approx(1e-3) and plant.params.wavelength_noise_pm == 0.5
-    moved = 0.0
-    for _ in range(3000):
+    lo, hi = np.inf, 0.0
+    for _ in range(12000):
         plant.step()
         assert not plant.loaded and not plant.f_true.any()
-        moved = max(moved, float(np.abs(plant.tension - 1.0).max()))
-    assert moved > 0.5
+        lo, hi = min(lo, float(plant.tension.min())), max(hi, float(plant.tension.max()))
+    # the tendons move over the drives' range (tension_range_N, default 0.5–9.5 N)
+    assert 0.5 <= lo < 1.0 and 3.0 < hi <= 9.5
     with pytest.raises(ValueError):
         make_plant(SimpleNamespace(plant="fbg_tendon", seed=0, scenario="default", params={"bogus": 1}))
 
@@ -349,7 +349,7 @@ def test_covariance_monte_carlo(cls, cov_model, calibration):
     sig_lam = 1e-3                                            # 1 pm
     # large relative noise so that the test checks the noise model, not the (tiny) model error
     est = cls.default(covariance=cov_model, calibration_cov=calibration, wavelength_noise_pm=sig_lam * 1e3,
-                      shape_stream=None)
+                      shape_stream=None, model_rel_std=0.0)             # the noise model alone
     n = 400
     Fs = np.empty((n, 3))
     for i in range(n):
@@ -506,6 +506,9 @@ def test_contact_probability_in_and_out_of_contact():
     sol = solve_rod(F, [0, 0], RodParams(), np.union1d(sh.s_sites, sh.s_nodes))
     out = est.step(0.0, _inputs(_site_wavelengths(sol, sh)), True)
     assert out.contact.contact and out.contact.p_contact > 0.9973
-    free = est.step(0.001, _inputs(sh.lam0 + np.random.default_rng(0).normal(0, 1e-3, 24)), True)
-    assert not free.contact.contact
+    # noise only: P_C along the estimated direction stays above the release level (0.95) for some
+    # draws (hysteresis); the contact is released within a few steps
+    rng = np.random.default_rng(0)
+    free = [est.step(0.001 * (i + 1), _inputs(sh.lam0 + rng.normal(0, 1e-3, 24)), True) for i in range(5)]
+    assert not all(f.contact.contact for f in free)
     assert curvature_polar(np.array([[0.0, 1.0]]))[1][0] == pytest.approx(0.0)  # κ = [0, 1]: bend to +x
