@@ -5,6 +5,7 @@ BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.installed
 SETUP  ?= arm7
 DURATION ?=
+PORT    ?=
 
 .PHONY: install demo test fuzz bench check-units clean
 
@@ -16,9 +17,10 @@ $(STAMP): pyproject.toml setup.py estimators/_momentum.c
 	$(BIN)/python -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
-# The embedded default: daemon + simulator over virtual CAN, publishing on tcp/127.0.0.1:7447.
+# The embedded default: daemon + simulator over virtual CAN, publishing on tcp/127.0.0.1:7450
+# (PORT=N: on tcp/127.0.0.1:N instead).
 demo: $(STAMP)
-	$(BIN)/gatewayd demo $(SETUP) $(if $(DURATION),--duration $(DURATION))
+	$(BIN)/gatewayd demo $(SETUP) $(if $(DURATION),--duration $(DURATION)) $(if $(PORT),--listen tcp/127.0.0.1:$(PORT))
 
 # Lint (ruff, pyproject [tool.ruff]), then unit, fault, fuzz and HIL tests (HIL on udp_multicast
 # always; on vcan0 when it exists).

@@ -82,7 +82,9 @@ estimators:
 
 zenoh:
   mode: peer
-  listen: ["tcp/127.0.0.1:7447"]   # loopback only; see config/zenoh-remote.json5 for TLS
+  listen: ["tcp/127.0.0.1:7450"]   # loopback only; see config/zenoh-remote.json5 for TLS
+  # not 7447: a Zenoh router or rmw_zenohd owns it on this host; by default the daemon connects
+  # to one there when it runs (connect: [] turns that off; docs/service.md, fleets)
   multicast_scouting: false
 
 publish:

@@ -57,7 +57,7 @@ estimators:
 
 zenoh:
   mode: peer
-  listen: ["tcp/127.0.0.1:7447"]
+  listen: ["tcp/127.0.0.1:7450"]
   multicast_scouting: false
 
 publish:

@@ -51,7 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", parents=[z], help="run the daemon (what the systemd unit runs)")
     p.add_argument("-c", "--config", required=True)
-    p.add_argument("--record", metavar="LOG", help="record every received CAN frame (.log/.asc/.blf)")
+    p.add_argument("--record", metavar="FILE",
+                   help="record every source's raw input: FILE.mcap (CAN frames, serial replies, "
+                        "interrogator scans), or for a CAN-only config a CAN log (.log/.asc/.blf/.csv/.trc)")
 
     p = sub.add_parser("check-config", parents=[z], help="validate config files and exit (0 ok, 2 invalid)")
     p.add_argument("configs", nargs="+", metavar="CONFIG")
@@ -65,15 +67,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-c", "--config", required=True)
     p.add_argument("--duration", type=float, default=None, metavar="S")
 
-    p = sub.add_parser("echo", parents=[z], help="subscribe and print decoded samples")
+    p = sub.add_parser("echo", parents=[z], help="subscribe and print decoded samples (a <prefix>/meta key: query it)")
     p.add_argument("keyexpr")
     p.add_argument("-n", "--count", type=int, default=None, help="stop after N samples")
     p.add_argument("--duration", type=float, default=None, metavar="S")
+    p.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help="exit 1 with a message when nothing matched within S seconds (default: wait, "
+                        "saying so on stderr after 5 s)")
     p.add_argument("--verify", action="store_true",
                    help="print only samples whose provenance attachment names the daemon that "
                         "answers <prefix>/meta (others are counted on stderr)")
 
-    p = sub.add_parser("replay", parents=[z], help="feed a CAN log (candump/.asc/.blf) through the drivers")
+    p = sub.add_parser("list", parents=[z], help="the live daemons: robot, host, version, state, streams")
+    p.add_argument("--json", action="store_true", help="their meta replies as JSON lines")
+    p.add_argument("--timeout", type=float, default=1.5, metavar="S", help="how long to wait for answers")
+
+    p = sub.add_parser("top", parents=[z], help="live health of one or all daemons, refreshing in place")
+    p.add_argument("prefix", nargs="*", help="daemon prefixes (default: every daemon found)")
+    p.add_argument("--once", action="store_true", help="print one table (after the first health) and exit")
+    p.add_argument("--duration", type=float, default=None, metavar="S")
+
+    p = sub.add_parser("view", parents=[z], help="a live Foxglove view of a daemon (Foxglove WebSocket server)")
+    p.add_argument("robot", nargs="?", help="the daemon's robot name (default: the first daemon that publishes)")
+    p.add_argument("--prefix", help="the daemon's key prefix, e.g. gatewayd/arm7 (default gatewayd/<robot>)")
+    p.add_argument("--host", default="127.0.0.1", help="address the WebSocket server binds (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8765, help="its port (default 8765, Foxglove's)")
+    p.add_argument("--rate", type=float, default=50.0, metavar="HZ",
+                   help="newest sample of each stream this often (default 50; 0: every sample)")
+    p.add_argument("--arrow-scale", type=float, default=0.01, metavar="M_PER_N",
+                   help="3-D wrench arrow length per newton (default 0.01 m/N)")
+    p.add_argument("--layout-out", metavar="FILE.json",
+                   help="write a Foxglove layout for this daemon's estimators and joints (from its meta)")
+    p.add_argument("--duration", type=float, default=None, metavar="S")
+
+    p = sub.add_parser("record", parents=[z],
+                       help="record published streams to MCAP (ROS 2 CDR for wrenches and joints)")
+    p.add_argument("out", metavar="OUT.mcap")
+    p.add_argument("keyexpr", nargs="*", default=["gatewayd/**"],
+                   help="key expressions to record (default: gatewayd/**)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--native", action="store_true",
+                   help="keep every stream in the daemon's own encoding (no ROS 2 conversion)")
+
+    p = sub.add_parser("replay", parents=[z], help="feed a recording (CAN log, or run --record MCAP) through the drivers")
     p.add_argument("log")
     p.add_argument("-c", "--config", required=True)
     p.add_argument("--realtime", action="store_true", help="keep the log's timing (default: as fast as possible)")
@@ -92,8 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--out", help="write the config fragment here (default: stdout)")
 
     p = sub.add_parser("fbg-calibrate", parents=[z],
-                       help="FBG calibration: fibre radii (slots of known curvature) or stiffness (load experiments)")
-    p.add_argument("what", choices=("radii", "stiffness"))
+                       help="FBG calibration: fibre radii (slots of known curvature), stiffness (load "
+                            "experiments) or radii from free tendon motion (free)")
+    p.add_argument("what", choices=("radii", "stiffness", "free"))
     p.add_argument("data", help="recorded data, JSON (see docs/estimators.md)")
     p.add_argument("-c", "--config", required=True)
     p.add_argument("-o", "--out", help="write the config fragment here (default: stdout)")
@@ -109,8 +146,23 @@ def _logging(verbose: int) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _logging(args.verbose + (1 if args.cmd in ("run",) else 0))
-    return {"run": cmd_run, "check-config": cmd_check, "demo": cmd_demo, "sim": cmd_sim,
-            "echo": cmd_echo, "replay": cmd_replay, "calibrate": cmd_calibrate, "fbg-calibrate": cmd_fbg_calibrate}[args.cmd](args)
+    handler = {"run": cmd_run, "check-config": cmd_check, "demo": cmd_demo, "sim": cmd_sim,
+               "echo": cmd_echo, "list": cmd_list, "top": cmd_top, "replay": cmd_replay,
+               "calibrate": cmd_calibrate, "fbg-calibrate": cmd_fbg_calibrate}
+    try:
+        return COMMANDS.get(args.cmd, handler.get(args.cmd))(args)
+    except KeyboardInterrupt:              # Ctrl-C in any command: no traceback
+        print(file=sys.stderr)
+        return 130
+    except FileNotFoundError as e:         # a log, data or output path that does not exist
+        print(f"gatewayd {args.cmd}: {e.filename or e}: no such file or directory", file=sys.stderr)
+        return 2
+    except BrokenPipeError:                # `gatewayd echo … | head`
+        return 0
+
+
+#: commands added by their own modules (``COMMANDS[name] = fn(args) -> int``)
+COMMANDS: dict[str, Any] = {}
 
 
 def cmd_run(args) -> int:
@@ -186,16 +238,18 @@ def _tool_zenoh(args, zs, config_dir: str, role: str):
 
 
 def cmd_sim(args) -> int:
-    import zenoh
-
     from .runtime import default_bus_factory
     from .sim import Simulator
-    from .zenohio import close_session
+    from .zenohio import SessionError, close_session, open_session
     s = _load_or_exit(args.config, args.bus)
     if s.sim is None:
         print(f"{s.path}:1: no `sim` section: nothing to emulate")
         return 2
-    session = zenoh.open(_tool_zenoh(args, s.zenoh, s.config_dir, "sim"))
+    try:
+        session = open_session(_tool_zenoh(args, s.zenoh, s.config_dir, "sim"))
+    except SessionError as e:
+        print(f"gatewayd sim: {e}", file=sys.stderr)
+        return 1
     truth = _truth_publisher(session, s)
     sim = Simulator(s, default_bus_factory, on_step=truth.on_step)
     stop = _StopOn(args.duration)
@@ -251,11 +305,9 @@ def cmd_demo(args) -> int:
     (CAN on private udp_multicast groups on loopback). Two interpreters, because one cannot
     hold emulators, plant and daemon at 1 kHz; the user still types one command, and Ctrl-C
     (or ``--duration``) stops both."""
-    import zenoh
-
-    from .daemon import status_line
     from .runtime import Runtime
-    from .zenohio import build_config, close_session
+    from .status import status_line
+    from .zenohio import DEFAULT_ENDPOINT, SessionError, build_config, close_session, open_session
     config = args.config or str(setup_path(args.setup))
     s = _load_or_exit(config)
     if s.sim is None:
@@ -271,12 +323,15 @@ def cmd_demo(args) -> int:
         return 2
     sim = _spawn_sim(config, buses, args)      # before any Zenoh session: never fork after one
     try:
-        session = zenoh.open(build_config(s.zenoh, listen=args.listen, connect=args.connect,
-                                          config_dir=s.config_dir))
+        session = open_session(build_config(s.zenoh, listen=args.listen, connect=args.connect,
+                                            config_dir=s.config_dir))
         rt = Runtime(s, session=session)
-    except BaseException:
+    except BaseException as e:
         sim.terminate()
         sim.wait(3.0)
+        if isinstance(e, SessionError):
+            print(f"gatewayd demo: {e}", file=sys.stderr)
+            return 1
         raise
     stop = _StopOn(args.duration)
     rt.start()
@@ -284,9 +339,10 @@ def cmd_demo(args) -> int:
         import gc
         gc.collect()
         gc.freeze()
-    endpoints = args.listen or s.zenoh.listen or ["tcp/127.0.0.1:7447"]
+    endpoints = args.listen or s.zenoh.listen or [DEFAULT_ENDPOINT]
+    hint = "" if endpoints[0] == DEFAULT_ENDPOINT else f" --connect {endpoints[0].replace('0.0.0.0', '127.0.0.1')}"
     print(f"gatewayd demo {s.robot}: publishing on {s.prefix}/** at {', '.join(endpoints)}; "
-          f"try: gatewayd echo '{s.prefix}/joints'  (Ctrl-C to stop)", flush=True)
+          f"try: gatewayd echo '{s.prefix}/joints'{hint}  (Ctrl-C to stop)", flush=True)
     tty = sys.stdout.isatty()
     rc = 0
     try:
@@ -295,11 +351,11 @@ def cmd_demo(args) -> int:
                 print(f"\ngatewayd demo: the simulator exited ({sim.returncode})", flush=True)
                 rc = 1
                 break
-            line = status_line(rt.health())
             if tty:
-                print("\r\x1b[2K" + line[:os.get_terminal_size().columns - 1], end="", flush=True)
+                line = status_line(rt.health(), os.get_terminal_size().columns - 1)
+                print("\r\x1b[2K" + line, end="", flush=True)
             else:
-                print(line, flush=True)
+                print(status_line(rt.health()), flush=True)
     finally:
         if tty:
             print()
@@ -316,28 +372,63 @@ def cmd_demo(args) -> int:
     return rc
 
 
+def tool_session(args) -> tuple[Any, list[str]]:
+    """The Zenoh session of a tool that looks at daemons (echo, list, top, record, view): its own
+    ``--zenoh-config``, else a peer that connects to ``--connect`` (or ``--listen``) endpoints,
+    by default to a local daemon (tcp/127.0.0.1:7450) and a local router (tcp/127.0.0.1:7447).
+    Returns (session, the endpoints it connects to); a session that cannot open is one line on
+    stderr and exit 2."""
+    import json
+
+    from .settings import ZenohSettings
+    from .zenohio import SessionError, build_config, open_session
+    if getattr(args, "zenoh_config", None):
+        cfg = _tool_zenoh(args, ZenohSettings(), ".", "client")
+    else:
+        cfg = build_config(ZenohSettings(), listen=None, connect=args.connect or args.listen, role="client")
+    try:
+        endpoints = json.loads(cfg.get_json("connect/endpoints"))
+    except Exception:
+        endpoints = []
+    try:
+        return open_session(cfg), list(endpoints or [])
+    except SessionError as e:
+        print(f"gatewayd {args.cmd}: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def cmd_echo(args) -> int:
     import zenoh
 
     from . import codec
-    from .settings import ZenohSettings
-    from .zenohio import build_config, close_session
-    if getattr(args, "zenoh_config", None):
-        session = zenoh.open(_tool_zenoh(args, ZenohSettings(), ".", "client"))
-    else:
-        session = zenoh.open(build_config(ZenohSettings(), listen=None, connect=args.connect or
-                                          (args.listen or ["tcp/127.0.0.1:7447"]), role="client"))
+    from .zenohio import close_session
+    session, endpoints = tool_session(args)
+    if args.keyexpr.rstrip("/").endswith("/meta"):
+        try:
+            return _query_meta(session, args.keyexpr, endpoints, args.timeout or 3.0)
+        finally:
+            close_session(session)
     sub = session.declare_subscriber(args.keyexpr, zenoh.handlers.FifoChannel(4096))
     verifier = _SourceCheck(session)
     stop = _StopOn(args.duration)
     n = 0
     out = sys.stdout
+    t0 = time.monotonic()
+    told = False
     try:
         while args.count is None or n < args.count:
             sample = sub.try_recv()
             if sample is None:
                 if stop.wait(0.002):
                     break
+                waited = time.monotonic() - t0
+                if n == 0 and args.timeout is not None and waited >= args.timeout:
+                    break
+                if n == 0 and not told and args.timeout is None and waited >= 5.0:
+                    from .discover import nothing_came
+                    print(nothing_came(session, args.keyexpr, endpoints, waited) + "; still waiting "
+                          "(--timeout S to give up)", file=sys.stderr, flush=True)
+                    told = True
                 continue
             key = str(sample.key_expr)
             source = codec.provenance_of(sample.attachment)
@@ -352,12 +443,114 @@ def cmd_echo(args) -> int:
                                          "source": source}).decode() + "\n")
             out.flush()
             n += 1
+        if n == 0:
+            from .discover import nothing_came
+            print(nothing_came(session, args.keyexpr, endpoints, time.monotonic() - t0), file=sys.stderr)
+            return 1
     except BrokenPipeError:
         pass
     finally:
         sub.undeclare()
         close_session(session)
     return 0
+
+
+def _query_meta(session, keyexpr: str, endpoints: list[str], timeout: float) -> int:
+    """``echo <prefix>/meta``: meta is a queryable, not a stream — ask it and print the replies."""
+    from . import codec
+    n = 0
+    deadline = time.monotonic() + timeout
+    while n == 0 and time.monotonic() < deadline:   # asked again while routes come up
+        for reply in session.get(keyexpr, timeout=min(0.5, max(deadline - time.monotonic(), 0.05))):
+            if reply.ok is None:
+                continue
+            try:
+                body = codec.decode(reply.ok.encoding, reply.ok.payload.to_bytes())
+            except codec.DecodeError as e:
+                body = {"error": str(e)}
+            print(codec.encode_json({"key": str(reply.ok.key_expr), **body}).decode(), flush=True)
+            n += 1
+    if n == 0:
+        from .discover import nothing_came
+        print(nothing_came(session, keyexpr, endpoints, timeout).replace("nothing on", "no reply from"),
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_list(args) -> int:
+    from .discover import daemons, list_table
+    from .zenohio import close_session
+    from . import codec
+    session, endpoints = tool_session(args)
+    try:
+        time.sleep(min(0.3, args.timeout))          # let the connections come up
+        found = daemons(session, timeout=args.timeout)
+    finally:
+        close_session(session)
+    if not found:
+        print(f"gatewayd list: no gatewayd reachable at {', '.join(endpoints)} (--connect ENDPOINT)",
+              file=sys.stderr)
+        return 1
+    if args.json:
+        for d in found:
+            print(codec.encode_json({"prefix": d.prefix, "meta": d.meta}).decode())
+    else:
+        print("\n".join(list_table(found)))
+    return 0
+
+
+def cmd_top(args) -> int:
+    import zenoh
+
+    from . import codec
+    from .discover import Screen, prefixes, top_rows
+    from .zenohio import close_session
+    session, endpoints = tool_session(args)
+    stop = _StopOn(args.duration if args.duration is not None or not args.once else 6.0)
+    health: dict[str, tuple[dict, float]] = {}
+    subs: dict[str, Any] = {}
+    screen = Screen()
+    known: list[str] = list(args.prefix)
+    next_scan = 0.0
+    stable = bool(args.prefix)         # --once: the same daemons found twice in a row
+    time.sleep(0.3)                    # let the connections come up (as list does)
+    try:
+        while True:
+            now = time.monotonic()
+            if not args.prefix and now >= next_scan:
+                found = prefixes(session, timeout=1.0)
+                stable, known = found == known, found
+                next_scan = now + (1.0 if args.once else 3.0)
+            for p in known:
+                if p not in subs:
+                    subs[p] = session.declare_subscriber(f"{p}/health", zenoh.handlers.FifoChannel(16))
+            for p, sub in subs.items():
+                while (smp := sub.try_recv()) is not None:
+                    try:
+                        health[p] = (codec.decode(smp.encoding, smp.payload.to_bytes()), time.monotonic())
+                    except codec.DecodeError:
+                        pass
+            if args.once and stable and known and all(p in health for p in known):
+                print("\n".join(top_rows(health, known, time.monotonic())[2:]).rstrip())
+                return 0
+            if not args.once:
+                if known:
+                    screen.show(top_rows(health, known, time.monotonic()))
+                else:
+                    screen.show([f"gatewayd top: no gatewayd reachable at {', '.join(endpoints)} yet "
+                                 "(--connect ENDPOINT); looking again every 3 s"])
+            if stop.wait(1.0 if not args.once else 0.1):
+                break
+        if args.once:
+            print(f"gatewayd top: no health from {', '.join(known) or 'any gatewayd'} "
+                  f"(reachable at {', '.join(endpoints)}?)", file=sys.stderr)
+            return 1
+        return 0
+    finally:
+        for sub in subs.values():
+            sub.undeclare()
+        close_session(session)
 
 
 class _SourceCheck:
@@ -395,6 +588,44 @@ class _SourceCheck:
         if self.dropped == 1 or self.dropped % 100 == 0:
             print(f"gatewayd echo: {self.dropped} sample(s) not from the daemon dropped (last: {key} "
                   f"from {source or 'a publisher without provenance'})", file=sys.stderr, flush=True)
+
+
+def cmd_view(args) -> int:
+    """``gatewayd view``: gatewayd/view.py (docs/foxglove.md); its Zenoh session is the tools' one."""
+    from .view import run
+    if args.robot and args.prefix:
+        print("gatewayd view: give a robot name or --prefix, not both", file=sys.stderr)
+        return 2
+    return run(args, lambda: tool_session(args)[0], _StopOn(args.duration))
+
+
+COMMANDS["view"] = cmd_view
+
+
+def cmd_record(args) -> int:
+    """``gatewayd record``: gatewayd/record.py; its Zenoh session is the tools' one."""
+    import zenoh
+
+    from .record import record
+    from .zenohio import close_session
+    if not args.out.lower().endswith(".mcap"):
+        print(f"gatewayd record: {args.out}: the output is an MCAP file (OUT.mcap)", file=sys.stderr)
+        return 2
+    for k in args.keyexpr:
+        try:
+            zenoh.KeyExpr(k)
+        except Exception:
+            print(f"gatewayd record: {k!r} is not a Zenoh key expression", file=sys.stderr)
+            return 2
+    stop = _StopOn(args.duration)
+    session, _ = tool_session(args)
+    try:
+        return record(session, args.out, args.keyexpr, stop, native=args.native)
+    finally:
+        close_session(session)
+
+
+COMMANDS["record"] = cmd_record
 
 
 def cmd_replay(args) -> int:

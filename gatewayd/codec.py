@@ -58,6 +58,7 @@ __all__ = [
     "wrench_stamped_cdr", "decode_wrench_stamped_cdr", "rmw_zenoh_attachment",
     "PROVENANCE_MAGIC", "provenance_attachment", "provenance_of", "zid_hex",
     "decode_rmw_zenoh_attachment", "rmw_zenoh_key",
+    "JOINT_STATE_TYPE_HASH", "JOINT_STATE_DDS_TYPE", "JointStateCdr", "decode_joint_state_cdr",
 ]
 
 VERSION = 1
@@ -767,6 +768,120 @@ def decode_wrench_stamped_cdr(payload) -> dict:
             "torque": list(v[3:6])}
 
 
+# sensor_msgs/msg/JointState (REP-2011 hash of its type description: test_ros2_hashes.py
+# recomputes it from the .msg definitions)
+JOINT_STATE_TYPE_HASH = (
+    "RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e")
+JOINT_STATE_DDS_TYPE = "sensor_msgs::msg::dds_::JointState_"
+
+
+def _cdr_string(s: str, at: int) -> tuple[bytes, int]:
+    """A CDR string (u32 length with the NUL, bytes, NUL) starting at body offset ``at``,
+    with the padding before its length; returns ``(bytes, offset after it)``."""
+    b = str(s).encode("utf-8")
+    if b"\x00" in b:
+        raise ValueError(f"{s!r}: a CDR string must not contain NUL")
+    pad = (-at) % 4
+    out = b"\x00" * pad + struct.pack("<I", len(b) + 1) + b + b"\x00"
+    return out, at + len(out)
+
+
+class JointStateCdr:
+    """``sensor_msgs/msg/JointState`` as little-endian CDR with its encapsulation header, for a
+    fixed set of joint names: ``header`` (stamp, frame_id), ``name``, then ``position``,
+    ``velocity``, ``effort`` (one f64 per joint each). Everything but the stamp and the
+    values is laid out once here; :meth:`encode` is one ``Struct.pack``. Alignment counts from
+    the end of the 4-byte header, as in :func:`wrench_stamped_cdr`."""
+
+    def __init__(self, names: Iterable[str], frame_id: str = ""):
+        self.names = [str(s) for s in names]
+        self.n = n = len(self.names)
+        # after the stamp (8 bytes): header.frame_id, then name (count and strings)
+        mid, at = _cdr_string(frame_id, 8)
+        pad = (-at) % 4
+        mid += b"\x00" * pad + struct.pack("<I", n)
+        at += pad + 4
+        for s in self.names:
+            b, at = _cdr_string(s, at)
+            mid += b
+        self._mid = mid
+        fmt = ["<4siI", f"{len(mid)}s"]
+        for _ in range(3):                            # position, velocity, effort
+            pad = (-at) % 4
+            fmt.append(f"{pad}xI")
+            at += pad + 4
+            if n:                                     # (no padding before an empty sequence)
+                pad = (-at) % 8
+                fmt.append(f"{pad}x{n}d")
+                at += pad + 8 * n
+        self._st = struct.Struct("".join(fmt))
+        self.size = self._st.size
+        assert self.size == 4 + at
+
+    def encode(self, t: float, position, velocity, effort=None) -> bytes:
+        """One JointState sample at ``t`` (s since epoch); ``effort=None`` is sent as NaN."""
+        sec, nsec = divmod(_t_ns(t), 1_000_000_000)
+        if not -2**31 <= sec < 2**31:
+            raise ValueError(f"t = {t!r} does not fit builtin_interfaces/Time (int32 seconds)")
+        n = self.n
+        return _pack(self._st, "JointState", _CDR_LE, sec, nsec, self._mid,
+                     n, *_vec(position, n, "position"), n, *_vec(velocity, n, "velocity"),
+                     n, *_vec_or_nan(effort, n, "effort"))
+
+
+def decode_joint_state_cdr(payload) -> dict:
+    """Inverse of :meth:`JointStateCdr.encode`: ``{"t", "frame", "name", "position",
+    "velocity", "effort"}`` (any JointState in little-endian CDR)."""
+    b = bytes(_as_buffer(payload))
+    what = "JointState CDR"
+    if len(b) < 16 or b[0:2] != b"\x00\x01":
+        raise DecodeError(f"{what}: not CDR_LE or shorter than 16 bytes")
+    body = memoryview(b)[4:]
+    at = 0
+
+    def u32() -> int:
+        nonlocal at
+        at += (-at) % 4
+        if at + 4 > len(body):
+            raise DecodeError(f"{what}: truncated at body offset {at}")
+        v = struct.unpack_from("<I", body, at)[0]
+        at += 4
+        return v
+
+    def string() -> str:
+        nonlocal at
+        n = u32()
+        if n < 1 or at + n > len(body) or body[at + n - 1] != 0:
+            raise DecodeError(f"{what}: bad string at body offset {at}")
+        try:
+            s = bytes(body[at:at + n - 1]).decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise DecodeError(f"{what}: string is not UTF-8: {e}") from None
+        at += n
+        return s
+
+    def doubles() -> list[float]:
+        nonlocal at
+        n = u32()
+        if n:
+            at += (-at) % 8
+        if at + 8 * n > len(body):
+            raise DecodeError(f"{what}: truncated sequence at body offset {at}")
+        v = list(struct.unpack_from(f"<{n}d", body, at))
+        at += 8 * n
+        return v
+
+    sec, nsec = struct.unpack_from("<iI", body, 0)
+    at = 8
+    frame = string()
+    names = [string() for _ in range(u32())]
+    out = {"t": (sec * 1_000_000_000 + nsec) / _NS, "frame": frame, "name": names,
+           "position": doubles(), "velocity": doubles(), "effort": doubles()}
+    if at != len(body):
+        raise DecodeError(f"{what}: {len(body) - at} bytes after the message")
+    return out
+
+
 def rmw_zenoh_attachment(seq: int, t: float, gid: bytes) -> bytes:
     """rmw_zenoh sample attachment (33 bytes): i64 LE sequence number, i64 LE source time (ns
     since epoch), u8 16, 16-byte publisher GID. Samples without it are dropped by rmw_zenoh."""
@@ -818,16 +933,20 @@ def zid_hex(zid: bytes) -> str:
     return format(int.from_bytes(bytes(zid), "little"), "x")
 
 
-def rmw_zenoh_key(domain_id: int, topic: str, type_hash: str = WRENCH_STAMPED_TYPE_HASH) -> str:
-    """rmw_zenoh data key of a WrenchStamped topic: ``<domain>/<topic without leading/trailing
-    '/'>/geometry_msgs::msg::dds_::WrenchStamped_/<hash>`` (pass ``TYPE_HASH_NOT_SUPPORTED`` for ROS 2 Humble)."""
+def rmw_zenoh_key(domain_id: int, topic: str, type_hash: str = WRENCH_STAMPED_TYPE_HASH,
+                  dds_type: str = WRENCH_STAMPED_DDS_TYPE) -> str:
+    """rmw_zenoh data key of a topic: ``<domain>/<topic without leading/trailing
+    '/'>/<dds type>/<hash>``, by default of a WrenchStamped topic
+    (``geometry_msgs::msg::dds_::WrenchStamped_``; ``JOINT_STATE_DDS_TYPE`` with
+    ``JOINT_STATE_TYPE_HASH`` for a JointState one). Pass ``TYPE_HASH_NOT_SUPPORTED`` for ROS 2
+    Humble."""
     domain = int(domain_id)
     if domain < 0:
         raise ValueError(f"domain_id must be >= 0, got {domain_id!r}")
     name = str(topic).strip("/")
     if not name or "//" in name:
         raise ValueError(f"invalid ROS topic {topic!r}")
-    return f"{domain}/{name}/{WRENCH_STAMPED_DDS_TYPE}/{type_hash}"
+    return f"{domain}/{name}/{dds_type}/{type_hash}"
 
 
 _CODECS: dict[str, Any] = {"joints": JointsCodec, "pressures": PressuresCodec, "peaks": PeaksCodec,

@@ -17,9 +17,44 @@ from .canio import as_message
 from .notify import Notifier, Watchdog, watchdog_interval
 from .runtime import Runtime
 from .settings import Settings, apply_bus_overrides, load_settings
+from .status import status_line
 from .yamlconf import ConfigError
 
 log = logging.getLogger("gatewayd")
+
+
+#: CAN-log formats ``run --record`` writes (python-can's writers that its readers read back, so
+#: that ``replay`` takes them), each also gzip-compressed (``.log.gz``)
+CAN_LOG_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".trc")
+
+
+def record_problem(path: str, settings: Settings) -> str | None:
+    """Why ``run --record PATH`` cannot record this config (one line), or None.
+
+    ``.mcap`` takes every source kind's input; a CAN log only CAN frames, so a config with
+    serial or interrogator sources must record to MCAP; any other suffix is refused."""
+    from .drivers.base import Driver
+    from .mcaplog import is_mcap
+    if is_mcap(path):
+        return None
+    low = str(path).lower()
+    base = low[:-3] if low.endswith(".gz") else low
+    if not base.endswith(CAN_LOG_SUFFIXES):
+        return (f"--record {path}: unsupported format; use .mcap (every input) or a CAN log "
+                f"({', '.join(CAN_LOG_SUFFIXES)}, optionally .gz)")
+    other = [f"{s.name} ({s.driver})" for s in settings.sources if Driver.bus_of(s.params) is None]
+    if other:
+        return (f"--record {path}: a CAN log holds CAN frames only, and this config also reads "
+                f"{', '.join(other)}: record to a .mcap file")
+    return None
+
+
+def open_recorder(path: str, settings: Settings, config_path: str) -> Any:
+    """The recorder of ``run --record PATH``: MCAP (every input) or a python-can CAN log."""
+    from .mcaplog import RawRecorder, is_mcap, recording_meta
+    if is_mcap(path):
+        return RawRecorder(path, meta=recording_meta(settings, config_path))
+    return Recorder(path)
 
 
 class Recorder:
@@ -41,22 +76,14 @@ class Recorder:
                 break
             self._writer.on_message_received(as_message(msg))
 
+    def attach(self, rt: Runtime) -> None:
+        for b in rt.buses.values():
+            b.tap = self
+
     def close(self) -> None:
         self._q.put(None)
         self._t.join(timeout=2.0)
         self._writer.stop()
-
-
-def status_line(h: dict[str, Any]) -> str:
-    parts = [h["state"]]
-    for name, s in h["sources"].items():
-        parts.append(f"{name} {s['state']} {s.get('rate_hz', 0):.0f} Hz")
-    c = h["cycle"]
-    parts.append(f"cycle {c['rate_hz']:.0f} Hz missed {c['missed']}")
-    for name, e in h["estimators"].items():
-        if e.get("force_norm") is not None:
-            parts.append(f"{name} |F| {e['force_norm']:.1f} N P_C {e['p_contact']:.2f}")
-    return ", ".join(parts)
 
 
 class Daemon:
@@ -72,18 +99,17 @@ class Daemon:
         self._reload = threading.Event()
         self.session = None
         self.runtime: Runtime | None = None
-        self.recorder: Recorder | None = None
+        self.recorder: Any = None            # Recorder (CAN log) or mcaplog.RawRecorder
 
     def _load(self) -> Settings:
         return apply_bus_overrides(load_settings(self.path), self.bus_overrides)
 
     # -- session ---------------------------------------------------------------------------
     def _open_session(self, s: Settings):
-        import zenoh
-        from .zenohio import build_config, lease_s
+        from .zenohio import build_config, lease_s, open_session
         cfg = build_config(s.zenoh, listen=self.listen, connect=self.connect, config_dir=s.config_dir)
         self._lease_s = lease_s(cfg)
-        return zenoh.open(cfg)
+        return open_session(cfg)
 
     def _prefix_free(self, s: Settings) -> bool:
         """No other daemon publishes under this prefix (two would interleave their streams).
@@ -111,8 +137,7 @@ class Daemon:
         rt.on_ready = self._on_ready
         rt.on_health = lambda h: self.notifier.status(status_line(h))
         if self.recorder is not None:
-            for b in rt.buses.values():
-                b.tap = self.recorder
+            self.recorder.attach(rt)
         return rt
 
     def _on_ready(self) -> None:
@@ -126,24 +151,40 @@ class Daemon:
         except ConfigError as e:
             print(str(e), flush=True)
             return 2
-        _apply_runtime_settings(settings)
         if self.record:
-            self.recorder = Recorder(self.record)
+            problem = record_problem(self.record, settings)
+            if problem is not None:
+                print(problem, flush=True)
+                return 2
+        _apply_runtime_settings(settings)
         try:
             self.session = self._open_session(settings)
         except ValueError as e:                    # e.g. an endpoint the JSON5 profile forbids
             print(f"{self.path}: {e}", flush=True)
             return 2
+        except RuntimeError as e:                  # zenohio.SessionError: e.g. the port is taken
+            print(f"gatewayd: {e}", flush=True)
+            return 1
         if not self._prefix_free(settings):
             from .zenohio import close_session
             close_session(self.session)
             return 2
+        if self.record:
+            try:
+                self.recorder = open_recorder(self.record, settings, self.path)
+            except OSError as e:
+                print(f"--record {self.record}: {e.strerror or e}", flush=True)
+                from .zenohio import close_session
+                close_session(self.session)
+                return 2
         try:
             self.runtime = self._make_runtime(settings, self.session)
-        except ConfigError as e:                   # a plugin could not be built: FILE:LINE
-            print(str(e), flush=True)
-            return 2
         except Exception as e:
+            if self.recorder is not None:
+                self.recorder.close()
+            if isinstance(e, ConfigError):         # a plugin could not be built: FILE:LINE
+                print(str(e), flush=True)
+                return 2
             log.error("%s: cannot start: %s", self.path, e)
             return 1
         self.runtime.start()

@@ -9,6 +9,8 @@ log time); neither writes anything the cycle reads.
 from __future__ import annotations
 
 import math
+import os
+import socket
 from typing import Any
 
 import numpy as np
@@ -37,6 +39,7 @@ class HealthReporter:
         self.rt = rt                                  # the Runtime it reports on
         self._src_rates = [_Rate() for _ in rt.drivers]
         self._cycle_rate = _Rate()
+        self.last: dict[str, Any] | None = None       # the last health record (meta's rates)
 
     def health(self, now: float) -> dict[str, Any]:
         """The ``<prefix>/health`` record at ``now`` (docs/topics.md)."""
@@ -73,11 +76,12 @@ class HealthReporter:
             est_state = "ok" if st["steps"] and not st["errors"] else ("error" if st["errors"] else "degraded")
             ests[e.name] = {"state": est_state, **st, **self._output_summary(e.name)}
             worst = worse(worst, est_state)
-        return {"t": now, "state": worst, "uptime_s": now - rt.started_at,
+        self.last = {"t": now, "state": worst, "uptime_s": now - rt.started_at,
                 "cycle": {"rate_hz": round(self._cycle_rate.update(rt.trigger.cycles, now), 2),
                           "cycles": rt.trigger.cycles, "missed": rt.trigger.missed,
                           "idle": rt.trigger.idle, "errors": rt.cycle_errors},
                 "sources": sources, "estimators": ests}
+        return self.last
 
     def _output_summary(self, name: str) -> dict[str, Any]:
         rt = self.rt
@@ -88,6 +92,14 @@ class HealthReporter:
         return {"p_contact": float(out.contact.p_contact), "contact": bool(out.contact.contact),
                 "force_norm": float(np.linalg.norm(out.wrench.force))}
 
+    def _rates(self) -> dict[str, Any] | None:
+        """Measured rates and state from the last health record (None before the first)."""
+        h = self.last
+        if h is None:
+            return None
+        return {"state": h["state"], "uptime_s": round(h["uptime_s"], 1), "cycle_hz": h["cycle"]["rate_hz"],
+                "sources_hz": {n: v.get("rate_hz") for n, v in h["sources"].items()}}
+
     def meta(self) -> dict[str, Any]:
         """The ``<prefix>/meta`` reply (docs/topics.md)."""
         rt = self.rt
@@ -95,6 +107,7 @@ class HealthReporter:
         groups = {g.name: {"names": g.names, "fields": list(g.fields)} for g in rt.state.groups.values()}
         return {
             "version": __version__, "robot": s.robot, "prefix": rt.prefix, "zid": rt.publisher.zid,
+            "host": socket.gethostname(), "pid": os.getpid(), "config": str(s.path),
             "description": s.description,
             "cycle": {"rate_hz": s.cycle.rate_hz, "deadline_ms": s.cycle.deadline_s * 1e3,
                       "inputs": rt.cycle_input_names},
@@ -105,6 +118,7 @@ class HealthReporter:
                            for e, st in zip(rt.estimators, s.estimators)],
             "signals": groups,
             "streams": {f"{rt.prefix}/{k}": v for k, v in rt.encodings.items()},
+            "rates": self._rates(),
             "units": {"q": "rad", "dq": "rad/s", "tau": "N·m (joint)", "current": "A (motor)",
                       "force": "N", "torque": "N·m", "p": "Pa", "peaks": "nm", "t": "s since epoch"},
         }

@@ -4,17 +4,20 @@ Built from what the config publishes (the state groups with a wire format, the d
 estimators' declared streams, wrench/contact per estimator, health), it owns the codecs and
 encodings of those streams (SPEC §4, gatewayd/codec.py), one sequence counter per stream, the
 Zenoh publishers with the daemon's provenance attachment, an optional sink that sees every
-payload (replay's ``--out``), and the ROS 2 mirror of the wrenches (rmw_zenoh keys and
-attachment, with one GID and sequence per topic). The runtime's cycle calls :meth:`put` and
-:meth:`next_seq` directly (bound once); everything else publishes through :meth:`publish`.
+payload (replay's ``--out``), and the ROS 2 mirror (``publish.ros2``): each wrench as
+``geometry_msgs/msg/WrenchStamped`` and the joints as ``sensor_msgs/msg/JointState``, on rmw_zenoh
+keys with rmw_zenoh's attachment, one publisher entity (GID, sequence from 1) per topic, and the
+``@ros2_lv`` graph tokens of one node and its publishers (gatewayd/ros2graph.py) so that graph
+tools see them. The runtime's cycle calls :meth:`put` and :meth:`next_seq` directly (bound once);
+everything else publishes through :meth:`publish`. The JointState mirror rides on the joints
+stream's encoder (wrapped in :meth:`add`, only when enabled): the runtime needs no hook of its own.
 """
 from __future__ import annotations
 
 import logging
-import os
 from typing import Any, Callable
 
-from . import codec
+from . import codec, ros2graph
 from .errors import ConfigError
 from .settings import Settings
 
@@ -33,9 +36,14 @@ class Publisher:
         self.zid: str | None = None            # the session's Zenoh id (meta, provenance)
         self._attachment: bytes | None = None
         self.ros2 = settings.publish.ros2
-        self._ros2_pubs: dict[str, Any] = {}
+        self.participant: ros2graph.Participant | None = None    # the graph tokens, once open
+        self._ros2_pubs: dict[str, Any] = {}       # estimator → its WrenchStamped publisher
         self._ros2_seq: dict[str, int] = {}
         self._ros2_gid: dict[str, bytes] = {}
+        self._js: codec.JointStateCdr | None = None          # the JointState layout, if mirrored
+        self._js_pub: Any = None
+        self._js_seq = 0
+        self._js_gid = b""
 
     # -- building ------------------------------------------------------------------------------
     def add(self, name: str, c: Any, kind: str | None = None) -> None:
@@ -43,6 +51,10 @@ class Publisher:
         enc = self.settings.encoding_of(kind or name)
         self.codecs[name] = c.binary if enc == "binary" else c.json
         self.encodings[name] = c.encoding if enc == "binary" else codec.JSON_ENCODING
+        if name == "joints" and self.ros2.enabled and self.ros2.joints:
+            names = c.names if c.names is not None else [f"joint_{i + 1}" for i in range(c.n)]
+            self._js = codec.JointStateCdr(names)
+            self.codecs[name] = self._mirroring_joints(self.codecs[name])
 
     def finish(self) -> None:
         """All streams added: check ``publish.encodings`` against them, add health."""
@@ -67,13 +79,40 @@ class Publisher:
         for name, enc in self.encodings.items():
             self.streams.declare(name, enc, realtime=name != "health")
         if self.ros2.enabled:
-            for e in wrench_estimators:
-                self._ros2_pubs[e] = self.streams.raw_publisher(self.ros2_key(e), "application/cdr")
-                self._ros2_seq[e] = 0
-                self._ros2_gid[e] = os.urandom(16)     # one rmw_zenoh publisher GID per topic
+            self._open_ros2(session, wrench_estimators)
+
+    def _open_ros2(self, session: Any, wrench_estimators: list[str]) -> None:
+        """One ROS 2 node with a publisher per mirrored topic: data publishers, then the graph
+        tokens (node, publishers), declared once."""
+        r, robot = self.ros2, self.settings.robot
+        part = ros2graph.Participant(r.domain_id, str(session.zid()), r.node_namespace(robot),
+                                     r.node_name, r.enclave)
+        qos = ros2graph.QoS(depth=r.depth)
+
+        def endpoint(relative: str, dds_type: str, type_hash: str) -> ros2graph.Endpoint:
+            h = codec.TYPE_HASH_NOT_SUPPORTED if r.humble else type_hash
+            topic = r.topic(robot, relative)
+            return part.add_publisher(ros2graph.TopicInfo(topic, dds_type, h, qos),
+                                      codec.rmw_zenoh_key(r.domain_id, topic, h, dds_type))
+        for e in wrench_estimators:
+            ep = endpoint(f"wrench/{e}", codec.WRENCH_STAMPED_DDS_TYPE,
+                          codec.WRENCH_STAMPED_TYPE_HASH)
+            self._ros2_pubs[e] = self.streams.raw_publisher(ep.data_key, "application/cdr")
+            self._ros2_seq[e] = 0
+            self._ros2_gid[e] = ep.gid       # rmw_zenoh's GID of this publisher (its token's hash)
+        if self._js is not None:
+            ep = endpoint("joint_states", codec.JOINT_STATE_DDS_TYPE, codec.JOINT_STATE_TYPE_HASH)
+            self._js_seq, self._js_gid = 0, ep.gid
+            self._js_pub = self.streams.raw_publisher(ep.data_key, "application/cdr")
+        part.declare(session)
+        self.participant = part
 
     def close(self) -> None:
+        if self.participant is not None:     # leave the ROS graph before the data publishers go
+            self.participant.undeclare()
+            self.participant = None
         self._ros2_pubs.clear()              # (declared through streams: closed with them)
+        self._js_pub = None
         if self.streams is not None:
             self.streams.close()
 
@@ -103,9 +142,16 @@ class Publisher:
     def ros2_key(self, estimator: str) -> str:
         """rmw_zenoh key of an estimator's WrenchStamped mirror (docs/topics.md)."""
         r = self.ros2
-        topic = f"{r.topic_prefix or self.settings.robot}/wrench/{estimator}"
+        topic = r.topic(self.settings.robot, f"wrench/{estimator}")
         return codec.rmw_zenoh_key(r.domain_id, topic, codec.TYPE_HASH_NOT_SUPPORTED if r.humble
                                    else codec.WRENCH_STAMPED_TYPE_HASH)
+
+    def ros2_joint_states_key(self) -> str:
+        """rmw_zenoh key of the JointState mirror of the joints stream."""
+        r = self.ros2
+        return codec.rmw_zenoh_key(r.domain_id, r.topic(self.settings.robot, "joint_states"),
+                                   codec.TYPE_HASH_NOT_SUPPORTED if r.humble
+                                   else codec.JOINT_STATE_TYPE_HASH, codec.JOINT_STATE_DDS_TYPE)
 
     def mirror_ros2(self, name: str, w: Any) -> None:
         """The wrench as geometry_msgs/msg/WrenchStamped CDR, with the rmw_zenoh attachment."""
@@ -117,3 +163,25 @@ class Publisher:
                                       attachment=codec.rmw_zenoh_attachment(seq, w.t, self._ros2_gid[name]))
         except Exception as e:
             log.debug("ros2 mirror: %s", e)
+
+    def _mirroring_joints(self, encode: Callable[..., bytes]) -> Callable[..., bytes]:
+        """The joints stream's encoder, which also puts each valid sample as JointState (position
+        q, velocity dq, effort tau; NaN where not measured) once the mirror is open. Called by
+        the cycle like any encoder, so the ROS sample goes out just before the gatewayd one."""
+        js = self._js
+        assert js is not None
+
+        def encode_and_mirror(*, seq: int, t: float, q, dq, tau=None, current=None,
+                              valid: bool = True, valid_mask: int | None = None) -> bytes:
+            payload = encode(seq=seq, t=t, q=q, dq=dq, tau=tau, current=current, valid=valid,
+                             valid_mask=valid_mask)
+            pub = self._js_pub
+            if pub is not None and valid:    # ROS messages carry no validity: valid ones only
+                self._js_seq = seq_ = self._js_seq + 1
+                try:
+                    pub.put(js.encode(t, q, dq, tau),
+                            attachment=codec.rmw_zenoh_attachment(seq_, t, self._js_gid))
+                except Exception as e:
+                    log.debug("ros2 joint_states mirror: %s", e)
+            return payload
+        return encode_and_mirror

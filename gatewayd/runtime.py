@@ -140,6 +140,7 @@ class Runtime:
         self._weights = np.array([1 << i for i in range(64)], dtype=np.uint64)
         self.meta_server = None
         self.token = None
+        self.tokens: list[Any] = []                   # <prefix>/alive and the discovery token
         self.cycle_errors = 0
         self.last_cycle_t = -math.inf
         self._plan_cycle()
@@ -154,7 +155,10 @@ class Runtime:
             self.publisher.open(self.session, [e.name for e in self.estimators])
             self.meta_server = MetaServer(self.session, f"{self.prefix}/meta",
                                           lambda: codec.encode_json(self.meta()))
-            self.token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
+            from .zenohio import discovery_key
+            lv = self.session.liveliness()
+            self.token = lv.declare_token(f"{self.prefix}/alive")
+            self.tokens = [self.token, lv.declare_token(discovery_key(self.prefix))]
         if self.live:
             for b in self.buses.values():
                 try:
@@ -214,9 +218,9 @@ class Runtime:
             t.join(timeout=1.0)
         if self.meta_server is not None:
             self.meta_server.close()
-        if self.token is not None:
+        for tok in self.tokens:
             try:
-                self.token.undeclare()
+                tok.undeclare()
             except Exception:
                 pass
         self.publisher.close()

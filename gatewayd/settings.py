@@ -38,19 +38,61 @@ class BusConfig(_Strict):
 
 class ZenohSettings(_Strict):
     mode: Literal["peer", "client", "router"] = "peer"
-    listen: list[str] | None = Field(None, description="default tcp/127.0.0.1:7447, or the "
+    listen: list[str] | None = Field(None, description="default tcp/127.0.0.1:7450, or the "
                                                        "config_file's endpoints")
-    connect: list[str] | None = Field(None, description="default none, or the config_file's")
+    connect: list[str] | None = Field(None, description="default tcp/127.0.0.1:7447 (a local router, "
+                                                        "best effort), or the config_file's; [] for none")
     multicast_scouting: bool = False
     config_file: str | None = Field(None, description="Zenoh JSON5 file (TLS, auth, access control); "
                                                       "the keys above override it")
 
 
 class Ros2Mirror(_Strict):
+    """``publish.ros2``: the rmw_zenoh mirror (gatewayd/publisher.py, gatewayd/ros2graph.py).
+    Names follow the ROS 2 rules (rmw's validators, gatewayd.ros2graph), checked here and, for
+    the topics built from the robot and estimator names, in :func:`_cross_check`."""
     enabled: bool = False
     domain_id: int = Field(0, ge=0, le=232)
-    topic_prefix: str | None = Field(None, description="default: <robot>")
+    namespace: str | None = Field(None, description="ROS namespace of gatewayd's node "
+                                                    "(default /<robot>)")
+    node_name: str = Field("gatewayd", description="ROS node name")
+    enclave: str = Field("/", description="SROS 2 enclave of the node (as rcl's default)")
+    topic_prefix: str | None = Field(None, description="topics are <topic_prefix>/wrench/<name> "
+                                                       "and <topic_prefix>/joint_states "
+                                                       "(default: the namespace)")
+    joints: bool = Field(True, description="mirror the joints stream as sensor_msgs/msg/JointState")
+    depth: int = Field(10, ge=1, le=10000, description="KEEP_LAST depth announced in the "
+                                                      "publisher tokens (QoS reliable, volatile)")
     humble: bool = Field(False, description="key uses TypeHashNotSupported (rmw_zenoh on Humble)")
+
+    @model_validator(mode="after")
+    def _ros_names(self) -> "Ros2Mirror":
+        from .ros2graph import namespace_problem, node_name_problem
+        from .yamlconf import LocatedError
+        if self.namespace is not None and (p := namespace_problem(self.namespace)):
+            raise LocatedError(("namespace",), f"namespace {self.namespace!r} is not a valid "
+                                               f"ROS 2 namespace: it {p}")
+        if p := node_name_problem(self.node_name):
+            raise LocatedError(("node_name",), f"node_name {self.node_name!r} is not a valid "
+                                               f"ROS 2 node name: it {p}")
+        if p := namespace_problem(self.enclave):
+            raise LocatedError(("enclave",), f"enclave {self.enclave!r} is not a valid ROS 2 "
+                                             f"enclave name: it {p}")
+        if self.topic_prefix is not None:
+            fq = "/" + self.topic_prefix.strip("/")
+            if p := namespace_problem(fq):
+                raise LocatedError(("topic_prefix",), f"topic_prefix {self.topic_prefix!r} is "
+                                                      f"not a valid ROS 2 name prefix: {fq!r} {p}")
+        return self
+
+    def node_namespace(self, robot: str) -> str:
+        return self.namespace if self.namespace is not None else f"/{robot}"
+
+    def topic(self, robot: str, relative: str) -> str:
+        """The fully qualified ROS topic ``<topic_prefix or namespace>/<relative>``."""
+        base = self.topic_prefix if self.topic_prefix is not None else self.node_namespace(robot)
+        base = base.strip("/")
+        return f"/{base}/{relative}" if base else f"/{relative}"
 
 
 class PublishSettings(_Strict):
@@ -268,9 +310,37 @@ def _cross_check(s: Settings, lines: LineMap, path: str) -> list[str]:
     if s.cycle.sync_bus is not None and s.cycle.sync_bus not in s.buses:
         problems.append(format_problem(path, lines.line_for(("cycle", "sync_bus")),
                                        f"cycle.sync_bus: no bus named {s.cycle.sync_bus!r}"))
+    problems += _ros2_names(s, lines, path)
     if s.cycle.deadline_ms is not None and s.cycle.deadline_s >= 2 * s.cycle.period_s:
         problems.append(format_problem(path, lines.line_for(("cycle", "deadline_ms")),
                                        "cycle.deadline_ms must be shorter than two cycle periods"))
+    return problems
+
+
+def _ros2_names(s: Settings, lines: LineMap, path: str) -> list[str]:
+    """With ``publish.ros2`` on, the node namespace and the mirrored topics built from the
+    robot and estimator names must be valid ROS 2 names (a '-' is not)."""
+    from .ros2graph import namespace_problem, topic_name_problem
+    r = s.publish.ros2
+    if not r.enabled:
+        return []
+    problems = []
+    if r.namespace is None and (p := namespace_problem(r.node_namespace(s.robot))):
+        problems.append(format_problem(path, lines.line_for(("robot",)),
+                                       f"publish.ros2: the default namespace "
+                                       f"{r.node_namespace(s.robot)!r} (from robot) is not a "
+                                       f"valid ROS 2 namespace: it {p}; set "
+                                       f"publish.ros2.namespace"))
+        return problems
+    topics = [(("estimators", i, "name"), r.topic(s.robot, f"wrench/{e.name}"))
+              for i, e in enumerate(s.estimators)]
+    if r.joints:
+        topics.append((("publish", "ros2", "joints"), r.topic(s.robot, "joint_states")))
+    for loc, topic in topics:
+        if p := topic_name_problem(topic):
+            problems.append(format_problem(path, lines.line_for(loc),
+                                           f"publish.ros2: topic {topic!r} is not a valid ROS 2 "
+                                           f"topic name: it {p}"))
     return problems
 
 

@@ -1,8 +1,12 @@
 """Zenoh session set-up and publishing (eclipse-zenoh 1.x).
 
-Defaults (SPEC §4): peer mode, listen on tcp/127.0.0.1:7447, multicast scouting off. A Zenoh
-JSON5 file named in the config is the base (TLS, user/password, access control); the config's
-keys and the command line's ``--listen/--connect`` override it. Sessions are opened after any
+Defaults (SPEC §4): peer mode, listen on ``DEFAULT_ENDPOINT`` (tcp/127.0.0.1:7450 — not 7447,
+which a Zenoh router or ``rmw_zenohd`` owns on the same host), connect to ``LOCAL_ROUTER``
+(tcp/127.0.0.1:7447) so that a local router, when one runs, reaches the daemon and the daemon
+the rest of the system through it (non-fatal and retried in the background when none runs),
+multicast scouting off. A Zenoh JSON5 file named in the config is the base (TLS,
+user/password, access control); the config's keys and the command line's ``--listen/--connect``
+override it. Sessions are opened after any
 fork and closed with undeclared subscribers; nothing here calls Zenoh from a Zenoh callback.
 """
 from __future__ import annotations
@@ -20,7 +24,41 @@ from .settings import ZenohSettings
 
 log = logging.getLogger("gatewayd.zenoh")
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7450"    # the daemon's listen default
+LOCAL_ROUTER = "tcp/127.0.0.1:7447"        # a Zenoh router / rmw_zenohd on this host, when one runs
+DISCOVERY = "@gatewayd"                    # liveliness tokens @gatewayd/<prefix>: `gatewayd list`
+
+
+def discovery_key(prefix: str) -> str:
+    """The daemon's discovery token, outside its prefix: a fleet's daemons under any prefixes are
+    found with one liveliness query on ``@gatewayd/**`` (a verbatim chunk: ``**`` subscribers of
+    the data do not match it)."""
+    return f"{DISCOVERY}/{prefix}"
+
+
+def open_session(cfg: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open`` with a one-line error (``SessionError``) for the usual causes — a listen
+    port that is taken, an endpoint that does not parse — instead of Zenoh's multi-line report."""
+    try:
+        return zenoh.open(cfg)
+    except Exception as e:           # zenoh.ZError: the Rust error chain as text
+        raise SessionError(_session_problem(cfg, str(e))) from None
+
+
+class SessionError(RuntimeError):
+    """A Zenoh session could not be opened; the message is one line, for the user."""
+
+
+def _session_problem(cfg: zenoh.Config, text: str) -> str:
+    low = text.lower()
+    listen = ", ".join(_endpoints(cfg, "listen")) or "(none)"
+    if "address already in use" in low or "addrinuse" in low or "os error 98" in low:
+        return (f"cannot listen on {listen}: the port is taken (another gatewayd, a Zenoh router or "
+                f"rmw_zenohd?); choose another with --listen tcp/127.0.0.1:PORT or zenoh.listen")
+    if "cannot assign requested address" in low or "os error 99" in low:
+        return f"cannot listen on {listen}: no such local address"
+    first = next((ln.strip() for ln in text.splitlines() if ln.strip()), text)
+    return f"cannot open the Zenoh session (listen {listen}): {first[:200]}"
 
 
 def build_config(zs: ZenohSettings | None = None, *, listen: list[str] | None = None,
@@ -48,10 +86,16 @@ def build_config(zs: ZenohSettings | None = None, *, listen: list[str] | None = 
     if role == "daemon":
         lst = daemon_listen
         con = connect if connect is not None else zs.connect
-        if con is None:
-            con = _endpoints(cfg, "connect") if zs.config_file else []
+        if con is None and zs.config_file:
+            con = _endpoints(cfg, "connect")
+        elif con is None:
+            # the local router is optional: do not wait for it at open (it is retried in the
+            # background and joins when it starts)
+            con = [LOCAL_ROUTER]
+            cfg.insert_json5("open/return_conditions/connect_scouted", "false")
     else:
-        con = connect if connect is not None else list(daemon_listen) + list(zs.connect or [])
+        extra = zs.connect if zs.connect is not None else ([] if zs.config_file else [LOCAL_ROUTER])
+        con = connect if connect is not None else list(daemon_listen) + [e for e in extra if e not in daemon_listen]
         # the simulator listens on an ephemeral loopback port (gossip lets subscribers reach its
         # truth streams directly); not under a JSON5 profile, whose links may be TLS only
         lst = ["tcp/127.0.0.1:0"] if role == "sim" and mode == "peer" and not zs.config_file else []

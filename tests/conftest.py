@@ -42,7 +42,9 @@ def mcast() -> tuple[str, int]:
 
 def derived_config(tmp_path: Path, base: str = "arm7.yaml", *, bus: dict | None = None,
                    zenoh_port: int | None = None, patch=None, name: str = "cfg.yaml") -> Path:
-    """A copy of a shipped config with the bus and the Zenoh endpoint replaced."""
+    """A copy of a shipped config with the bus and the Zenoh endpoint replaced. With a port the
+    daemon also connects nowhere (not to a Zenoh router that may run on this host's 7447): a
+    test sees only its own daemon."""
     data = yaml.safe_load((CONFIG / base).read_text())
     if bus is not None:
         for b in data["buses"].values():
@@ -50,6 +52,7 @@ def derived_config(tmp_path: Path, base: str = "arm7.yaml", *, bus: dict | None 
             b.update(bus)
     if zenoh_port is not None:
         data["zenoh"]["listen"] = [f"tcp/127.0.0.1:{zenoh_port}"]
+        data["zenoh"].setdefault("connect", [])
     if patch is not None:
         patch(data)
     path = tmp_path / name

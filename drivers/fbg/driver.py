@@ -12,6 +12,7 @@ threads only read. Nothing here blocks the cycle.
 """
 from __future__ import annotations
 
+import json
 import logging
 import math
 import socket
@@ -84,6 +85,11 @@ class FbgDriver(Driver):
     #: serial numbers wrap at 2**serial_bits
     serial_bits: ClassVar[int] = 64
     protocol: ClassVar[str] = "fbg"
+    #: raw-input recording (gatewayd.rawio): ``raw_tap(event, t, payload)`` sees every read of
+    #: the link and its opening and end; None when not recording
+    raw_tap: Callable[[int, float, bytes], None] | None = None
+    #: replay: start() opens nothing, the recorded input comes through replay_raw()
+    offline: bool = False
 
     def __init__(self, name: str, params: FbgParams, ctx: DriverContext):
         super().__init__(name, params, ctx)
@@ -131,8 +137,9 @@ class FbgDriver(Driver):
             self._arrived = arrived[0]
 
     def start(self) -> None:
-        """Start the I/O thread (returns at once; connecting happens there)."""
-        if self._thread is not None and self._thread.is_alive():
+        """Start the I/O thread (returns at once; connecting happens there). ``offline``
+        (replay): no thread, the input comes from :meth:`replay_raw`."""
+        if self.offline or (self._thread is not None and self._thread.is_alive()):
             return
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, daemon=True,
@@ -257,8 +264,8 @@ class FbgDriver(Driver):
 
     def _session_ended(self, e: BaseException | None) -> bool:
         """Book a session's end; True when it delivered scans (the backoff starts over)."""
-        if isinstance(e, (TimeoutError, socket.timeout)):
-            self.counters["timeouts"] += 1
+        timeout = isinstance(e, (TimeoutError, socket.timeout))
+        if timeout:
             err: str | None = f"timeout ({e or 'no reply'})"
         elif isinstance(e, (OSError, ParseError, ValueError, DeviceError)):   # LinkDown: OSError
             err = f"{type(e).__name__}: {e}"
@@ -267,7 +274,15 @@ class FbgDriver(Driver):
             err = f"{type(e).__name__}: {e}"
         else:
             err = None
-        was_up = self.connected
+        tap = self.raw_tap
+        if tap is not None:
+            from gatewayd.rawio import END, json_payload
+            tap(END, self.clock(), json_payload({"error": err, "timeout": timeout, "was_up": self.connected}))
+        return self._book_end(err, timeout, self.connected)
+
+    def _book_end(self, err: str | None, timeout: bool, was_up: bool) -> bool:
+        if timeout:
+            self.counters["timeouts"] += 1
         self.connected = False
         if not was_up:
             self.counters["connect_failures"] += 1
@@ -329,6 +344,25 @@ class FbgDriver(Driver):
         if arrived is not None:
             arrived(stamp)
         return True
+
+    # -- replay (gatewayd.rawio) ------------------------------------------------------------
+    def replay_raw(self, event: int, t: float, payload: bytes) -> None:
+        """One recorded event of this source's link, handled as the I/O thread handled it live."""
+        from gatewayd.rawio import END, OPEN, RX
+        if event == END:
+            d = json.loads(payload)
+            self._book_end(d.get("error"), bool(d.get("timeout")), bool(d.get("was_up")))
+        elif event == OPEN:
+            self._scans_before = self.counters["scans"]
+            self._replay_open(json.loads(payload) if payload else {}, t)
+        elif event == RX:
+            self._replay_rx(payload, t)
+
+    def _replay_open(self, info: dict[str, Any], t: float) -> None:
+        raise TypeError(f"{type(self).__name__} cannot replay a recording")
+
+    def _replay_rx(self, data: bytes, t: float) -> None:
+        raise TypeError(f"{type(self).__name__} cannot replay a recording")
 
     def _decoder_counts(self, dec: Any, prev: list[int]) -> None:
         """Add a decoder's new garbage bytes / resyncs (one malformed each) / frame timeouts

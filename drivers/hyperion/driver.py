@@ -105,23 +105,54 @@ class HyperionDriver(FbgDriver):
         return nch, max_peaks
 
     # -- session -------------------------------------------------------------------------------
-    def _session(self) -> None:
-        nch, max_peaks = self._setup()
+    def _new_decoder(self, nch: int, max_peaks: int) -> PeakStreamDecoder:
         max_content = HYPERION_PEAKS_HEADER.size + 2 * nch + 8 * nch * max(max_peaks, 1)
         dec = PeakStreamDecoder(channels=nch, max_content=max(max_content, 1 << 16))
         dec.max_frame_s = self.max_frame_s
         self.decoder = dec
+        return dec
+
+    def _session(self) -> None:
+        nch, max_peaks = self._setup()
+        dec = self._new_decoder(nch, max_peaks)
         prev = [0, 0]
         ss = self._open(self.params.stream_port)
         self._connected()
         recv, clock, on_scan, stop = ss.recv, self.clock, self._on_scan, self._stop
+        tap = self.raw_tap
+        if tap is not None:                  # recording: what replay needs of the set-up
+            from gatewayd.rawio import OPEN, RX, json_payload
+            tap(OPEN, clock(), json_payload({"channels": nch, "max_peaks_per_channel": max_peaks,
+                                             "device": self.device, "setup_problems": self.setup_problems}))
         while not stop.is_set():
             data = recv(1 << 16)
             if not data:
                 raise LinkDown("peak stream closed by the interrogator")
             t_rx = clock()
+            if tap is not None:
+                tap(RX, t_rx, data)
             scans = dec.feed(data, t_rx)
             if dec.garbage_bytes != prev[0] or dec.frame_timeouts != self.counters["frame_timeouts"]:
                 self._decoder_counts(dec, prev)
             for s in scans:
                 on_scan(s, t_rx)
+
+    # -- replay (gatewayd.rawio) --------------------------------------------------------------
+    def _replay_open(self, info: dict[str, Any], t: float) -> None:
+        self.device = dict(info.get("device") or {})
+        self.setup_problems = list(info.get("setup_problems") or [])
+        self._new_decoder(int(info["channels"]), int(info.get("max_peaks_per_channel") or 1))
+        self._replay_prev = [0, 0]
+        self._connected()
+
+    def _replay_rx(self, data: bytes, t: float) -> None:
+        dec = self.decoder
+        if dec is None:                      # bytes before any OPEN: a recording cut at its start
+            self.counters["garbage_bytes"] += len(data)
+            return
+        prev = self._replay_prev
+        scans = dec.feed(data, t)
+        if dec.garbage_bytes != prev[0] or dec.frame_timeouts != self.counters["frame_timeouts"]:
+            self._decoder_counts(dec, prev)
+        for s in scans:
+            self._on_scan(s, t)

@@ -37,7 +37,7 @@ import logging
 import math
 import threading
 import time
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -71,6 +71,11 @@ class _Device:
 
 class SerialPressureDriver(Driver):
     params_model = SerialPressureParams
+    #: raw-input recording (gatewayd.rawio): ``raw_tap(event, t, payload)`` sees every
+    #: exchange (request and the bytes read for it) and the port's opening and failure
+    raw_tap: Callable[[int, float, bytes], None] | None = None
+    #: replay: start() opens no port, the recorded exchanges come through replay_raw()
+    offline: bool = False
 
     def __init__(self, name: str, params: SerialPressureParams, ctx: DriverContext):
         super().__init__(name, params, ctx)
@@ -120,7 +125,7 @@ class SerialPressureDriver(Driver):
             self._arrived = arrived[0]
 
     def start(self) -> None:
-        if self._thread is None:
+        if self._thread is None and not self.offline:
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name=f"gatewayd-serial-{self.name}", daemon=True)
             self._thread.start()
@@ -164,6 +169,9 @@ class SerialPressureDriver(Driver):
             log.warning("%s: serial port %s reopened", self.name, self.params.port)
         self._opened_once = True
         self.port_state = "up"
+        if self.raw_tap is not None:
+            from gatewayd.rawio import OPEN, json_payload
+            self.raw_tap(OPEN, self.ctx.clock(), json_payload({"port": self.params.port}))
         ticker = self._ticker
         ticker.restart()
         while not self._stop.is_set():
@@ -173,13 +181,22 @@ class SerialPressureDriver(Driver):
     def _port_ended(self, e: BaseException | None) -> bool:
         """Book the end of a port session; True when the port had been open (backoff from min)."""
         was_open = self._ser is not None
-        self.port_state = "reconnecting"
-        self.last_error = str(e) if e is not None else ""
-        if was_open:                        # the port vanished mid-round
-            self.port_errors += 1
-            log.warning("%s: serial port %s failed (%s); reopening", self.name, self.params.port, e)
+        err = str(e) if e is not None else ""
+        if self.raw_tap is not None:
+            from gatewayd.rawio import END, json_payload
+            self.raw_tap(END, self.ctx.clock(), json_payload({"error": err, "timeout": False,
+                                                              "was_up": was_open}))
+        self._book_end(err, was_open)
+        if was_open:
             self._close()
         return was_open
+
+    def _book_end(self, err: str, was_open: bool) -> None:
+        self.port_state = "reconnecting"
+        self.last_error = err
+        if was_open:                        # the port vanished mid-round
+            self.port_errors += 1
+            log.warning("%s: serial port %s failed (%s); reopening", self.name, self.params.port, err)
 
     def _round(self) -> None:
         ser = self._ser
@@ -190,11 +207,17 @@ class SerialPressureDriver(Driver):
                 return
             dev = self.devices[blk.address]
             waiting = ser.in_waiting
-            if waiting:
-                self.garbage_bytes += len(ser.read(waiting))
+            discarded = len(ser.read(waiting)) if waiting else 0
+            self.garbage_bytes += discarded
             dev.requests += 1
-            ser.write(blk.request())
-            res, t = self._read_response(ser, blk, dev)
+            request = blk.request()
+            ser.write(request)
+            buf, sc = self._read_response(ser, blk)
+            t = self.ctx.clock()
+            if self.raw_tap is not None:
+                from gatewayd.rawio import REPLY, reply_payload
+                self.raw_tap(REPLY, t, reply_payload(discarded, request, buf))
+            res = self._conclude(blk, dev, buf, sc)
             if res is None:
                 complete = False
             else:
@@ -206,49 +229,103 @@ class SerialPressureDriver(Driver):
         if complete and self._arrived is not None and math.isfinite(t_last):
             self._arrived(t_last)
 
-    def _read_response(self, ser: Any, blk: ReadBlock, dev: _Device) -> tuple[tuple[int, ...] | None, float]:
-        """Read until a valid response, a CRC failure followed by silence, or the timeout."""
+    def _read_response(self, ser: Any, blk: ReadBlock) -> tuple[bytearray, Any]:
+        """Read until a valid response, a CRC failure followed by silence, or the timeout: the
+        bytes read and their scan (:meth:`_conclude` books the outcome)."""
         need = mb.response_length(blk.count)
         buf = bytearray()
         deadline = time.monotonic() + self.timeout_s
         silence = max(self.params.silence_s, 2e-3)
         while True:
             sc = mb.scan_response(buf, blk.address, blk.function, blk.count)
-            if sc.kind == "data":
-                self.garbage_bytes += sc.start + (len(buf) - sc.end)
-                dev.responses += 1
-                return sc.value, self.ctx.clock()
-            if sc.kind == "exception":
-                self.garbage_bytes += sc.start + (len(buf) - sc.end)
-                dev.exceptions += 1
-                dev.last_exception = int(sc.value)
-                dev.last_result = "exception"
-                return None, 0.0
+            if sc.kind in ("data", "exception"):
+                return buf, sc
             if sc.kind == "bad_crc":
                 ser.timeout = silence
                 more = ser.read(need)
                 if more:
                     buf += more
                     continue
-                dev.crc_errors += 1
-                dev.last_result = "crc"
-                self.garbage_bytes += len(buf) - (sc.end - sc.start)
-                return None, 0.0
+                return buf, sc
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                dev.timeouts += 1
-                dev.last_result = "timeout"
-                if sc.kind == "incomplete":
-                    dev.partial += 1
-                    self.garbage_bytes += sc.start
-                else:
-                    self.garbage_bytes += len(buf)
-                return None, 0.0
+                return buf, sc
             have = len(buf) - sc.start if sc.kind == "incomplete" else 0
             ser.timeout = remaining
             chunk = ser.read(max(1, need - have))
             if chunk:
                 buf += chunk
+
+    def _conclude(self, blk: ReadBlock, dev: _Device, buf: bytearray, sc: Any) -> tuple[int, ...] | None:
+        """Book one exchange from the bytes read and their final scan: the register values of a
+        valid response, else None (exception, CRC error followed by silence, or a timeout)."""
+        if sc.kind == "data":
+            self.garbage_bytes += sc.start + (len(buf) - sc.end)
+            dev.responses += 1
+            return sc.value
+        if sc.kind == "exception":
+            self.garbage_bytes += sc.start + (len(buf) - sc.end)
+            dev.exceptions += 1
+            dev.last_exception = int(sc.value)
+            dev.last_result = "exception"
+            return None
+        if sc.kind == "bad_crc":
+            dev.crc_errors += 1
+            dev.last_result = "crc"
+            self.garbage_bytes += len(buf) - (sc.end - sc.start)
+            return None
+        dev.timeouts += 1
+        dev.last_result = "timeout"
+        if sc.kind == "incomplete":
+            dev.partial += 1
+            self.garbage_bytes += sc.start
+        else:
+            self.garbage_bytes += len(buf)
+        return None
+
+    # -- replay (gatewayd.rawio) ---------------------------------------------------------
+    def replay_raw(self, event: int, t: float, payload: bytes) -> None:
+        """One recorded event of the serial line, booked as the I/O thread booked it live."""
+        import json
+
+        from gatewayd.rawio import END, OPEN, REPLY, split_reply
+        if event == OPEN:
+            if self._opened_once:
+                self.reconnects += 1
+            self._opened_once = True
+            self.port_state = "up"
+            self._replay_round = None
+        elif event == END:
+            d = json.loads(payload)
+            self._book_end(d.get("error") or "", bool(d.get("was_up")))
+        elif event == REPLY:
+            discarded, request, buf = split_reply(payload)
+            if not hasattr(self, "_replay_blocks"):
+                self._replay_blocks = {b.request(): i for i, b in enumerate(self.blocks)}
+            i = self._replay_blocks.get(request)
+            if i is None:                   # a request this config does not make
+                self.garbage_bytes += discarded + len(buf)
+                return
+            blk = self.blocks[i]
+            if i == 0 or getattr(self, "_replay_round", None) is None:
+                self._replay_round = [True, -math.inf]        # a round starts: complete, t_last
+            rnd = self._replay_round
+            dev = self.devices[blk.address]
+            self.garbage_bytes += discarded
+            dev.requests += 1
+            buf = bytearray(buf)
+            res = self._conclude(blk, dev, buf, mb.scan_response(buf, blk.address, blk.function, blk.count))
+            if res is None:
+                rnd[0] = False
+            else:
+                dev.last_result = "ok"
+                self._store(blk, res, t, dev)
+                rnd[1] = max(rnd[1], t)
+            if i == len(self.blocks) - 1:
+                self.rounds += 1
+                self._replay_round = None
+                if rnd[0] and self._arrived is not None and math.isfinite(rnd[1]):
+                    self._arrived(rnd[1])
 
     def _store(self, blk: ReadBlock, regs: tuple[int, ...], t: float, dev: _Device) -> None:
         chans = self.params.channels

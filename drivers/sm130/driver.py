@@ -61,6 +61,10 @@ class Sm130Driver(FbgDriver):
         prev = [0, 0]
         pending: deque[bytes] = deque()
         clock = self.clock
+        tap = self.raw_tap
+        if tap is not None:                  # recording: a new connection (its first reply: #IDN?)
+            from gatewayd.rawio import OPEN, RX
+            tap(OPEN, clock(), b"")
 
         def request(command: str) -> bytes:
             sock.sendall(encode_command(command))
@@ -71,7 +75,10 @@ class Sm130Driver(FbgDriver):
                 data = sock.recv(1 << 16)
                 if not data:
                     raise LinkDown("connection closed by the interrogator")
-                pending.extend(dec.feed(data, clock()))
+                t = clock()
+                if tap is not None:
+                    tap(RX, t, data)
+                pending.extend(dec.feed(data, t))
                 if dec.garbage_bytes != prev[0] or dec.frame_timeouts != self.counters["frame_timeouts"]:
                     self._decoder_counts(dec, prev)
             return pending.popleft()
@@ -100,3 +107,35 @@ class Sm130Driver(FbgDriver):
             drains = 0
             if ticker.wait(stop):
                 break
+
+    # -- replay (gatewayd.rawio) --------------------------------------------------------------
+    def _replay_open(self, info: dict[str, Any], t: float) -> None:
+        dec = ReplyDecoder()
+        dec.max_frame_s = self.max_frame_s
+        self.decoder = dec
+        self._replay_prev = [0, 0]
+        self._replay_idn = True              # the first reply of a connection answers #IDN?
+
+    def _replay_rx(self, data: bytes, t: float) -> None:
+        dec = self.decoder
+        if dec is None:                      # bytes before any OPEN: a recording cut at its start
+            self.counters["garbage_bytes"] += len(data)
+            return
+        prev = self._replay_prev
+        replies = dec.feed(data, t)
+        if dec.garbage_bytes != prev[0] or dec.frame_timeouts != self.counters["frame_timeouts"]:
+            self._decoder_counts(dec, prev)
+        for payload in replies:
+            if self._replay_idn:
+                self._replay_idn = False
+                self.device = {"idn": payload.decode("ascii", "replace").strip()}
+                self._connected()
+                continue
+            self.polls += 1
+            try:
+                scan = parse_sm130_peaks(payload)
+            except ParseError as e:
+                self.counters["malformed"] += 1
+                self.last_error = f"bad data reply: {e}"
+            else:
+                self._on_scan(scan, t)

@@ -20,7 +20,7 @@ PACKAGES = {"gatewayd": ROOT / "gatewayd", "gatewayd.drivers": ROOT / "drivers",
 #: CAN frame vocabulary / batch I/O its emulator sends through, file specs (package:, paths), and
 #: the supervision loops (reconnect backoff, fixed-rate ticker), and the state store's block types
 #: and validity rule
-PLUGIN_API = {"gatewayd.errors", "gatewayd.streams", "gatewayd.units", "gatewayd.canio",
+PLUGIN_API = {"gatewayd.errors", "gatewayd.streams", "gatewayd.units", "gatewayd.canio", "gatewayd.rawio",
               "gatewayd.resources", "gatewayd.supervision", "gatewayd.state"}
 
 

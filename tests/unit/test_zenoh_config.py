@@ -14,8 +14,16 @@ def ep(cfg, which):
 def test_defaults_are_loopback_peer_without_scouting():
     c = build_config(ZenohSettings())
     assert json.loads(c.get_json("mode")) == "peer"
-    assert ep(c, "listen") == ["tcp/127.0.0.1:7447"]
+    # not 7447: a Zenoh router or rmw_zenohd owns it on the same host (SPEC §4) …
+    assert ep(c, "listen") == ["tcp/127.0.0.1:7450"]
+    # … and the daemon connects to it, without waiting at start when none runs
+    assert ep(c, "connect") == ["tcp/127.0.0.1:7447"]
+    assert json.loads(c.get_json("open/return_conditions/connect_scouted")) is False
     assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+    # explicit connect endpoints (a fleet's router) are kept, and waited for at open
+    c = build_config(ZenohSettings(connect=["tcp/10.0.0.2:7447"]))
+    assert ep(c, "connect") == ["tcp/10.0.0.2:7447"]
+    assert ep(build_config(ZenohSettings(connect=[])), "connect") == []
 
 
 def test_json5_file_is_the_base_and_keys_override(tmp_path):
@@ -33,7 +41,10 @@ def test_json5_file_is_the_base_and_keys_override(tmp_path):
     c = build_config(ZenohSettings(config_file=str(f)), role="client")
     assert ep(c, "connect") == ["tcp/127.0.0.1:17999"] and ep(c, "listen") == []
     c = build_config(ZenohSettings(), role="sim")
-    assert ep(c, "connect") == ["tcp/127.0.0.1:7447"] and ep(c, "listen") == ["tcp/127.0.0.1:0"]
+    assert ep(c, "connect") == ["tcp/127.0.0.1:7450", "tcp/127.0.0.1:7447"] and ep(c, "listen") == ["tcp/127.0.0.1:0"]
+    # a tool of a daemon that connects nowhere does not look for the router either
+    c = build_config(ZenohSettings(connect=[]), role="client")
+    assert ep(c, "connect") == ["tcp/127.0.0.1:7450"]
 
 
 def test_shipped_secure_profiles_parse():
