@@ -113,6 +113,20 @@ def cia402_on_virtual(channel: str, params):
     return runner, drv, blocks
 
 
+def zenoh_session(mode: str, *, listen: list[str] = (), connect: list[str] = ()):
+    """A plain python-zenoh session on loopback — a router standing in for zenohd / rmw_zenohd, or
+    a client on the far side of one — without gatewayd's own session code."""
+    import json
+
+    import zenoh
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(cfg)
+
+
 def udp_bus(mcast: tuple[str, int]) -> dict:
     group, port = mcast
     return {"interface": "udp_multicast", "channel": group, "options": {"port": port}}

@@ -364,6 +364,19 @@ class FbgDriver(Driver):
     def _replay_rx(self, data: bytes, t: float) -> None:
         raise TypeError(f"{type(self).__name__} cannot replay a recording")
 
+    def _replay_feed(self, data: bytes, t: float) -> list:
+        """Replayed bytes through the link's decoder (``self.decoder``, reset by ``_replay_open``),
+        its garbage and frame time-outs counted as live; returns what it decoded."""
+        dec = self.decoder
+        if dec is None:                      # bytes before any OPEN: a recording cut at its start
+            self.counters["garbage_bytes"] += len(data)
+            return []
+        prev = self._replay_prev
+        out = dec.feed(data, t)
+        if dec.garbage_bytes != prev[0] or dec.frame_timeouts != self.counters["frame_timeouts"]:
+            self._decoder_counts(dec, prev)
+        return out
+
     def _decoder_counts(self, dec: Any, prev: list[int]) -> None:
         """Add a decoder's new garbage bytes / resyncs (one malformed each) / frame timeouts
         to the counters."""

@@ -146,13 +146,5 @@ class HyperionDriver(FbgDriver):
         self._connected()
 
     def _replay_rx(self, data: bytes, t: float) -> None:
-        dec = self.decoder
-        if dec is None:                      # bytes before any OPEN: a recording cut at its start
-            self.counters["garbage_bytes"] += len(data)
-            return
-        prev = self._replay_prev
-        scans = dec.feed(data, t)
-        if dec.garbage_bytes != prev[0] or dec.frame_timeouts != self.counters["frame_timeouts"]:
-            self._decoder_counts(dec, prev)
-        for s in scans:
+        for s in self._replay_feed(data, t):
             self._on_scan(s, t)

@@ -93,20 +93,24 @@ class Sm130Driver(FbgDriver):
             payload = request(cmd)
             t_rx = clock()
             self.polls += 1
-            new = False
-            try:
-                scan = parse_sm130_peaks(payload)
-            except ParseError as e:
-                self.counters["malformed"] += 1
-                self.last_error = f"bad data reply: {e}"
-            else:
-                new = self._on_scan(scan, t_rx)
-                if new and scan.buffer > 0 and drains < MAX_DRAIN:
-                    drains += 1
-                    continue                       # the instrument holds more scans: read on
+            scan = self._data_reply(payload, t_rx)
+            if scan is not None and scan.buffer > 0 and drains < MAX_DRAIN:
+                drains += 1
+                continue                           # the instrument holds more scans: read on
             drains = 0
             if ticker.wait(stop):
                 break
+
+    def _data_reply(self, payload: bytes, t: float) -> Any:
+        """One reply to the data command, live or replayed: parsed and handed on (a bad one is
+        counted and skipped); the scan if it was a new one, else None."""
+        try:
+            scan = parse_sm130_peaks(payload)
+        except ParseError as e:
+            self.counters["malformed"] += 1
+            self.last_error = f"bad data reply: {e}"
+            return None
+        return scan if self._on_scan(scan, t) else None
 
     # -- replay (gatewayd.rawio) --------------------------------------------------------------
     def _replay_open(self, info: dict[str, Any], t: float) -> None:
@@ -117,25 +121,11 @@ class Sm130Driver(FbgDriver):
         self._replay_idn = True              # the first reply of a connection answers #IDN?
 
     def _replay_rx(self, data: bytes, t: float) -> None:
-        dec = self.decoder
-        if dec is None:                      # bytes before any OPEN: a recording cut at its start
-            self.counters["garbage_bytes"] += len(data)
-            return
-        prev = self._replay_prev
-        replies = dec.feed(data, t)
-        if dec.garbage_bytes != prev[0] or dec.frame_timeouts != self.counters["frame_timeouts"]:
-            self._decoder_counts(dec, prev)
-        for payload in replies:
+        for payload in self._replay_feed(data, t):
             if self._replay_idn:
                 self._replay_idn = False
                 self.device = {"idn": payload.decode("ascii", "replace").strip()}
                 self._connected()
                 continue
             self.polls += 1
-            try:
-                scan = parse_sm130_peaks(payload)
-            except ParseError as e:
-                self.counters["malformed"] += 1
-                self.last_error = f"bad data reply: {e}"
-            else:
-                self._on_scan(scan, t)
+            self._data_reply(payload, t)

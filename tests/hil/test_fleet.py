@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from conftest import ROOT, derived_config, free_port, udp_bus, wait_until
+from conftest import ROOT, derived_config, free_port, udp_bus, wait_until, zenoh_session
 
 
 def cli(*args, timeout=30):
@@ -30,14 +30,9 @@ def _cli(*args, timeout=30):
 
 @pytest.fixture
 def router():
-    import zenoh
-    port = free_port()
-    c = zenoh.Config()
-    c.insert_json5("mode", '"router"')
-    c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    s = zenoh.open(c)
-    yield f"tcp/127.0.0.1:{port}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    s = zenoh_session("router", listen=[endpoint])
+    yield endpoint
     s.close()
 
 

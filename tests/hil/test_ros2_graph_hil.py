@@ -12,7 +12,7 @@ import threading
 
 import pytest
 
-from conftest import ROOT, derived_config, free_port, udp_bus, wait_until
+from conftest import ROOT, derived_config, free_port, udp_bus, wait_until, zenoh_session
 
 pytestmark = pytest.mark.hil
 zenoh = pytest.importorskip("zenoh")
@@ -24,19 +24,11 @@ _spec.loader.exec_module(graph)
 
 
 def _router(port: int):
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"router"')
-    cfg.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(cfg)
+    return zenoh_session("router", listen=[f"tcp/127.0.0.1:{port}"])
 
 
 def _ros_side(port: int):
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(cfg)
+    return zenoh_session("client", connect=[f"tcp/127.0.0.1:{port}"])
 
 
 def test_ros_side_of_a_router_sees_graph_and_samples(tmp_path, mcast, zport, procs):
