@@ -103,8 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("record", parents=[z],
                        help="record published streams to MCAP (ROS 2 CDR for wrenches and joints)")
     p.add_argument("out", metavar="OUT.mcap")
-    p.add_argument("keyexpr", nargs="*", default=["gatewayd/**"],
-                   help="key expressions to record (default: gatewayd/**)")
+    p.add_argument("keyexpr", nargs="*", default=[],
+                   help="key expressions to record (default: gatewayd/** and <prefix>/** of every "
+                        "daemon found under another prefix)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--native", action="store_true",
                    help="keep every stream in the daemon's own encoding (no ROS 2 conversion)")
@@ -619,8 +620,13 @@ def cmd_record(args) -> int:
             return 2
     stop = _StopOn(args.duration)
     session, _ = tool_session(args)
+    keys = list(args.keyexpr)
+    if not keys:                     # a fleet: custom prefixes too (found now, at the start)
+        from .discover import prefixes
+        time.sleep(0.3)
+        keys = ["gatewayd/**"] + [f"{p}/**" for p in prefixes(session) if not p.startswith("gatewayd/")]
     try:
-        return record(session, args.out, args.keyexpr, stop, native=args.native)
+        return record(session, args.out, keys, stop, native=args.native)
     finally:
         close_session(session)
 

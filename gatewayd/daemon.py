@@ -106,9 +106,10 @@ class Daemon:
 
     # -- session ---------------------------------------------------------------------------
     def _open_session(self, s: Settings):
-        from .zenohio import build_config, lease_s, open_session
+        from .zenohio import _endpoints, build_config, lease_s, open_session
         cfg = build_config(s.zenoh, listen=self.listen, connect=self.connect, config_dir=s.config_dir)
         self._lease_s = lease_s(cfg)
+        self._connects = bool(_endpoints(cfg, "connect"))   # a router's tokens may come late
         return open_session(cfg)
 
     def _prefix_free(self, s: Settings) -> bool:
@@ -116,7 +117,8 @@ class Daemon:
         A live one refuses the start at once; a token left by a daemon that died is waited out
         (it lasts one Zenoh lease), within the unit's start time-out."""
         from .zenohio import prefix_in_use
-        state = prefix_in_use(self.session, s.prefix)
+        attempts = 3 if getattr(self, "_connects", False) else 1
+        state = prefix_in_use(self.session, s.prefix, attempts=attempts)
         deadline = time.monotonic() + self._lease_s + 2.0
         if state == "lingering":
             log.warning("%s/alive is held by a daemon that does not answer (it died?): waiting up "

@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import threading
+import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -207,16 +208,28 @@ class Streams:
         self._pubs.clear()
 
 
-def prefix_in_use(session: zenoh.Session, prefix: str, *, timeout: float = 1.0) -> str | None:
+def prefix_in_use(session: zenoh.Session, prefix: str, *, timeout: float = 1.0,
+                  attempts: int = 3, settle_s: float = 0.3) -> str | None:
     """Whether another daemon publishes under ``prefix``: "live" (its ``alive`` token is there
     and its ``meta`` answers), "lingering" (a token but no answer: a daemon that died without
-    closing its session, whose token lasts until its Zenoh lease expires), or None."""
-    try:
-        tokens = list(session.liveliness().get(f"{prefix}/alive", timeout=timeout))
-    except Exception as e:
-        log.debug("liveliness query %s/alive: %s", prefix, e)
-        return None
-    if not any(getattr(r, "ok", None) is not None for r in tokens):
+    closing its session, whose token lasts until its Zenoh lease expires), or None.
+
+    A session that has just opened may not know a router's tokens yet (a second daemon behind
+    the same router then started and interleaved, measured): without an answer the query is
+    asked ``attempts`` times, ``settle_s`` apart."""
+    found = False
+    for i in range(attempts):
+        try:
+            tokens = list(session.liveliness().get(f"{prefix}/alive", timeout=timeout))
+        except Exception as e:
+            log.debug("liveliness query %s/alive: %s", prefix, e)
+            tokens = []
+        if any(getattr(r, "ok", None) is not None for r in tokens):
+            found = True
+            break
+        if i + 1 < attempts:
+            time.sleep(settle_s)
+    if not found:
         return None
     try:
         replies = list(session.get(f"{prefix}/meta", timeout=timeout))

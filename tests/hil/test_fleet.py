@@ -88,6 +88,17 @@ def test_three_daemons_behind_a_router(tmp_path, router, procs):
     r = cli("echo", "gatewayd/arm7_x/joints", "--timeout", "2", "--connect", router)
     assert r.returncode == 1 and "reachable: gatewayd/arm7_a, gatewayd/arm7_b, plant3/line2/arm7_c" in r.stderr
 
+    # record, connected to the router only: every daemon's streams, the custom prefix's too
+    out = tmp_path / "fleet.mcap"
+    r = cli("record", str(out), "--duration", "4", "--connect", router, timeout=60)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    from mcap.reader import make_reader
+    with open(out, "rb") as f:
+        topics = {ch.topic for ch in make_reader(f).get_summary().channels.values()}
+    for prefix in by:
+        assert f"/{prefix}/health" in topics, (prefix, sorted(topics))
+    assert "/gatewayd/arm7_a/joints" in topics
+
     # a second daemon named arm7_a elsewhere in the fleet: refused (exit 2), not interleaved
     dup = daemon_cfg(tmp_path, router, "arm7_a", ("239.74.201.14", 30014), name="dup.yaml")
     r = cli("run", "-c", str(dup), timeout=60)
