@@ -4,7 +4,7 @@ Pure functions: each takes a sample as :func:`gatewayd.codec.decode` returns it 
 names of docs/topics.md) and returns what the view logs on its Foxglove channel — a dict for the
 JSON channels (plot-able fields, ``timestamp`` = the sample's source time as ``{sec, nsec}``),
 a plain description of the 3-D entities (:func:`wrench_arrow`, :func:`shape_line`,
-:func:`tip_transform`) that :func:`scene_update` / :func:`frame_transforms` turn into the
+:func:`tip_transform`, :func:`pose_transforms`) that :func:`scene_update` / :func:`frame_transforms` turn into the
 well-known ``foxglove.SceneUpdate`` / ``foxglove.FrameTransforms`` messages.
 
 Validity (docs/topics.md): the values of a sample whose ``valid`` is false must not be used, so
@@ -22,6 +22,9 @@ BASE_FRAME = "base"
 #: the frame of an arrow whose estimator's frame is not known (no meta yet, binary samples):
 #: the estimators' default ``tcp_frame``
 DEFAULT_FRAME = "tcp"
+#: suffix of the frame a wrench arrow is drawn in when the view knows the TCP pose (forward
+#: kinematics): ``tcp`` → ``tcp_base``, origin at the TCP, axes of ``base`` (the wrench's axes)
+POSITION_FRAME_SUFFIX = "_base"
 
 _PALETTE = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
             (0.58, 0.4, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.09, 0.75, 0.81)]
@@ -225,9 +228,11 @@ def rotate(q: Sequence[float], v: Sequence[float]) -> tuple[float, float, float]
 
 def wrench_arrow(w: dict, *, entity_id: str, label: str, frame: str, scale: float,
                  color: tuple[float, float, float, float]) -> dict[str, Any] | None:
-    """The 3-D arrow of a wrench sample: at the origin of ``frame`` (the frame the wrench acts
-    at; its axes are the base axes, docs/estimators.md), along the force, ``scale`` m per N
-    long, with a text label (label, |F|, P_C). None for an invalid sample (its arrow is deleted)."""
+    """The 3-D arrow of a wrench sample: at the origin of ``frame``, along the force, ``scale``
+    m per N long, with a text label (label, |F|, P_C). The force is taken as given in ``frame``'s
+    axes: the estimators' wrench is in base axes at the TCP origin (docs/estimators.md), so
+    ``frame`` is the TCP's :func:`position_frame` where the view knows the TCP pose, else the
+    estimator's frame itself. None for an invalid sample (its arrow is deleted)."""
     if not w.get("valid", True):
         return None
     f = [float(x) for x in w["force"]]
@@ -268,6 +273,25 @@ def tip_transform(s: dict, child: str, *, parent: str = BASE_FRAME) -> dict[str,
         return None
     return {"parent": parent, "child": child, "t": s.get("t"), "translation": line["line"]["points"][-1],
             "rotation": (0.0, 0.0, 0.0, 1.0)}
+
+
+def position_frame(frame: str) -> str:
+    """The frame with ``frame``'s origin and the base axes (``tcp`` → ``tcp_base``): where a
+    wrench that acts at the origin of ``frame`` and is expressed in base axes is drawn."""
+    return frame + POSITION_FRAME_SUFFIX
+
+
+def pose_transforms(frame: str, t: float | None, translation: Sequence[float],
+                    rotation: Sequence[float], *, parent: str = BASE_FRAME) -> list[dict[str, Any]]:
+    """The transforms of a TCP pose (``translation`` in m, ``rotation`` the unit quaternion
+    (x, y, z, w) of base ← ``frame``) at time ``t``: ``parent`` → ``frame`` (the pose itself, so
+    the 3-D panel shows the TCP's axes) and ``parent`` → :func:`position_frame` (same origin,
+    identity rotation: the frame the wrench arrows are drawn in)."""
+    p = tuple(float(c) for c in translation)
+    return [{"parent": parent, "child": frame, "t": t, "translation": p,
+             "rotation": tuple(float(c) for c in rotation)},
+            {"parent": parent, "child": position_frame(frame), "t": t, "translation": p,
+             "rotation": (0.0, 0.0, 0.0, 1.0)}]
 
 
 def _ts(t: float | None):
@@ -328,7 +352,7 @@ def scene_update(entities: list[dict], deleted: list[tuple[str, float | None]] =
 
 
 def frame_transforms(transforms: list[dict]):
-    """``foxglove.FrameTransforms`` from :func:`tip_transform` descriptions."""
+    """``foxglove.FrameTransforms`` from :func:`tip_transform` / :func:`pose_transforms` descriptions."""
     from foxglove.messages import FrameTransform, FrameTransforms, Quaternion
     out = []
     for tf in transforms:

@@ -114,7 +114,8 @@ class HealthReporter:
             "sources": [{"name": src.name, "driver": src.driver, "bus": Driver.bus_of(src.params)}
                         for src in s.sources],
             "estimators": [{"name": e.name, "type": st.type, "frame": e.frame,
-                            "convention": e.convention, "kernel": getattr(e, "kernel", None)}
+                            "convention": e.convention, "kernel": getattr(e, "kernel", None),
+                            **_model_entry(e, st, s.config_dir)}
                            for e, st in zip(rt.estimators, s.estimators)],
             "signals": groups,
             "streams": {f"{rt.prefix}/{k}": v for k, v in rt.encodings.items()},
@@ -122,3 +123,17 @@ class HealthReporter:
             "units": {"q": "rad", "dq": "rad/s", "tau": "N·m (joint)", "current": "A (motor)",
                       "force": "N", "torque": "N·m", "p": "Pa", "peaks": "nm", "t": "s since epoch"},
         }
+
+
+def _model_entry(est: Any, st: Any, config_dir: str) -> dict[str, Any]:
+    """``{"model": {"urdf", "frame"}}`` for an estimator with a robot model (its ``urdf``
+    param: ``package:…`` as configured, a relative path made absolute against the config's
+    directory, so that a viewer on this host can load it), else {}. ``frame`` is the model frame
+    the wrench acts at (``tcp_frame``; the estimator's frame)."""
+    spec = getattr(st.params, "urdf", None)
+    if not isinstance(spec, str) or not spec:
+        return {}
+    from .resources import is_packaged, resolve
+    if not is_packaged(spec):
+        spec = str(resolve(spec, config_dir).absolute())
+    return {"model": {"urdf": spec, "frame": getattr(st.params, "tcp_frame", None) or est.frame}}

@@ -11,6 +11,13 @@ Foxglove topics are the Zenoh keys below the daemon's prefix (``/wrench/kf``, ``
 ``/health``…) plus ``/scene`` (foxglove.SceneUpdate: the wrench arrows and the FBG shape),
 ``/tf`` (foxglove.FrameTransforms) and ``/log`` (foxglove.Log: health state changes). The view
 serves one daemon: the first prefix that matches; others are counted and named on stderr.
+
+The TCP pose: for each estimator whose meta entry names a robot model (``model: {urdf, frame}``)
+the meta thread loads that model here (:class:`TcpKinematics`); the pump then computes the TCP
+pose by forward kinematics from the newest ``joints`` sample, once per output period, publishes
+``base`` → ``tcp`` (the pose) and ``base`` → ``tcp_base`` (its position, base axes) on ``/tf``,
+and draws the wrench arrows in ``tcp_base``. A model that cannot be loaded here is one stderr
+note, and the arrows stay at the origin of the root frame ``tcp``.
 """
 from __future__ import annotations
 
@@ -44,6 +51,71 @@ class _Key:
         self.topic = "/" + stream
         self.n = 0
         self.name = stream.rsplit("/", 1)[-1]           # estimator name of wrench/<x>, contact/<x>
+
+
+class TcpKinematics:
+    """Forward kinematics of one robot model's TCP frame: the model a daemon's estimator uses
+    (its meta ``model.urdf``, resolved on this host) and the frame its wrench acts at."""
+
+    def __init__(self, model: Any, frame: str, spec: str = ""):
+        import pinocchio as pin
+
+        from .estimators.model import frame_id
+        self.pin, self.model, self.frame, self.spec = pin, model, frame, spec
+        self.data = model.createData()
+        self.frame_id = frame_id(model, frame)
+        # the model's 1-DOF joints (revolute, prismatic: nq = 1; continuous: nq = 2 as cos, sin)
+        self.joints: list[tuple[str, int, int]] = []          # (name, idx_q, nq)
+        for j in range(1, model.njoints):
+            nq = model.joints[j].nq
+            if nq not in (1, 2) or model.joints[j].nv != 1:
+                raise ValueError(f"robot model {spec!r}: joint {model.names[j]!r} has nq {nq}, nv "
+                                 f"{model.joints[j].nv} (the view maps 1-DOF joints only)")
+            self.joints.append((model.names[j], model.joints[j].idx_q, nq))
+        self._q = pin.neutral(model)
+        self._names: tuple[str, ...] | None = None
+        self._index: list[int] | None = None
+
+    @classmethod
+    def load(cls, spec: str, frame: str) -> TcpKinematics:
+        """Load ``spec`` (``package:…``: this installation's config; a path) with
+        :func:`gatewayd.estimators.model.load_model`; FileNotFoundError / ValueError / ImportError
+        with the reason."""
+        from .estimators.model import load_model
+        return cls(load_model(spec), frame, spec)
+
+    def index(self, names: list[str] | tuple[str, ...] | None) -> list[int]:
+        """For each model joint, its position in a joints sample with ``names``; ValueError
+        naming the model joints that are not among them."""
+        key = tuple(names or ())
+        if key != self._names:
+            missing = [n for n, _, _ in self.joints if n not in key]
+            if missing:
+                self._names, self._index = key, None
+                raise ValueError(f"model joints {missing} are not among the joints {list(key)}")
+            self._names, self._index = key, [key.index(n) for n, _, _ in self.joints]
+        if self._index is None:
+            raise ValueError(f"the model's joints are not among the joints {list(key)}")
+        return self._index
+
+    def pose(self, q: list[float], names: list[str] | tuple[str, ...] | None,
+             use: list[bool] | None = None) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+        """(translation (m), quaternion (x, y, z, w)) of base ← TCP at the joint positions ``q``
+        of a joints sample whose joints are ``names``: ``pin.framesForwardKinematics`` and
+        ``data.oMf[frame]``. None if a joint the model needs is not valid (``use``) or not finite."""
+        qm = self._q
+        for (_, iq, nq), i in zip(self.joints, self.index(names)):
+            v = q[i] if i < len(q) else None
+            if v is None or not math.isfinite(v) or (use is not None and not use[i]):
+                return None
+            if nq == 1:
+                qm[iq] = v
+            else:
+                qm[iq], qm[iq + 1] = math.cos(v), math.sin(v)
+        self.pin.framesForwardKinematics(self.model, self.data, qm)
+        m = self.data.oMf[self.frame_id]
+        quat = self.pin.Quaternion(m.rotation).normalized()
+        return tuple(float(c) for c in m.translation), (quat.x, quat.y, quat.z, quat.w)
 
 
 class _Subscriptions:
@@ -99,6 +171,11 @@ class View:
         self._health_state: str | None = None
         self._meta_until = math.inf
         self._est_order: list[str] = []
+        self.kinematics: dict[str, TcpKinematics] = {}   # TCP frame → its FK (from meta's models)
+        self._model_specs: dict[str, str] | None = None    # frame → spec they were loaded from
+        self._noted: set[str] = set()                      # the stderr notes already printed
+        self._joints: Any = None                           # the newest decoded joints sample
+        self.poses: dict[str, tuple[float | None, tuple, tuple]] = {}  # frame → (t, p, quat) last FK
         self._stop = threading.Event()
         self.scene = SceneUpdateChannel("/scene", context=context)
         self.tf = FrameTransformsChannel("/tf", context=context)
@@ -149,7 +226,22 @@ class View:
 
     def pump(self) -> int:
         """Take what arrived since the last call; log the newest sample of each key (every
-        sample with ``rate`` 0). Returns how many samples were taken."""
+        sample with ``rate`` 0), and the TCP poses of the newest joints. Returns how many
+        samples were taken."""
+        n, scene, deleted, transforms = self.collect()
+        t_max = max((e["t"] for e in scene + transforms if e.get("t") is not None),
+                    default=max((t for _, t in deleted if t is not None), default=None))
+        if (scene or deleted) and self.scene.has_sinks():
+            self.scene.log(fm.scene_update(scene, deleted), log_time=fm.stamp_ns(t_max))
+            self.sent += 1
+        if transforms and self.tf.has_sinks():
+            self.tf.log(fm.frame_transforms(transforms), log_time=fm.stamp_ns(t_max))
+            self.sent += 1
+        return n
+
+    def collect(self) -> tuple[int, list[dict], list[tuple[str, float | None]], list[dict]]:
+        """Take what arrived since the last call and convert it: (samples taken, scene entities,
+        scene deletions, transforms), the JSON messages logged on their channels on the way."""
         taken: list[Any] = []
         newest: dict[str, Any] = {}
         n = 0
@@ -165,17 +257,94 @@ class View:
         scene: list[dict] = []
         deleted: list[tuple[str, float | None]] = []
         transforms: list[dict] = []
+        self._joints = None
+        fk = self.kinematics
+        if fk:                      # the poses first: the arrows of this batch are drawn at them
+            for key, s in batch:
+                if self.robot_prefix is None:
+                    self._lock_robot(key)
+                if key == f"{self.robot_prefix}/joints":
+                    self._joint_sample(s)
+            transforms.extend(self._tcp_transforms(fk))
         for key, s in batch:
             self._one(key, s, scene, deleted, transforms)
-        t_max = max((e["t"] for e in scene + transforms if e.get("t") is not None),
-                    default=max((t for _, t in deleted if t is not None), default=None))
-        if (scene or deleted) and self.scene.has_sinks():
-            self.scene.log(fm.scene_update(scene, deleted), log_time=fm.stamp_ns(t_max))
-            self.sent += 1
-        if transforms and self.tf.has_sinks():
-            self.tf.log(fm.frame_transforms(transforms), log_time=fm.stamp_ns(t_max))
-            self.sent += 1
-        return n
+        return n, scene, deleted, transforms
+
+    def _joint_sample(self, s: Any) -> None:
+        """Keep the newest decodable ``joints`` sample of the batch for forward kinematics."""
+        if not (self.scene.has_sinks() or self.tf.has_sinks()):
+            return
+        try:
+            body = codec.decode(str(s.encoding), s.payload.to_bytes())
+        except codec.DecodeError:
+            return                  # counted and reported where the joints channel decodes it
+        if isinstance(body, dict) and body.get("q") is not None:
+            self._joints = body
+
+    def _tcp_transforms(self, fk: dict[str, TcpKinematics]) -> list[dict]:
+        """base → TCP and base → TCP position frame of every modelled frame, from the newest
+        joints sample (names from the sample or meta; invalid joints give no pose)."""
+        j = self._joints
+        if j is None:
+            return []
+        q = list(j["q"])
+        names = j.get("names") or self._names("joints")
+        ok = bool(j.get("valid", True))
+        mask = j.get("valid_mask")
+        use = [ok or (mask is not None and bool(mask >> i & 1)) for i in range(len(q))]
+        out: list[dict] = []
+        for frame, kin in fk.items():
+            try:
+                pose = kin.pose(q, names, use)
+            except ValueError as e:
+                self._note(f"fk:{frame}:{names}", f"no TCP pose for frame {frame!r}: {e}")
+                continue
+            if pose is None:
+                continue
+            self.poses[frame] = (j.get("t"), *pose)
+            out.extend(fm.pose_transforms(frame, j.get("t"), *pose))
+        return out
+
+    def _note(self, what: str, text: str) -> None:
+        """One stderr line per ``what``, ever."""
+        if what not in self._noted:
+            self._noted.add(what)
+            print(f"gatewayd view: {text}", file=self.err, flush=True)
+
+    def arrow_frame(self, frame: str) -> str:
+        """The frame a wrench acting at ``frame``'s origin is drawn in: ``frame`` +
+        ``_base`` (TCP origin, base axes) once its pose is known, else ``frame`` itself."""
+        return fm.position_frame(frame) if frame in self.kinematics and frame in self.poses else frame
+
+    def set_meta(self, meta: dict) -> None:
+        """Take a meta reply: keep it, and (re)load the robot models its estimators name
+        (``model: {urdf, frame}``) when they changed. A model that cannot be loaded here is one
+        note on stderr; its frame then has no pose (the arrows stay at its origin)."""
+        specs: dict[str, str] = {}
+        for e in meta.get("estimators") or []:
+            m = e.get("model") if isinstance(e, dict) else None
+            if not isinstance(m, dict) or not isinstance(m.get("urdf"), str):
+                continue
+            frame = m.get("frame") or e.get("frame") or fm.DEFAULT_FRAME
+            if frame == fm.BASE_FRAME:
+                continue
+            if frame in specs and specs[frame] != m["urdf"]:
+                self._note(f"conflict:{frame}", f"estimator {e.get('name')!r}: model {m['urdf']!r} for "
+                                                f"frame {frame!r}, already {specs[frame]!r}: using the first")
+                continue
+            specs.setdefault(frame, m["urdf"])
+        if specs != self._model_specs:
+            kin: dict[str, TcpKinematics] = {}
+            for frame, spec in specs.items():
+                try:
+                    kin[frame] = TcpKinematics.load(spec, frame)
+                except (OSError, ValueError, ImportError, RuntimeError) as e:
+                    self._note(f"model:{spec}:{frame}", f"{e} — no TCP pose here: the {frame!r} arrows "
+                                                        f"stay at the origin of frame {frame!r}")
+            self._model_specs = specs
+            self.poses = {f: p for f, p in self.poses.items() if f in kin}
+            self.kinematics = kin
+        self.meta = meta
 
     def _lock_robot(self, key: str) -> str | None:
         """The stream of ``key`` below the viewed daemon's prefix; None for another daemon's."""
@@ -262,7 +431,7 @@ class View:
             frame = body.get("frame") or est.get("frame") or fm.DEFAULT_FRAME
             msg = fm.wrench_message(body, estimator=label, frame=frame, convention=est.get("convention"))
             if want_scene:
-                arrow = fm.wrench_arrow(body, entity_id=stream, label=label, frame=frame,
+                arrow = fm.wrench_arrow(body, entity_id=stream, label=label, frame=self.arrow_frame(frame),
                                         scale=self.arrow_scale, color=self._color(k))
                 if arrow is None:
                     deleted.append((stream, t))
@@ -325,7 +494,7 @@ class View:
             meta = query_meta(self.session, prefix)
             if meta is not None:
                 first = self.meta is None
-                self.meta = meta
+                self.set_meta(meta)
                 if first and self.layout_out:
                     self._write_layout(meta)
 

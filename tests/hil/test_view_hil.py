@@ -1,5 +1,5 @@
 """`gatewayd view` on a real HIL pair: `gatewayd run` + `gatewayd sim` (fbg_tendon: tendon drives on
-udp_multicast CAN, Hyperion emulator on TCP), the view as a third process serving Foxglove
+udp_multicast CAN, Hyperion emulator on TCP; arm7: CiA 402 drives on udp_multicast CAN), the view as a third process serving Foxglove
 WebSocket on a free port, and a WebSocket client here: serverInfo and advertise, subscriptions,
 binary message-data frames (opcode 1) decoded per the advertised encoding (JSON for the view's
 own schemas, protobuf for foxglove.SceneUpdate / FrameTransforms) and compared with what a Zenoh
@@ -86,12 +86,14 @@ def entities(scene: bytes) -> list[dict]:
 
 
 def transforms(tf: bytes) -> list[dict]:
-    """FrameTransforms.transforms (field 1): parent, child, timestamp, translation."""
+    """FrameTransforms.transforms (field 1): parent, child, timestamp, translation, rotation."""
     out = []
     for t in map(pb, pb(tf).get(1, [])):
         tr = pb(t.get(4, [b""])[0])
+        rot = pb(t.get(5, [b""])[0])
         out.append({"parent": t[2][0].decode(), "child": t[3][0].decode(), "stamp": _stamp(pb(t.get(1, [b""])[0])),
-                    "translation": (_d(tr, 1), _d(tr, 2), _d(tr, 3))})
+                    "translation": (_d(tr, 1), _d(tr, 2), _d(tr, 3)),
+                    "rotation": (_d(rot, 1), _d(rot, 2), _d(rot, 3), _d(rot, 4))})
     return out
 
 
@@ -239,3 +241,69 @@ def test_view_serves_a_live_hil_pair(tmp_path, mcast, zport, procs, collector):
     n_in, n_out = map(int, re.search(r"stopped \((\d+) samples in, (\d+) messages out\)", view.output).groups())
     assert n_in >= len(got["/wrench/fbg_cosserat"]) + len(got["/joints"])
     assert n_out >= sum(len(v) for v in got.values())
+
+
+def _fk(q):
+    """base ← tcp of config/robots/arm7.urdf at q, by pinocchio here (not via gatewayd)."""
+    import numpy as np
+    import pinocchio as pin
+
+    from conftest import CONFIG
+    model = pin.buildModelFromUrdf(str(CONFIG / "robots" / "arm7.urdf"))
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, np.array(q, dtype=float))
+    m = data.oMf[model.getFrameId("tcp")]
+    return np.array(m.translation), np.array(m.rotation)
+
+
+def test_view_draws_the_arm7_wrenches_at_the_tcp(tmp_path, mcast, zport, procs, collector):
+    """arm7: the view loads the model meta names (package:robots/arm7.urdf), publishes base → tcp
+    (the FK pose of the newest joints sample) and base → tcp_base (its position, base axes), and
+    draws the kf arrow in tcp_base."""
+    import numpy as np
+
+    def kf_only(d):
+        d["estimators"] = [e for e in d["estimators"] if e["name"] == "kf"]   # a 2-core machine
+
+    cfg = derived_config(tmp_path, "arm7.yaml", bus=udp_bus(mcast), zenoh_port=zport, patch=kf_only)
+    procs("run", "-c", str(cfg))
+    col = collector(zport, ["gatewayd/arm7/joints"])
+    procs("sim", "-c", str(cfg))
+    ws_port = free_port()
+    view = procs("view", "arm7", "--connect", f"tcp/127.0.0.1:{zport}", "--port", str(ws_port), "--rate", "20")
+    wait_until(lambda: "samples/s on" in view.output and "gatewayd view gatewayd/arm7" in view.output,
+               "the view's status line naming the daemon", 20.0, info=lambda: view.output, poll=0.1)
+
+    def stamp_of(t):
+        ns = round(t * 1e9)
+        return ns // 1_000_000_000, ns % 1_000_000_000
+
+    def tcp_tfs(got):
+        return [t for _, b in got["/tf"] for t in transforms(b) if t["child"] == "tcp"]
+
+    def matched(got):
+        zj = {stamp_of(j["t"]): j for j in col.of("/joints") if j["valid"]}
+        return [(t, zj[t["stamp"]]) for t in tcp_tfs(got) if t["stamp"] in zj]
+
+    def enough(got):
+        return (len(matched(got)) >= 5
+                and any(e["id"] == "wrench/kf" and e.get("arrow_length") is not None
+                        for _, s in got["/scene"] for e in entities(s)))
+
+    _, got = asyncio.run(foxglove_session(ws_port, ["/tf", "/scene"], enough, 25.0))
+    tfs = [t for _, b in got["/tf"] for t in transforms(b)]
+    assert {(t["parent"], t["child"]) for t in tfs} == {("base", "tcp"), ("base", "tcp_base")}
+    by_stamp = {t["stamp"]: t for t in tfs if t["child"] == "tcp_base"}
+    for t, j in matched(got):
+        p, R = _fk(j["q"])              # the daemon's joints sample of the transform's time
+        assert t["translation"] == pytest.approx(p.tolist(), abs=2e-3)                  # a few mm
+        x, y, z, w = t["rotation"]
+        assert math.isclose(x * x + y * y + z * z + w * w, 1.0, rel_tol=1e-9)
+        assert rotate_x(t["rotation"]) == pytest.approx(R[:, 0].tolist(), abs=1e-6)     # TCP x axis
+        pos = by_stamp[t["stamp"]]
+        assert pos["translation"] == t["translation"] and pos["rotation"] == (0.0, 0.0, 0.0, 1.0)
+    assert 0.3 < np.linalg.norm(tcp_tfs(got)[-1]["translation"]) < 1.5         # an arm's reach, not 0
+    arrows = [e for _, s in got["/scene"] for e in entities(s) if e["id"] == "wrench/kf"]
+    assert arrows and all(e["frame"] == "tcp_base" for e in arrows)
+    assert view.stop() == 0 and "Traceback" not in view.output, view.output
+    assert "no TCP pose" not in view.output, view.output

@@ -184,3 +184,224 @@ def test_layout_plots_only_what_the_view_publishes():
     custom = build_layout(["a"], 2, streams=["wrench/a", "joints"])
     assert [s["value"] for s in custom["configById"]["Plot!force"]["paths"]] == ["/wrench/a.force_norm"]
     assert len(custom["configById"]["Plot!joints"]["paths"]) == 2
+
+
+# ---- the TCP pose: meta's robot models, forward kinematics, arrows at the TCP ------------------
+
+ARM7_URDF = CONFIG / "robots" / "arm7.urdf"
+ARM7_JOINTS = [f"joint{i}" for i in range(1, 8)]
+Q = [0.31, -0.72, 0.45, 1.23, -0.58, 0.94, -1.1]
+
+
+def _oMf(q, urdf=ARM7_URDF, frame="tcp"):
+    """pinocchio's own TCP pose, computed here from the URDF file (not via gatewayd)."""
+    import numpy as np
+    import pinocchio as pin
+    model = pin.buildModelFromUrdf(str(urdf))
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, np.array(q, dtype=float))
+    m = data.oMf[model.getFrameId(frame)]
+    return np.array(m.translation), np.array(m.rotation)
+
+
+def _rot(quat):
+    import numpy as np
+    import pinocchio as pin
+    x, y, z, w = quat
+    assert math.isclose(x * x + y * y + z * z + w * w, 1.0, rel_tol=1e-12)
+    return np.array(pin.Quaternion(w, x, y, z).toRotationMatrix())
+
+
+def test_meta_names_the_estimators_models(tmp_path):
+    from types import SimpleNamespace
+
+    import yaml
+
+    from gatewayd.runtime import Runtime
+    from gatewayd.settings import load_settings
+
+    def meta_of(path):
+        rt = Runtime(load_settings(path), session=None, live=False)
+        rt.publisher = SimpleNamespace(zid=None)
+        return {e["name"]: e for e in rt.reporter.meta()["estimators"]}
+    arm7 = meta_of(CONFIG / "arm7.yaml")
+    assert {n: e["model"] for n, e in arm7.items()} == \
+        {n: {"urdf": "package:robots/arm7.urdf", "frame": "tcp"} for n in ("kf", "gmo", "gmo_weighted")}
+    assert meta_of(CONFIG / "soft_arm.yaml")["quasi_static"]["model"] == \
+        {"urdf": "package:robots/soft_arm.urdf", "frame": "tcp"}
+    assert all("model" not in e for e in meta_of(CONFIG / "fbg_tendon.yaml").values())
+    # a path relative to the config's directory is published absolute: a viewer can load it
+    data = yaml.safe_load((CONFIG / "arm7.yaml").read_text())
+    (tmp_path / "robots").mkdir()
+    (tmp_path / "robots" / "my.urdf").write_text(ARM7_URDF.read_text())
+    for e in data["estimators"]:
+        e["urdf"] = "robots/my.urdf"
+    (tmp_path / "cfg.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    assert meta_of(tmp_path / "cfg.yaml")["kf"]["model"] == {"urdf": str(tmp_path / "robots" / "my.urdf"),
+                                                              "frame": "tcp"}
+
+
+def test_tcp_fk_equals_pinocchios_oMf():
+    from gatewayd.view import TcpKinematics
+    rng = random.Random(5)
+    for spec in ("package:robots/arm7.urdf", str(ARM7_URDF)):
+        kin = TcpKinematics.load(spec, "tcp")
+        for q in [Q, [0.0] * 7] + [[rng.uniform(-2, 2) for _ in range(7)] for _ in range(20)]:
+            p_ref, R_ref = _oMf(q)
+            p, quat = kin.pose(q, ARM7_JOINTS)
+            assert p == pytest.approx(p_ref.tolist(), abs=1e-12)
+            assert _rot(quat) == pytest.approx(R_ref, abs=1e-12)
+            # the joints stream's order is mapped by name, not assumed to be the model's
+            perm = [6, 2, 0, 5, 1, 3, 4]
+            p2, quat2 = kin.pose([q[i] for i in perm], [ARM7_JOINTS[i] for i in perm])
+            assert p2 == pytest.approx(p, abs=1e-15) and quat2 == pytest.approx(quat, abs=1e-15)
+    assert kin.pose(Q, ARM7_JOINTS, use=[True] * 6 + [False]) is None       # an invalid joint: no pose
+    with pytest.raises(ValueError, match="joint7"):
+        kin.pose(Q[:6], ARM7_JOINTS[:6])
+    soft = TcpKinematics.load("package:robots/soft_arm.urdf", "tcp")       # soft_arm: by name too
+    names = ["rot1", "rot2", "rot3", "seg1", "seg2", "seg3", "seg4"]
+    q = [0.2, -0.3, 0.4, 0.15, -0.1, 0.25, 0.05]
+    by_model = {n: v for n, v in zip(names, q)}
+    p_ref, R_ref = _oMf([by_model[n] for n in (j for j, _, _ in soft.joints)],
+                        urdf=CONFIG / "robots" / "soft_arm.urdf")
+    p, quat = soft.pose(q, names)
+    assert p == pytest.approx(p_ref.tolist(), abs=1e-12) and _rot(quat) == pytest.approx(R_ref, abs=1e-12)
+
+
+class _FakeSub:
+    def __init__(self):
+        self.queue: list = []
+
+    def try_recv(self):
+        return self.queue.pop(0) if self.queue else None
+
+    def undeclare(self):
+        pass
+
+
+class _FakeSession:
+    def __init__(self):
+        self.sub = _FakeSub()
+
+    def declare_subscriber(self, keyexpr, handler):
+        return self.sub
+
+    def put(self, key: str, encoding: str, payload: bytes) -> None:
+        from types import SimpleNamespace
+        self.sub.queue.append(SimpleNamespace(key_expr=key, encoding=encoding,
+                                              payload=SimpleNamespace(to_bytes=lambda: payload)))
+
+
+class _Sink:
+    """Stands in for the view's /scene and /tf channels: a client is subscribed."""
+
+    def __init__(self):
+        self.logged = 0
+
+    def has_sinks(self):
+        return True
+
+    def log(self, msg, log_time=None):
+        msg.encode()
+        self.logged += 1
+
+
+def _view(urdf: str | None, err):
+    import foxglove
+
+    from gatewayd.view import View
+    session = _FakeSession()
+    v = View(session, foxglove.Context(), prefix="gatewayd/arm7", rate_hz=50, arrow_scale=0.02, err=err)
+    v.scene, v.tf = _Sink(), _Sink()
+    meta = {"robot": "arm7", "signals": {"joints": {"names": ARM7_JOINTS}},
+            "estimators": [{"name": n, "type": "kalman", "frame": "tcp", "convention": "on_robot",
+                            **({"model": {"urdf": urdf, "frame": "tcp"}} if urdf else {})}
+                           for n in ("kf", "gmo")]}
+    v.set_meta(meta)
+    return v, session
+
+
+def _feed(session, q, force, t=T):
+    jc, wc = codec.JointsCodec(7), codec.WrenchCodec("kf", "tcp")     # binary: names from meta
+    session.put("gatewayd/arm7/joints", jc.encoding, jc.binary(seq=1, t=t, q=q, dq=[0.0] * 7))
+    session.put("gatewayd/arm7/wrench/kf", wc.encoding,
+                wc.binary(seq=1, t=t, force=force, torque=[0.0] * 3, cov=[[float(i == k) for k in range(6)]
+                                                                           for i in range(6)], p_contact=0.9))
+
+
+def test_arrow_starts_at_the_tcp_and_points_along_f_in_base_axes():
+    import io
+
+    import numpy as np
+    err = io.StringIO()
+    v, session = _view("package:robots/arm7.urdf", err)
+    force = [3.0, -4.0, 12.0]
+    _feed(session, Q, force)
+    n, scene, deleted, transforms = v.collect()
+    assert n == 2 and not deleted and err.getvalue() == ""
+    tfs = {(t["parent"], t["child"]): t for t in transforms}
+    assert set(tfs) == {("base", "tcp"), ("base", "tcp_base")}
+    p_ref, R_ref = _oMf(Q)
+    pose, pos = tfs["base", "tcp"], tfs["base", "tcp_base"]
+    assert pose["translation"] == pytest.approx(p_ref.tolist(), abs=1e-12) and pose["t"] == pytest.approx(T)
+    assert _rot(pose["rotation"]) == pytest.approx(R_ref, abs=1e-12)
+    assert pos["translation"] == pose["translation"] and pos["rotation"] == (0.0, 0.0, 0.0, 1.0)
+    (arrow,) = [e for e in scene if e["id"] == "wrench/kf"]
+    assert arrow["frame_id"] == "tcp_base"
+    # compose: base ← tcp_base ← arrow; the arrow starts at the TCP and ends at TCP + scale·F
+    a = arrow["arrow"]
+    start = np.array(pos["translation"]) + _rot(pos["rotation"]) @ np.array(a["position"])
+    length = a["shaft_length"] + a["head_length"]
+    end = np.array(pos["translation"]) + _rot(pos["rotation"]) @ (
+        np.array(a["position"]) + np.array(fm.rotate(a["orientation"], (length, 0.0, 0.0))))
+    assert start == pytest.approx(p_ref, abs=1e-12)
+    assert end == pytest.approx(p_ref + 0.02 * np.array(force), abs=1e-9)
+    # the same arrow drawn in the rotated tcp frame would point elsewhere: the frame matters
+    wrong = p_ref + R_ref @ np.array(fm.rotate(a["orientation"], (length, 0.0, 0.0)))
+    assert np.linalg.norm(wrong - end) > 0.05
+    # the pump logs the scene and the transforms (protobuf-encodable) once per output period
+    _feed(session, Q, force, t=T + 0.02)
+    assert v.pump() == 2 and v.scene.logged == 1 and v.tf.logged == 1
+    # a wrench without new joints stays at the last known TCP
+    wc = codec.WrenchCodec("gmo", "tcp")
+    session.put("gatewayd/arm7/wrench/gmo", wc.encoding, wc.binary(seq=2, t=T + 0.04, force=[1.0, 0, 0],
+                                                                    torque=[0.0] * 3, cov=np.eye(6).tolist()))
+    _, scene, _, transforms = v.collect()
+    assert transforms == [] and scene[0]["frame_id"] == "tcp_base"
+
+
+def test_invalid_joints_give_no_pose():
+    import io
+    v, session = _view("package:robots/arm7.urdf", io.StringIO())
+    jc = codec.JointsCodec(7)
+    session.put("gatewayd/arm7/joints", jc.encoding, jc.binary(seq=1, t=T, q=Q, dq=[0.0] * 7, valid=False,
+                                                               valid_mask=0b0111111))
+    assert v.collect()[3] == []
+    session.put("gatewayd/arm7/joints", jc.encoding, jc.binary(seq=2, t=T, q=Q, dq=[0.0] * 7, valid=False,
+                                                               valid_mask=0b1111111))
+    assert len(v.collect()[3]) == 2                                 # every joint the model needs is valid
+
+
+def test_missing_model_degrades_to_the_root_tcp_frame(tmp_path):
+    import io
+    err = io.StringIO()
+    missing = str(tmp_path / "elsewhere" / "arm7.urdf")            # a path on the daemon's host only
+    v, session = _view(missing, err)
+    v.set_meta(v.meta)                                              # meta is asked again every 30 s
+    assert v.kinematics == {}
+    notes = err.getvalue().strip().splitlines()
+    assert len(notes) == 1 and missing in notes[0] and "no TCP pose" in notes[0], notes
+    force = [0.0, 3.0, 4.0]
+    _feed(session, Q, force)
+    n, scene, deleted, transforms = v.collect()
+    assert n == 2 and transforms == []
+    (arrow,) = scene
+    assert arrow["frame_id"] == "tcp" and arrow["arrow"]["position"] == (0.0, 0.0, 0.0)   # as before
+    assert fm.rotate(arrow["arrow"]["orientation"], (1, 0, 0)) == pytest.approx((0, 0.6, 0.8))
+    assert len(err.getvalue().strip().splitlines()) == 1
+    # a daemon whose meta has no models (fbg_tendon, an older daemon): the same, without a note
+    err2 = io.StringIO()
+    v2, session2 = _view(None, err2)
+    _feed(session2, Q, force)
+    _, scene, _, transforms = v2.collect()
+    assert transforms == [] and v2.kinematics == {} and scene[0]["frame_id"] == "tcp" and err2.getvalue() == ""
