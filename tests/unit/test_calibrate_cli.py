@@ -80,9 +80,10 @@ def calibrate(logs, out, *extra):
 
 
 def test_calibrate_identifies_a_robot_heavier_than_its_urdf(tmp_path):
-    """Two logs of a robot whose links are 15 % heavier than the URDF says: without
-    identification the noise model is left with a gravity bias and `calibrate` warns; with it
-    (the default) the bias is gone and the fragment runs — check-config accepts it."""
+    """Two logs of a robot whose links are 15 % heavier than the configured model says: without
+    identification (the configured links kept) the noise model is left with a gravity bias and
+    `calibrate` warns; with it (the default) the bias is gone and the fragment runs —
+    check-config accepts it."""
     logs = [tmp_path / f"free{i}.log" for i in (1, 2)]
     heavy = np.full(7, 1.15)
     for i, log in enumerate(logs):
@@ -90,7 +91,9 @@ def test_calibrate_identifies_a_robot_heavier_than_its_urdf(tmp_path):
     r = calibrate(logs, tmp_path / "kept.yaml", "--no-identify")
     assert r.returncode == 0, r.stderr
     assert "warning: joint2: the moving friction-model error has a mean" in r.stderr, r.stderr
-    assert "inertial" not in (tmp_path / "kept.yaml").read_text()
+    (kept,) = yaml.safe_load((tmp_path / "kept.yaml").read_text())["estimators"]
+    configured = load_settings(CONFIG / "arm7.yaml").estimators[0].params
+    assert kept.get("inertial") == configured.inertial          # the configured model, as it was
     out = tmp_path / "kf.yaml"
     r = calibrate(logs, out)
     assert r.returncode == 0, r.stderr
