@@ -7,7 +7,7 @@ SETUP  ?= arm7
 DURATION ?=
 PORT    ?=
 
-.PHONY: install demo test fuzz bench check-units clean
+.PHONY: install demo test test-slow fuzz bench check-units clean
 
 install: $(STAMP)
 
@@ -27,6 +27,11 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	GATEWAYD_REQUIRE_KERNELS=1 $(BIN)/python -m pytest -q -rs
+
+# The long suites (pytest marker `slow`: tests/hil/test_fleet.py, tests/hil/test_docs_commands.py,
+# ≈ 3 min), kept out of `make test`'s 6-minute budget; .ci/run runs them after it.
+test-slow: $(STAMP)
+	GATEWAYD_REQUIRE_KERNELS=1 $(BIN)/python -m pytest -q -rs -m slow
 
 # The fuzz suites of `make test` (tests/unit/test_fuzz_paths.py, test_fbg_frames.py), long:
 # FUZZ_EXAMPLES examples per suite (150 in make test).

@@ -31,6 +31,8 @@ import pytest
 
 from conftest import CONFIG, ROOT, wait_until
 
+pytestmark = pytest.mark.slow          # make test-slow (outside make test's budget)
+
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 NEEDS_DAEMON = re.compile(r"^gatewayd (echo|list|top|record|view)\b")
 LONG_RUNNING = re.compile(r"^gatewayd (run|sim|demo|view|top|record|echo|replay)\b")

@@ -14,6 +14,8 @@ import pytest
 
 from conftest import ROOT, derived_config, free_port, udp_bus, wait_until, zenoh_session
 
+pytestmark = pytest.mark.slow          # make test-slow (outside make test's budget)
+
 
 def cli(*args, timeout=30):
     t0 = time.monotonic()

@@ -246,7 +246,7 @@ def test_plant_contract_and_no_solve_in_step(small_plant, monkeypatch):
 
 def test_make_plant_registry_and_free_scenario():
     from gatewayd.sim import PLANTS, SCENARIOS, make_plant
-    assert "fbg_tendon" in PLANTS and SCENARIOS["fbg_tendon"] == ("default", "free")
+    assert "fbg_tendon" in PLANTS and SCENARIOS["fbg_tendon"] == ("default", "free", "random")
     plant = make_plant(SimpleNamespace(plant="fbg_tendon", seed=1, scenario="free", rate_hz=1000.0,
                                        params={"wavelength_noise_pm": 0.5}))
     assert plant.dt == pytest.approx(1e-3) and plant.params.wavelength_noise_pm == 0.5
