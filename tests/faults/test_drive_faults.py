@@ -72,8 +72,11 @@ def test_heartbeat_loss_is_reported_and_invalidates(rig):
     n = len(rig.samples)
     time.sleep(0.1)
     assert rig.samples[n:] and not any(s["valid"] for s in rig.samples[n:])
+    # the health thread sees the missing heartbeat; the cycle thread counts the loss on its next
+    # cycle (drivers.cia402 _hb_ok), so the count may trail the first "heartbeat missing" record
+    rig.wait(lambda h: h["sources"]["drives"]["counters"]["heartbeat_lost"] >= 1, 1.0, "the loss counted")
     rig.emu.heartbeat_enabled = True
-    rig.wait(lambda h: h["state"] == "ok", 2, "recovery")
+    h = rig.wait(lambda h: h["state"] == "ok", 2, "recovery")
     assert h["sources"]["drives"]["counters"]["heartbeat_lost"] >= 1
 
 
