@@ -106,10 +106,10 @@ class Daemon:
 
     # -- session ---------------------------------------------------------------------------
     def _open_session(self, s: Settings):
-        from .zenohio import _endpoints, build_config, lease_s, open_session
+        from .zenohio import endpoints, build_config, lease_s, open_session
         cfg = build_config(s.zenoh, listen=self.listen, connect=self.connect, config_dir=s.config_dir)
         self._lease_s = lease_s(cfg)
-        self._connects = bool(_endpoints(cfg, "connect"))   # a router's tokens may come late
+        self._connects = bool(endpoints(cfg, "connect"))   # a router's tokens may come late
         return open_session(cfg)
 
     def _prefix_free(self, s: Settings) -> bool:

@@ -52,7 +52,7 @@ class SessionError(RuntimeError):
 
 def _session_problem(cfg: zenoh.Config, text: str) -> str:
     low = text.lower()
-    listen = ", ".join(_endpoints(cfg, "listen")) or "(none)"
+    listen = ", ".join(endpoints(cfg, "listen")) or "(none)"
     if "address already in use" in low or "addrinuse" in low or "os error 98" in low:
         return (f"cannot listen on {listen}: the port is taken (another gatewayd, a Zenoh router or "
                 f"rmw_zenohd?); choose another with --listen tcp/127.0.0.1:PORT or zenoh.listen")
@@ -83,12 +83,12 @@ def build_config(zs: ZenohSettings | None = None, *, listen: list[str] | None = 
     # the daemon's endpoints: command line, then config keys, then the JSON5 file, then defaults
     daemon_listen = listen if listen is not None else zs.listen
     if daemon_listen is None:
-        daemon_listen = _endpoints(cfg, "listen") if zs.config_file else [DEFAULT_ENDPOINT]
+        daemon_listen = endpoints(cfg, "listen") if zs.config_file else [DEFAULT_ENDPOINT]
     if role == "daemon":
         lst = daemon_listen
         con = connect if connect is not None else zs.connect
         if con is None and zs.config_file:
-            con = _endpoints(cfg, "connect")
+            con = endpoints(cfg, "connect")
         elif con is None:
             # the local router is optional: do not wait for it at open (it is retried in the
             # background and joins when it starts)
@@ -141,14 +141,15 @@ def check_protocols(cfg: zenoh.Config, source: str) -> None:
     if not allowed:
         return
     for which in ("listen", "connect"):
-        for ep in _endpoints(cfg, which):
+        for ep in endpoints(cfg, which):
             proto = ep.split("/", 1)[0]
             if proto not in allowed:
                 raise ValueError(f"{source}: {which} endpoint {ep!r} uses {proto}, but "
                                  f"transport.link.protocols allows only {', '.join(allowed)}")
 
 
-def _endpoints(cfg: zenoh.Config, which: str) -> list[str]:
+def endpoints(cfg: zenoh.Config, which: str) -> list[str]:
+    """A config's ``listen`` or ``connect`` endpoints (the per-mode form resolved by its mode)."""
     try:
         v = json.loads(cfg.get_json(f"{which}/endpoints"))
     except Exception:
