@@ -77,7 +77,12 @@ class Rig:
         return self.drv.setup.reports
 
     def node_health(self, name):
-        return self.drv.health(time.time())["nodes"][name]
+        """The node's health as the daemon reports it: the driver is updated each cycle, so the
+        sample age is the last frame's, not that of the test's last :meth:`wait_data`."""
+        now = time.time()
+        if self.drv.has_data():
+            self.drv.update(self.blocks, now)
+        return self.drv.health(now)["nodes"][name]
 
     def wait_data(self, timeout=2.0):
         """Fresh data from every node; returns the converted block."""
