@@ -8,8 +8,11 @@ payload (replay's ``--out``), and the ROS 2 mirror (``publish.ros2``): each wren
 ``geometry_msgs/msg/WrenchStamped`` and the joints as ``sensor_msgs/msg/JointState``, on rmw_zenoh
 keys with rmw_zenoh's attachment, one publisher entity (GID, sequence from 1) per topic, and the
 ``@ros2_lv`` graph tokens of one node and its publishers (gatewayd/ros2graph.py) so that graph
-tools see them. The runtime's cycle calls :meth:`put` and :meth:`next_seq` directly (bound once);
-everything else publishes through :meth:`publish`. The JointState mirror rides on the joints
+tools see them. The runtime's cycle collects its payloads (:meth:`next_seq`, bound once) and
+hands them over in one :meth:`put_cycle` at its end; everything else publishes through
+:meth:`publish`. Puts spread over a cycle each wake Zenoh's transmit thread for a write of its
+own: the same seven arm7 puts cost ≈ 40 µs in one burst against ≈ 90 µs spread over the cycle
+(in the putting thread; ≈ 200 µs per cycle for the whole process), bench/README.md. The JointState mirror rides on the joints
 stream's encoder (wrapped in :meth:`add`, only when enabled): the runtime needs no hook of its own.
 """
 from __future__ import annotations
@@ -44,6 +47,7 @@ class Publisher:
         self._js_pub: Any = None
         self._js_seq = 0
         self._js_gid = b""
+        self._mirror_held: list[tuple[Any, bytes, bytes]] = []   # the cycle's ROS 2 puts (cycle thread)
 
     # -- building ------------------------------------------------------------------------------
     def add(self, name: str, c: Any, kind: str | None = None) -> None:
@@ -129,6 +133,24 @@ class Publisher:
         if self.sink is not None:
             self.sink(f"{self.prefix}/{name}", self.encodings[name], payload)
 
+    def put_cycle(self, items: list[tuple[str, bytes]]) -> None:
+        """One cycle's samples, in order, then its ROS 2 mirror samples: one burst of puts."""
+        streams, sink = self.streams, self.sink
+        if streams is not None:
+            streams.put_many(items, self._attachment)
+        if sink is not None:
+            prefix, encodings = self.prefix, self.encodings
+            for name, payload in items:
+                sink(f"{prefix}/{name}", encodings[name], payload)
+        held = self._mirror_held
+        if held:
+            for pub, payload, attachment in held:
+                try:
+                    pub.put(payload, attachment=attachment)
+                except Exception as e:
+                    log.debug("ros2 mirror: %s", e)
+            held.clear()
+
     def publish(self, name: str, payload_of_seq: Callable[[int], bytes]) -> None:
         """Put one sample on ``<prefix>/<name>``, the payload built from the stream's next seq
         (health, replay; the cycle's own streams go the same way, inlined)."""
@@ -158,16 +180,14 @@ class Publisher:
         if not w.valid:
             return                       # ROS 2 messages carry no validity: send only valid ones
         seq = self._ros2_seq[name] = self._ros2_seq[name] + 1
-        try:
-            self._ros2_pubs[name].put(codec.wrench_stamped_cdr(w.t, w.frame, w.force, w.torque),
-                                      attachment=codec.rmw_zenoh_attachment(seq, w.t, self._ros2_gid[name]))
-        except Exception as e:
-            log.debug("ros2 mirror: %s", e)
+        self._mirror_held.append((self._ros2_pubs[name], codec.wrench_stamped_cdr(w.t, w.frame, w.force, w.torque),
+                                  codec.rmw_zenoh_attachment(seq, w.t, self._ros2_gid[name])))
 
     def _mirroring_joints(self, encode: Callable[..., bytes]) -> Callable[..., bytes]:
-        """The joints stream's encoder, which also puts each valid sample as JointState (position
-        q, velocity dq, effort tau; NaN where not measured) once the mirror is open. Called by
-        the cycle like any encoder, so the ROS sample goes out just before the gatewayd one."""
+        """The joints stream's encoder, which also mirrors each valid sample as JointState
+        (position q, velocity dq, effort tau; NaN where not measured) once the mirror is open.
+        Called by the cycle like any encoder; the ROS sample goes out with the cycle's other
+        mirror samples (:meth:`put_cycle`)."""
         js = self._js
         assert js is not None
 
@@ -178,10 +198,7 @@ class Publisher:
             pub = self._js_pub
             if pub is not None and valid:    # ROS messages carry no validity: valid ones only
                 self._js_seq = seq_ = self._js_seq + 1
-                try:
-                    pub.put(js.encode(t, q, dq, tau),
-                            attachment=codec.rmw_zenoh_attachment(seq_, t, self._js_gid))
-                except Exception as e:
-                    log.debug("ros2 joint_states mirror: %s", e)
+                self._mirror_held.append((pub, js.encode(t, q, dq, tau),
+                                          codec.rmw_zenoh_attachment(seq_, t, self._js_gid)))
             return payload
         return encode_and_mirror

@@ -248,9 +248,18 @@ class Runtime:
 
     def _publish_cycle(self, now: float) -> None:
         """Validity, estimators and every cycle-rate stream of one cycle (the hot path: the
-        per-stream encoders, keyword sets and input lists are built once, in _plan_cycle)."""
+        per-stream encoders, keyword sets and input lists are built once, in _plan_cycle). The
+        payloads are put in one burst at the end (Publisher.put_cycle)."""
         pub = self.publisher
-        nseq, put = pub.next_seq, pub.put
+        batch: list[tuple[str, bytes]] = []
+        try:
+            self._encode_cycle(now, batch)
+        finally:                  # what a failing cycle had encoded still goes out
+            pub.put_cycle(batch)
+
+    def _encode_cycle(self, now: float, batch: list[tuple[str, bytes]]) -> None:
+        pub = self.publisher
+        nseq, hold = pub.next_seq, batch.append
         mirror = pub.mirror_ros2 if pub.mirrors else None
         fresh_all, newest = self._fresh_all, self._newest
         for gname, g, stream, enc, kw, weights in self._group_plan:
@@ -264,15 +273,15 @@ class Runtime:
                 continue
             if weights is not None:             # valid_mask: bit i = signal i fresh
                 mask = int(np.dot(fresh[:64], weights))
-                put(stream, enc(seq=nseq(stream), t=t, valid=valid, valid_mask=mask, **kw))
+                hold((stream, enc(seq=nseq(stream), t=t, valid=valid, valid_mask=mask, **kw)))
             else:
-                put(stream, enc(seq=nseq(stream), t=t, valid=valid, **kw))
+                hold((stream, enc(seq=nseq(stream), t=t, valid=valid, **kw)))
         for d, names in self._driver_plan:
             values = d.stream_values(now)
             for sname in names:
                 kw = values.get(sname)
                 if kw is not None:
-                    put(sname, self.codecs[sname](seq=nseq(sname), **kw))
+                    hold((sname, self.codecs[sname](seq=nseq(sname), **kw)))
         for e, inputs, groups_ok, st, w_name, w_enc, c_name, c_enc in self._est_plan:
             valid = groups_ok and all([fresh_all[g] for g in e.inputs])
             t = max([newest[g] for g in e.inputs]) if groups_ok else now
@@ -291,18 +300,18 @@ class Runtime:
                 st["invalid"] += 1
             st["valid"] = ok
             self._last_out[e.name] = out        # health reads p_contact, contact, |F| from it
-            put(w_name, w_enc(seq=nseq(w_name), t=w_.t, force=w_.force, torque=w_.torque, cov=w_.cov,
-                              p_contact=c_.p_contact, contact=c_.contact, valid=ok))
+            hold((w_name, w_enc(seq=nseq(w_name), t=w_.t, force=w_.force, torque=w_.torque, cov=w_.cov,
+                                p_contact=c_.p_contact, contact=c_.contact, valid=ok)))
             if mirror is not None:
                 mirror(e.name, w_)
-            put(c_name, c_enc(seq=nseq(c_name), t=w_.t, p_contact=c_.p_contact, contact=c_.contact,
-                              threshold=c_.threshold, direction=c_.direction, valid=ok and c_.valid))
+            hold((c_name, c_enc(seq=nseq(c_name), t=w_.t, p_contact=c_.p_contact, contact=c_.contact,
+                                threshold=c_.threshold, direction=c_.direction, valid=ok and c_.valid)))
             extra = out.extra.get("streams") if out.extra else None
             if extra:
                 for sname, kw in extra.items():
                     enc = self.codecs.get(sname)
                     if enc is not None:
-                        put(sname, enc(seq=nseq(sname), **kw))
+                        hold((sname, enc(seq=nseq(sname), **kw)))
 
     def _plan_cycle(self) -> None:
         """What _publish_cycle walks each cycle, resolved once."""

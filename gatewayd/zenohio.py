@@ -192,6 +192,17 @@ class Streams:
             self.errors += 1
             log.debug("put %s failed: %s", name, e)
 
+    def put_many(self, items: list[tuple[str, bytes]], attachment: bytes | None) -> None:
+        """:meth:`put` of each ``(name, payload)``, back to back (one cycle's burst)."""
+        pubs = self._pubs
+        for name, payload in items:
+            try:
+                pubs[name].put(payload, attachment=attachment)
+                self.puts += 1
+            except Exception as e:   # a Zenoh hiccup must not stop the cycle
+                self.errors += 1
+                log.debug("put %s failed: %s", name, e)
+
     def raw_publisher(self, key: str, encoding: str):
         """A publisher on a key outside the prefix (the ROS 2 mirror), closed with the others."""
         p = self.session.declare_publisher(key, encoding=zenoh.Encoding(encoding),
