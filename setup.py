@@ -1,9 +1,15 @@
-"""Build of the compiled estimator kernels; everything else is declared in pyproject.toml.
+"""Build of the compiled hot-path code; everything else is declared in pyproject.toml.
 
-``optional=True``: where the extension cannot be compiled (no C compiler), the package still
-installs and the estimators run their numpy reference code (``gatewayd.estimators.kalman``).
+- ``gatewayd.estimators._momentum``: the estimator kernels (reference: the numpy code in
+  ``gatewayd.estimators.kalman``);
+- ``gatewayd._canio``: the udp_multicast drain (reference: ``gatewayd.canio.unpack_datagram``).
+
+``optional=True``: where an extension cannot be compiled (no C compiler), the package still
+installs and runs the Python reference code.
 """
 from setuptools import Extension, setup
 
 setup(ext_modules=[Extension("gatewayd.estimators._momentum", ["estimators/_momentum.c"], optional=True,
+                             extra_compile_args=["-O2"]),
+                   Extension("gatewayd._canio", ["gatewayd/_canio.c"], optional=True,
                              extra_compile_args=["-O2"])])

@@ -13,7 +13,13 @@ first frame and then drains everything already queued in one go, returning light
 the bus's socket, non-blocking, with the kernel receive timestamp (``SO_TIMESTAMPNS``) that
 python-can enabled. Any python-can peer (``can.Bus(interface="udp_multicast")``) reads what we
 send and we read what it sends. A datagram that is not such a map is a malformed frame: counted
-(:attr:`FrameIO.malformed`) and skipped; the bus stays up.
+(:attr:`FrameIO.malformed`) and skipped; the bus stays up. The drain is one call of a C function
+(``gatewayd/_canio.c``, built by ``make install``): recvmmsg() of everything queued and the
+msgpack map of each datagram unpacked into a :class:`Frame`, ≈ 1 µs per frame against ≈ 12 µs
+for a recvmsg() and msgpack.unpackb() per datagram in Python. :func:`unpack_datagram` is the
+reference: any datagram not of the plain shape python-can writes is handed back to it, so both
+paths accept and refuse the same datagrams (``UdpMulticastIO.compiled = False`` reads with the
+reference alone; tests/unit/test_canio_kernel.py compares them).
 
 Every other interface: python-can's ``recv`` for the first frame, ``recv(0)`` to drain, and
 ``can.Message`` frames (they have the same attributes).
@@ -30,6 +36,11 @@ from typing import Any
 
 import can
 import msgpack
+
+try:                                     # the compiled drain (gatewayd/_canio.c)
+    from . import _canio
+except ImportError:                      # no C compiler at install: the Python reference below
+    _canio = None
 
 #: CiA 301 SYNC: the cycle clock that the core produces (``cycle.sync_producer``) and listens to
 SYNC_ID = 0x080
@@ -172,6 +183,7 @@ class UdpMulticastIO(FrameIO):
         self._fd_bus = getattr(bus, "protocol", None) == can.CanProtocol.CAN_FD
         self._packer = msgpack.Packer(use_bin_type=True)
         self.send_errors = 0
+        self.compiled = _canio is not None      # False: read with the Python reference only
 
     def read(self, timeout: float) -> list[Any]:
         try:
@@ -187,6 +199,28 @@ class UdpMulticastIO(FrameIO):
         return self._fd
 
     def read_ready(self) -> list[Any]:
+        if not self.compiled:
+            return self.read_ready_reference()
+        items, bad, undecided, err = _canio.drain_udp(self._fd, self._bufsize, MAX_BATCH,
+                                                      bool(self._anc), self._fd_bus, Frame)
+        self.malformed += bad
+        if undecided:                      # datagrams of an unusual shape: the reference judges
+            judged = []
+            for it in items:
+                if type(it) is tuple:
+                    it = unpack_datagram(it[0], it[1], self._fd_bus)
+                    if it is None:
+                        self.malformed += 1
+                        continue
+                judged.append(it)
+            items = judged
+        if err and not items:
+            raise can.CanOperationError(f"udp_multicast receive failed: {os.strerror(err)}",
+                                        error_code=err)
+        return items
+
+    def read_ready_reference(self) -> list[Any]:
+        """:meth:`read_ready` in Python: one recvmsg() and :func:`unpack_datagram` per datagram."""
         out: list[Any] = []
         recvmsg, size, anc, fd_bus = self._sock.recvmsg, self._bufsize, self._anc, self._fd_bus
         unpack_ts = _TIMESPEC.unpack

@@ -1,0 +1,328 @@
+/*
+ * Compiled receive path of python-can's udp_multicast bus (gatewayd/canio.py): one call drains
+ * the socket with recvmmsg() and unpacks each datagram — one msgpack map, the keys of
+ * ``can.interfaces.udp_multicast.utils.pack_message`` — into a gatewayd ``Frame``, with the
+ * kernel receive time (SO_TIMESTAMPNS) when python-can enabled it.
+ *
+ * ``canio.unpack_datagram`` is the reference. This code decodes only the plain shape python-can
+ * writes (a map of string keys whose values are nil, bool, int, float or bin/str); a datagram of
+ * any other shape is handed back as (bytes, t) for the reference to judge, so both paths accept
+ * and refuse exactly the same datagrams (tests/unit/test_canio_kernel.py feeds both the same
+ * datagrams). Plain CPython C API; the GIL is held throughout (the socket is non-blocking).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <errno.h>
+#include <string.h>
+#include <time.h>
+#include <sys/socket.h>
+#include <sys/uio.h>
+
+#define CHUNK 64                       /* datagrams per recvmmsg() */
+#define MAX_ID_EXT 0x1FFFFFFFLL
+#define MAX_ID_STD 0x7FFLL
+
+static char *g_buf = NULL;             /* CHUNK × bufsize bytes, grown on demand (GIL-protected) */
+static Py_ssize_t g_bufsize = 0;
+
+/* ---------------------------------------------------------------------------------------------
+ * msgpack, the subset python-can writes
+ * ------------------------------------------------------------------------------------------- */
+enum { V_NIL, V_BOOL, V_INT, V_UINT, V_FLOAT, V_BIN, V_STR };
+
+typedef struct {
+    int kind;
+    long long i;                       /* V_BOOL (0/1), V_INT */
+    unsigned long long u;              /* V_UINT */
+    const unsigned char *p;            /* V_BIN, V_STR */
+    size_t n;
+} Val;
+
+static inline unsigned long long
+be(const unsigned char *p, int n)
+{
+    unsigned long long v = 0;
+    for (int k = 0; k < n; k++)
+        v = (v << 8) | p[k];
+    return v;
+}
+
+/* One value at *pos; 0 when it is not of the plain subset (or truncated). */
+static int
+read_val(const unsigned char *b, size_t len, size_t *pos, Val *v)
+{
+    size_t i = *pos;
+    if (i >= len)
+        return 0;
+    unsigned char c = b[i++];
+    size_t need = 0, hdr = 0;
+    if (c <= 0x7f) { v->kind = V_INT; v->i = c; }
+    else if (c >= 0xe0) { v->kind = V_INT; v->i = (signed char)c; }
+    else if (c == 0xc0) { v->kind = V_NIL; }
+    else if (c == 0xc2 || c == 0xc3) { v->kind = V_BOOL; v->i = c == 0xc3; }
+    else if (c >= 0xa0 && c <= 0xbf) { v->kind = V_STR; need = c & 0x1f; }
+    else {
+        switch (c) {
+        case 0xcc: case 0xcd: case 0xce: case 0xcf: {       /* uint 8/16/32/64 */
+            int n = 1 << (c - 0xcc);
+            if (i + n > len) return 0;
+            v->kind = V_UINT; v->u = be(b + i, n); i += n;
+            break;
+        }
+        case 0xd0: case 0xd1: case 0xd2: case 0xd3: {       /* int 8/16/32/64 */
+            int n = 1 << (c - 0xd0);
+            if (i + n > len) return 0;
+            unsigned long long u = be(b + i, n); i += n;
+            if (n < 8 && (u >> (8 * n - 1)) & 1)             /* sign-extend */
+                u |= ~0ULL << (8 * n);
+            v->kind = V_INT; v->i = (long long)u;
+            break;
+        }
+        case 0xca: if (i + 4 > len) return 0; v->kind = V_FLOAT; i += 4; break;
+        case 0xcb: if (i + 8 > len) return 0; v->kind = V_FLOAT; i += 8; break;
+        case 0xc4: v->kind = V_BIN; hdr = 1; break;
+        case 0xc5: v->kind = V_BIN; hdr = 2; break;
+        case 0xc6: v->kind = V_BIN; hdr = 4; break;
+        case 0xd9: v->kind = V_STR; hdr = 1; break;
+        case 0xda: v->kind = V_STR; hdr = 2; break;
+        case 0xdb: v->kind = V_STR; hdr = 4; break;
+        default: return 0;                                  /* arrays, maps, ext: the reference */
+        }
+        if (hdr) {
+            if (i + hdr > len) return 0;
+            need = (size_t)be(b + i, (int)hdr); i += hdr;
+        }
+    }
+    if (v->kind == V_BIN || v->kind == V_STR) {
+        if (need > len - i) return 0;
+        v->p = b + i; v->n = need; i += need;
+        if (v->kind == V_STR)                   /* non-ASCII text: the reference checks UTF-8 */
+            for (size_t k = 0; k < need; k++)
+                if (v->p[k] & 0x80) return 0;
+    }
+    *pos = i;
+    return 1;
+}
+
+/* Truthiness of a flag value as Python's bool(); -1: not a plain flag (the reference decides). */
+static int
+truth(const Val *v)
+{
+    switch (v->kind) {
+    case V_NIL: return 0;
+    case V_BOOL: case V_INT: return v->i != 0;
+    case V_UINT: return v->u != 0;
+    default: return -1;
+    }
+}
+
+#define KEY(name) (kn == sizeof(name) - 1 && memcmp(k, name, kn) == 0)
+
+/*
+ * The frame of one datagram as unpack_datagram() builds it: 1 and *out set (a Frame, or None
+ * for a datagram that is not a valid frame), or 0 when the reference must judge it.
+ */
+static int
+decode(const unsigned char *b, size_t len, double t, int fd_bus, PyObject *frame_type, PyObject **out)
+{
+    size_t pos = 0, npairs;
+    if (len == 0) return 0;
+    unsigned char c = b[pos++];
+    if (c >= 0x80 && c <= 0x8f) npairs = c & 0x0f;
+    else if (c == 0xde && len >= 3) { npairs = (size_t)be(b + 1, 2); pos = 3; }
+    else return 0;
+    Val aid = {0}, data = {0}, dlc = {0};
+    int have_aid = 0, have_data = 0, have_dlc = 0;
+    int ext = 1, rtr = 0, err = 0, is_fd = 0;           /* the reference's defaults */
+    for (size_t k_i = 0; k_i < npairs; k_i++) {
+        Val kv, v;
+        if (!read_val(b, len, &pos, &kv) || kv.kind != V_STR) return 0;
+        if (!read_val(b, len, &pos, &v)) return 0;
+        const char *k = (const char *)kv.p;
+        size_t kn = kv.n;
+        int f;
+        if (KEY("arbitration_id")) { aid = v; have_aid = 1; }
+        else if (KEY("data")) { data = v; have_data = 1; }
+        else if (KEY("dlc")) { dlc = v; have_dlc = 1; }
+        else if (KEY("is_extended_id")) { if ((f = truth(&v)) < 0) return 0; ext = f; }
+        else if (KEY("is_remote_frame")) { if ((f = truth(&v)) < 0) return 0; rtr = f; }
+        else if (KEY("is_error_frame")) { if ((f = truth(&v)) < 0) return 0; err = f; }
+        else if (KEY("is_fd")) { if ((f = truth(&v)) < 0) return 0; is_fd = f; }
+        /* timestamp, channel, bitrate_switch, error_state_indicator, others: read and ignored */
+    }
+    if (pos != len) return 0;                           /* trailing bytes: msgpack's ExtraData */
+    if (!have_aid || !have_data) return 0;
+    if (data.kind != V_BIN) return 0;
+    if (have_dlc && dlc.kind != V_INT && dlc.kind != V_UINT && dlc.kind != V_NIL) return 0;
+    long long id;
+    if (aid.kind == V_INT) id = aid.i;
+    else if (aid.kind == V_UINT) id = aid.u > (unsigned long long)MAX_ID_EXT ? -1 : (long long)aid.u;
+    else return 0;                                      /* bool, float, …: the reference says no */
+    if (id < 0 || id > (ext ? MAX_ID_EXT : MAX_ID_STD) || data.n > (size_t)(is_fd ? 64 : 8)
+            || (is_fd && !fd_bus)) {
+        Py_INCREF(Py_None);
+        *out = Py_None;
+        return 1;
+    }
+    PyObject *args[8];
+    args[0] = PyLong_FromLongLong(id);
+    args[1] = PyBytes_FromStringAndSize((const char *)data.p, (Py_ssize_t)data.n);
+    args[2] = PyFloat_FromDouble(t);
+    args[3] = PyBool_FromLong(ext);
+    args[4] = PyBool_FromLong(rtr);
+    args[5] = PyBool_FromLong(err);
+    if (!have_dlc) args[6] = PyLong_FromSize_t(data.n);
+    else if (dlc.kind == V_NIL) { Py_INCREF(Py_None); args[6] = Py_None; }
+    else if (dlc.kind == V_INT) args[6] = PyLong_FromLongLong(dlc.i);
+    else args[6] = PyLong_FromUnsignedLongLong(dlc.u);
+    args[7] = PyBool_FromLong(is_fd);
+    PyObject *f = NULL;
+    int ok = 1;
+    for (int k = 0; k < 8; k++)
+        if (args[k] == NULL) ok = 0;
+    if (ok)
+        f = PyObject_Vectorcall(frame_type, args, 8, NULL);
+    for (int k = 0; k < 8; k++)
+        Py_XDECREF(args[k]);
+    if (f == NULL) {
+        *out = NULL;
+        return -1;                                      /* a Python error is set */
+    }
+    *out = f;
+    return 1;
+}
+
+static double
+now_s(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_REALTIME, &ts);
+    return (double)ts.tv_sec + (double)ts.tv_nsec * 1e-9;
+}
+
+/*
+ * drain_udp(fd, bufsize, max_frames, timestamps, fd_bus, frame_type)
+ *     -> (items, malformed, undecided, errno)
+ *
+ * items: the datagrams in arrival order, each a Frame, or (bytes, t) where the reference must
+ * decide (``undecided`` of them); malformed: datagrams that are not frames (skipped); errno: 0,
+ * or the receive error when nothing was read (with datagrams read, they are returned and the
+ * next call reports it).
+ */
+static PyObject *
+drain_udp(PyObject *self, PyObject *args)
+{
+    int fd, want_ts, fd_bus;
+    Py_ssize_t bufsize, max_frames;
+    PyObject *frame_type;
+    if (!PyArg_ParseTuple(args, "innppO:drain_udp", &fd, &bufsize, &max_frames, &want_ts, &fd_bus,
+                          &frame_type))
+        return NULL;
+    if (bufsize <= 0 || max_frames <= 0) {
+        PyErr_SetString(PyExc_ValueError, "drain_udp: bufsize and max_frames must be positive");
+        return NULL;
+    }
+    if (bufsize > g_bufsize) {
+        char *nb = PyMem_RawRealloc(g_buf, (size_t)CHUNK * (size_t)bufsize);
+        if (nb == NULL)
+            return PyErr_NoMemory();
+        g_buf = nb;
+        g_bufsize = bufsize;
+    }
+    PyObject *items = PyList_New(0);
+    if (items == NULL)
+        return NULL;
+    struct mmsghdr msgs[CHUNK];
+    struct iovec iov[CHUNK];
+    union { char b[CMSG_SPACE(sizeof(struct timespec))]; struct cmsghdr align; } ctl[CHUNK];
+    Py_ssize_t malformed = 0, undecided = 0;
+    int err = 0;
+    while (PyList_GET_SIZE(items) < max_frames) {        /* (malformed datagrams do not count) */
+        Py_ssize_t room = max_frames - PyList_GET_SIZE(items);
+        unsigned int want = (unsigned int)(room < CHUNK ? room : CHUNK);
+        for (unsigned int k = 0; k < want; k++) {
+            iov[k].iov_base = g_buf + (size_t)k * (size_t)bufsize;
+            iov[k].iov_len = (size_t)bufsize;
+            memset(&msgs[k].msg_hdr, 0, sizeof(struct msghdr));
+            msgs[k].msg_hdr.msg_iov = &iov[k];
+            msgs[k].msg_hdr.msg_iovlen = 1;
+            if (want_ts) {
+                msgs[k].msg_hdr.msg_control = ctl[k].b;
+                msgs[k].msg_hdr.msg_controllen = sizeof(ctl[k].b);
+            }
+        }
+        int n = recvmmsg(fd, msgs, want, MSG_DONTWAIT, NULL);
+        if (n < 0) {
+            if (errno == EINTR)
+                continue;
+            if (errno != EAGAIN && errno != EWOULDBLOCK && PyList_GET_SIZE(items) == 0)
+                err = errno;                /* with frames read: they go first, the next call fails */
+            break;
+        }
+        for (int k = 0; k < n; k++) {
+            double t = -1.0;
+            if (want_ts) {
+                for (struct cmsghdr *cm = CMSG_FIRSTHDR(&msgs[k].msg_hdr); cm != NULL;
+                     cm = CMSG_NXTHDR(&msgs[k].msg_hdr, cm)) {
+                    if (cm->cmsg_level == SOL_SOCKET && cm->cmsg_type == SCM_TIMESTAMPNS
+                            && cm->cmsg_len >= CMSG_LEN(sizeof(struct timespec))) {
+                        struct timespec ts;
+                        memcpy(&ts, CMSG_DATA(cm), sizeof ts);
+                        t = (double)ts.tv_sec + (double)ts.tv_nsec * 1e-9;
+                        break;
+                    }
+                }
+            }
+            if (t < 0)
+                t = now_s();                                 /* no kernel time: now, as time.time() */
+            const unsigned char *b = (const unsigned char *)iov[k].iov_base;
+            size_t len = msgs[k].msg_len;
+            PyObject *f = NULL;
+            int r = decode(b, len, t, fd_bus, frame_type, &f);
+            if (r < 0) {
+                Py_DECREF(items);
+                return NULL;
+            }
+            if (r == 0) {                                    /* the reference decides */
+                f = Py_BuildValue("(y#d)", (const char *)b, (Py_ssize_t)len, t);
+                if (f == NULL) {
+                    Py_DECREF(items);
+                    return NULL;
+                }
+                undecided++;
+            } else if (f == Py_None) {
+                Py_DECREF(f);
+                malformed++;
+                continue;
+            }
+            if (PyList_Append(items, f) < 0) {
+                Py_DECREF(f);
+                Py_DECREF(items);
+                return NULL;
+            }
+            Py_DECREF(f);
+        }
+        if ((unsigned int)n < want)
+            break;                                           /* drained */
+    }
+    return Py_BuildValue("(Nnni)", items, malformed, undecided, err);
+}
+
+static PyMethodDef methods[] = {
+    {"drain_udp", drain_udp, METH_VARARGS,
+     "drain_udp(fd, bufsize, max_frames, timestamps, fd_bus, frame_type) -> "
+     "(items, malformed, undecided, errno): every queued python-can udp_multicast datagram"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_canio",
+    "Compiled udp_multicast receive path of gatewayd.canio (canio.unpack_datagram is the reference).",
+    -1, methods,
+};
+
+PyMODINIT_FUNC
+PyInit__canio(void)
+{
+    return PyModule_Create(&module);
+}
