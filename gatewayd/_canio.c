@@ -1,5 +1,7 @@
 /*
- * Compiled receive path of python-can's udp_multicast bus (gatewayd/canio.py): one call drains
+ * Compiled receive and send paths of python-can's udp_multicast bus (gatewayd/canio.py).
+ *
+ * Receive: one call drains
  * the socket with recvmmsg() and unpacks each datagram — one msgpack map, the keys of
  * ``can.interfaces.udp_multicast.utils.pack_message`` — into a gatewayd ``Frame``, with the
  * kernel receive time (SO_TIMESTAMPNS) when python-can enabled it.
@@ -8,13 +10,20 @@
  * writes (a map of string keys whose values are nil, bool, int, float or bin/str); a datagram of
  * any other shape is handed back as (bytes, t) for the reference to judge, so both paths accept
  * and refuse exactly the same datagrams (tests/unit/test_canio_kernel.py feeds both the same
- * datagrams). Plain CPython C API; the GIL is held throughout (the socket is non-blocking).
+ * datagrams).
+ *
+ * Send: one sendmmsg() for a burst of frames, each packed byte for byte as canio.pack_datagram
+ * packs it (the reference; a test compares the bytes).
+ *
+ * Plain CPython C API; the GIL is held throughout (the sockets are non-blocking).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <errno.h>
 #include <string.h>
 #include <time.h>
+#include <arpa/inet.h>
+#include <netinet/in.h>
 #include <sys/socket.h>
 #include <sys/uio.h>
 
@@ -212,6 +221,7 @@ now_s(void)
 static PyObject *
 drain_udp(PyObject *self, PyObject *args)
 {
+    (void)self;
     int fd, want_ts, fd_bus;
     Py_ssize_t bufsize, max_frames;
     PyObject *frame_type;
@@ -308,17 +318,221 @@ drain_udp(PyObject *self, PyObject *args)
     return Py_BuildValue("(Nnni)", items, malformed, undecided, err);
 }
 
+
+/* ---------------------------------------------------------------------------------------------
+ * Send: python-can's datagram, as canio.pack_datagram (msgpack.Packer(use_bin_type=True) of the
+ * same 11 keys in the same order)
+ * ------------------------------------------------------------------------------------------- */
+#define DGRAM_MAX 512                  /* 11 keys, a float, two ints and at most 64 data bytes */
+
+static unsigned char *
+put_str(unsigned char *o, const char *k)
+{
+    size_t n = strlen(k);              /* (all keys are shorter than 32: fixstr) */
+    *o++ = (unsigned char)(0xa0 | n);
+    memcpy(o, k, n);
+    return o + n;
+}
+
+static unsigned char *
+put_uint(unsigned char *o, unsigned long long v)
+{
+    if (v < 128) { *o++ = (unsigned char)v; return o; }
+    int n;
+    if (v < 256) { *o++ = 0xcc; n = 1; }
+    else if (v < 65536) { *o++ = 0xcd; n = 2; }
+    else if (v < 4294967296ULL) { *o++ = 0xce; n = 4; }
+    else { *o++ = 0xcf; n = 8; }
+    for (int k = n - 1; k >= 0; k--)
+        *o++ = (unsigned char)(v >> (8 * k));
+    return o;
+}
+
+static size_t
+pack_frame(unsigned char *buf, double t, unsigned long aid, int ext, int rtr,
+           const unsigned char *data, size_t n)
+{
+    unsigned char *o = buf;
+    *o++ = 0x8b;                                         /* fixmap, 11 pairs */
+    o = put_str(o, "timestamp");
+    *o++ = 0xcb;
+    unsigned long long bits;
+    memcpy(&bits, &t, 8);
+    for (int k = 7; k >= 0; k--)
+        *o++ = (unsigned char)(bits >> (8 * k));
+    o = put_str(o, "arbitration_id");
+    o = put_uint(o, aid);
+    o = put_str(o, "is_extended_id");
+    *o++ = ext ? 0xc3 : 0xc2;
+    o = put_str(o, "is_remote_frame");
+    *o++ = rtr ? 0xc3 : 0xc2;
+    o = put_str(o, "is_error_frame");
+    *o++ = 0xc2;
+    o = put_str(o, "channel");
+    *o++ = 0xc0;
+    o = put_str(o, "dlc");
+    o = put_uint(o, n);
+    o = put_str(o, "data");
+    *o++ = 0xc4;                                         /* bin8 */
+    *o++ = (unsigned char)n;
+    memcpy(o, data, n);
+    o += n;
+    o = put_str(o, "is_fd");
+    *o++ = 0xc2;
+    o = put_str(o, "bitrate_switch");
+    *o++ = 0xc2;
+    o = put_str(o, "error_state_indicator");
+    *o++ = 0xc2;
+    return (size_t)(o - buf);
+}
+
+/* The frame's (id, data, ext, rtr) from its attributes; 0 with an exception set. */
+static int
+frame_fields(PyObject *f, unsigned long *aid, Py_buffer *data, int *ext, int *rtr)
+{
+    PyObject *a = PyObject_GetAttrString(f, "arbitration_id");
+    if (a == NULL) return 0;
+    *aid = PyLong_AsUnsignedLong(a);
+    Py_DECREF(a);
+    if (PyErr_Occurred()) return 0;
+    if (*aid > 0x1FFFFFFFUL) {
+        PyErr_Format(PyExc_ValueError, "arbitration_id 0x%lX out of range", *aid);
+        return 0;
+    }
+    PyObject *e = PyObject_GetAttrString(f, "is_extended_id");
+    if (e == NULL) return 0;
+    *ext = PyObject_IsTrue(e);
+    Py_DECREF(e);
+    PyObject *r = PyObject_GetAttrString(f, "is_remote_frame");
+    if (r == NULL) return 0;
+    *rtr = PyObject_IsTrue(r);
+    Py_DECREF(r);
+    if (*ext < 0 || *rtr < 0) return 0;
+    PyObject *d = PyObject_GetAttrString(f, "data");
+    if (d == NULL) return 0;
+    int ok = PyObject_GetBuffer(d, data, PyBUF_SIMPLE) == 0;
+    Py_DECREF(d);
+    if (!ok) return 0;
+    if (data->len > 64) {
+        PyBuffer_Release(data);
+        PyErr_SetString(PyExc_ValueError, "frame data longer than 64 bytes");
+        return 0;
+    }
+    return 1;
+}
+
+/* pack_udp(arbitration_id, data, is_extended_id, is_remote_frame, timestamp) -> bytes */
+static PyObject *
+pack_udp(PyObject *self, PyObject *args)
+{
+    (void)self;
+    unsigned long aid;
+    Py_buffer data;
+    int ext, rtr;
+    double t;
+    if (!PyArg_ParseTuple(args, "ky*ppd:pack_udp", &aid, &data, &ext, &rtr, &t))
+        return NULL;
+    if (data.len > 64 || aid > 0x1FFFFFFFUL) {
+        PyBuffer_Release(&data);
+        PyErr_SetString(PyExc_ValueError, "pack_udp: id or data out of range");
+        return NULL;
+    }
+    unsigned char buf[DGRAM_MAX];
+    size_t n = pack_frame(buf, t, aid, ext, rtr, data.buf, (size_t)data.len);
+    PyBuffer_Release(&data);
+    return PyBytes_FromStringAndSize((const char *)buf, (Py_ssize_t)n);
+}
+
+/*
+ * send_udp(fd, group, port, frames) -> (sent, failed, errno)
+ *
+ * Every frame (attributes arbitration_id, data, is_extended_id, is_remote_frame) as one
+ * datagram to (group, port), in order, with sendmmsg(); a datagram the kernel refuses (buffer
+ * full, …) is counted in ``failed`` (errno: the last such error) and the rest still go, as on a
+ * bus where a frame is lost.
+ */
+static PyObject *
+send_udp(PyObject *self, PyObject *args)
+{
+    (void)self;
+    int fd, port;
+    const char *group;
+    PyObject *frames;
+    if (!PyArg_ParseTuple(args, "isiO:send_udp", &fd, &group, &port, &frames))
+        return NULL;
+    PyObject *seq = PySequence_Fast(frames, "send_udp: frames must be a sequence");
+    if (seq == NULL)
+        return NULL;
+    struct sockaddr_in dst;
+    memset(&dst, 0, sizeof dst);
+    dst.sin_family = AF_INET;
+    dst.sin_port = htons((unsigned short)port);
+    if (inet_pton(AF_INET, group, &dst.sin_addr) != 1) {
+        Py_DECREF(seq);
+        PyErr_Format(PyExc_ValueError, "send_udp: not an IPv4 address: %s", group);
+        return NULL;
+    }
+    Py_ssize_t total = PySequence_Fast_GET_SIZE(seq), sent = 0, failed = 0;
+    int last_err = 0;
+    static unsigned char bufs[CHUNK][DGRAM_MAX];
+    struct mmsghdr msgs[CHUNK];
+    struct iovec iov[CHUNK];
+    for (Py_ssize_t base = 0; base < total; base += CHUNK) {
+        unsigned int m = (unsigned int)(total - base < CHUNK ? total - base : CHUNK);
+        for (unsigned int k = 0; k < m; k++) {
+            unsigned long aid;
+            Py_buffer data;
+            int ext, rtr;
+            if (!frame_fields(PySequence_Fast_GET_ITEM(seq, base + k), &aid, &data, &ext, &rtr)) {
+                Py_DECREF(seq);
+                return NULL;
+            }
+            iov[k].iov_base = bufs[k];
+            iov[k].iov_len = pack_frame(bufs[k], now_s(), aid, ext, rtr, data.buf, (size_t)data.len);
+            PyBuffer_Release(&data);
+            memset(&msgs[k].msg_hdr, 0, sizeof(struct msghdr));
+            msgs[k].msg_hdr.msg_name = &dst;
+            msgs[k].msg_hdr.msg_namelen = sizeof dst;
+            msgs[k].msg_hdr.msg_iov = &iov[k];
+            msgs[k].msg_hdr.msg_iovlen = 1;
+        }
+        unsigned int k = 0;
+        while (k < m) {
+            int r = sendmmsg(fd, msgs + k, m - k, MSG_DONTWAIT);
+            if (r < 0) {
+                if (errno == EINTR)
+                    continue;
+                last_err = errno;
+                failed++;                                    /* this datagram is lost */
+                k++;
+                continue;
+            }
+            sent += r;
+            k += (unsigned int)r;
+        }
+    }
+    Py_DECREF(seq);
+    return Py_BuildValue("(nni)", sent, failed, last_err);
+}
+
 static PyMethodDef methods[] = {
     {"drain_udp", drain_udp, METH_VARARGS,
      "drain_udp(fd, bufsize, max_frames, timestamps, fd_bus, frame_type) -> "
      "(items, malformed, undecided, errno): every queued python-can udp_multicast datagram"},
+    {"send_udp", send_udp, METH_VARARGS,
+     "send_udp(fd, group, port, frames) -> (sent, failed, errno): the frames as python-can "
+     "udp_multicast datagrams, one sendmmsg()"},
+    {"pack_udp", pack_udp, METH_VARARGS,
+     "pack_udp(arbitration_id, data, is_extended_id, is_remote_frame, timestamp) -> bytes: "
+     "one datagram as send_udp packs it"},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "_canio",
-    "Compiled udp_multicast receive path of gatewayd.canio (canio.unpack_datagram is the reference).",
-    -1, methods,
+    "Compiled udp_multicast receive and send paths of gatewayd.canio (references: "
+    "canio.unpack_datagram, canio.pack_datagram).",
+    -1, methods, NULL, NULL, NULL, NULL,
 };
 
 PyMODINIT_FUNC

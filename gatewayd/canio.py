@@ -164,6 +164,17 @@ class FrameIO:
         else:
             self.send(frame.arbitration_id, frame.data, is_extended_id=frame.is_extended_id)
 
+    def send_frames(self, frames: list[Any]) -> int:
+        """Send a burst in order; returns how many could not be sent (each is lost, as on a bus
+        that refuses a frame; the rest still go)."""
+        failed = 0
+        for f in frames:
+            try:
+                self.send_frame(f)
+            except can.CanError:
+                failed += 1
+        return failed
+
     def close(self) -> None:
         pass
 
@@ -248,8 +259,26 @@ class UdpMulticastIO(FrameIO):
             out.append(f)
         return out
 
-    def send(self, arbitration_id: int, data: bytes, *, is_extended_id: bool = False) -> None:
-        payload = pack_datagram(self._packer, arbitration_id, bytes(data), is_extended_id=is_extended_id)
+    def send_frames(self, frames: list[Any]) -> int:
+        """One sendmmsg() of the burst (gatewayd/_canio.c; the reference: :meth:`send_frame` of
+        each, FrameIO.send_frames)."""
+        if not self.compiled:
+            return super().send_frames(frames)
+        try:
+            _, failed, _ = _canio.send_udp(self._fd, self._dest[0], self._dest[1], frames)
+        except OSError:                    # (a closed socket: every frame is lost)
+            failed = len(frames)
+        self.send_errors += failed
+        return failed
+
+    def send_frame(self, frame: Any) -> None:
+        self.send(frame.arbitration_id, frame.data, is_extended_id=frame.is_extended_id,
+                  is_remote_frame=frame.is_remote_frame)
+
+    def send(self, arbitration_id: int, data: bytes, *, is_extended_id: bool = False,
+             is_remote_frame: bool = False) -> None:
+        payload = pack_datagram(self._packer, arbitration_id, bytes(data), is_extended_id=is_extended_id,
+                                is_remote_frame=is_remote_frame)
         try:
             self._sock.sendto(payload, self._dest)
         except BlockingIOError:

@@ -520,14 +520,13 @@ class Cia402Emulator:
                 out += d.frames(float(q[j]), float(dq[j]), float(tau[j]), now, sync=sync_sent)
             self.cycles += 1
         if sync_frame is not None:
-            self._send(sync_frame)
-        for m in out:
-            self._send(m)
+            out.insert(0, sync_frame)
         if self.heartbeat_enabled:
             for d in self.drives:
                 if d.heartbeat_s > 0 and now >= d.next_hb:
                     d.next_hb = now + d.heartbeat_s
-                    self._send(Frame(HEARTBEAT_BASE + d.node_id, bytes((d.nmt,))))
+                    out.append(Frame(HEARTBEAT_BASE + d.node_id, bytes((d.nmt,))))
+        self.send_errors += self.io.send_frames(out)       # one burst (one sendmmsg on udp_multicast)
         if self.steps_plant and self.after_step is not None:
             self.after_step(now, self.plant)
 

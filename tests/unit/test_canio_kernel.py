@@ -241,3 +241,60 @@ def test_compiled_drain_reports_a_dead_socket_as_a_bus_error(mcast):
         assert e.value.error_code is not None
     finally:
         rx.shutdown()
+
+
+@needs_kernel
+def test_compiled_datagram_bytes_equal_the_reference():
+    pk = msgpack.Packer(use_bin_type=True)
+    rng = random.Random(7)
+    ids = [0, 1, 0x7F, 0x80, 0xFF, 0x100, 0x7FF, 0xFFFF, 0x10000, 0x1FFFFFFF]
+    for k in range(400):
+        aid = ids[k] if k < len(ids) else rng.randrange(0x20000000)
+        data = bytes(rng.randrange(256) for _ in range(rng.choice([0, 1, 3, 8, 8, 12, 64])))
+        ext, rtr = bool(rng.getrandbits(1)), bool(rng.getrandbits(1))
+        t = rng.uniform(0, 2e9)
+        assert canio._canio.pack_udp(aid, data, ext, rtr, t) == pack_datagram(
+            pk, aid, data, is_extended_id=ext, is_remote_frame=rtr, timestamp=t)
+    with pytest.raises(ValueError):
+        canio._canio.pack_udp(0x20000000, b"", True, False, 0.0)
+    with pytest.raises(ValueError):
+        canio._canio.pack_udp(1, bytes(65), True, False, 0.0)
+
+
+@needs_kernel
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_sent_burst_reaches_python_can_in_order(mcast, compiled):
+    group, port = mcast
+    tx, rx = _bus(group, port), _bus(group, port)
+    io = frame_io(tx)
+    io.compiled = compiled
+    frames = [canio.Frame(0x080, b""), canio.Frame(0x601, b"", is_remote_frame=True, dlc=0)]
+    frames += [canio.Frame(0x181 + k, bytes([k] * (k % 9))) for k in range(70)]     # > one chunk
+    frames += [can.Message(arbitration_id=0x1ABCDE, data=b"\x01", is_extended_id=True),
+               canio.Frame(0x1FFFFFFF, b"\xff" * 8, is_extended_id=True)]
+    try:
+        t0 = time.time()
+        assert io.send_frames(frames) == 0
+        got = []
+        while len(got) < len(frames):
+            m = rx.recv(1.0)
+            assert m is not None, f"{len(got)} of {len(frames)} received"
+            got.append(m)
+        assert [(m.arbitration_id, bytes(m.data), m.is_extended_id, m.is_remote_frame) for m in got] == \
+            [(f.arbitration_id, bytes(f.data), f.is_extended_id, f.is_remote_frame) for f in frames]
+        assert all(t0 - 0.01 <= m.timestamp <= time.time() for m in got)
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+
+
+@needs_kernel
+def test_a_burst_on_a_closed_socket_is_counted_lost(mcast):
+    group, port = mcast
+    tx = _bus(group, port)
+    io = frame_io(tx)
+    try:
+        io._sock.close()
+        assert io.send_frames([canio.Frame(0x181, b"\1")] * 3) == 3 and io.send_errors == 3
+    finally:
+        tx.shutdown()
