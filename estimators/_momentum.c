@@ -11,6 +11,8 @@
  *   gmo_advance     MomentumObserverEstimator._advance + _wrench: residual, Π of (17) by
  *                   Cholesky, f̂ = Π r, P_f = Π Σ_r Πᵀ.
  *   gauss_markov_coefficients   the (g₁, e, c₁, c₂, c₃) of kalman.gauss_markov_coefficients.
+ *   rigid_terms     dynamics.MomentumTerms.compute (M, p, Cᵀq̇, J, g, friction, u) for trees of
+ *                   revolute joints; the reference is its pinocchio path.
  *
  * Matrices are row-major in the comments: X[i][j] is row i, column j.
  */
@@ -663,8 +665,256 @@ done:
     return result;
 }
 
+/* ---------------------------------------------------------------------------------------------
+ * rigid_terms: MomentumTerms.compute in one call, for a tree of 1-DOF revolute joints
+ *
+ * The reference is the pinocchio path of dynamics.MomentumTerms.compute (crba, the Coriolis
+ * matrix, the LOCAL_WORLD_ALIGNED frame Jacobian, generalized gravity, friction (15), u (4)-(5));
+ * tests/unit/test_momentum_kernels.py compares both on random states. Everything is in world
+ * axes with spatial vectors about the world origin: motion m = (ω, v_O), force f = (n_O, F).
+ *
+ *   joint i: axis a_i through p_i, motion subspace S_i = (a_i, p_i × a_i)
+ *   body velocity      v_i = v_λ(i) + S_i q̇_i
+ *   body inertia       (m, h = m c, I_O) applied to (ω, v): F = m v + ω × h, n = I_O ω + h × v
+ *   composite inertia  Ic_i = Σ_{b ∈ subtree(i)} I_b;  momentum H_i = Σ_{b ∈ subtree(i)} I_b v_b
+ *   M_ij = S_iᵀ Ic_j S_j  (i ancestor of j or i = j), + armature on the diagonal       (CRBA)
+ *   (Cᵀq̇)_i = ∂T/∂q_i = (v_λ(i) ×ₘ S_i)ᵀ H_i     (Ṁ = C + Cᵀ: Cᵀq̇ = Ṁq̇ − Cq̇ = ∇_q T)
+ *   g_i = −S_iᵀ (h_c,i × g, m_c,i g)                (the torque that holds the subtree still)
+ *   J column i (i supports the TCP) = (a_i × (p_tcp − p_i); a_i)   (linear rows first)
+ *
+ * model: float64 [N, parent_of_tcp, tcp_p(3), gravity(3), then per joint: parent, R(9), p(3),
+ * axis(3), mass, lever(3), I(9), armature] (dynamics._rigid_model packs it from pinocchio).
+ * ------------------------------------------------------------------------------------------- */
+#define RT_HDR 8
+#define RT_JOINT 30
+#define RT_MAX 64
+
+static inline void
+cross3(const double *a, const double *b, double *o)
+{
+    o[0] = a[1] * b[2] - a[2] * b[1];
+    o[1] = a[2] * b[0] - a[0] * b[2];
+    o[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+static inline double
+dot3(const double *a, const double *b)
+{
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+}
+
+static inline void
+matmul3(const double *A, const double *B, double *O)      /* O = A B (row-major 3×3) */
+{
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            O[3 * i + j] = A[3 * i] * B[j] + A[3 * i + 1] * B[3 + j] + A[3 * i + 2] * B[6 + j];
+}
+
+static inline void
+matvec3(const double *A, const double *x, double *o)
+{
+    for (int i = 0; i < 3; i++)
+        o[i] = A[3 * i] * x[0] + A[3 * i + 1] * x[1] + A[3 * i + 2] * x[2];
+}
+
+typedef struct { double m, h[3], I[9]; } Inertia;           /* about the world origin */
+
+static inline void
+inertia_apply(const Inertia *Y, const double *w, const double *v, double *n, double *F)
+{
+    double t[3];
+    cross3(w, Y->h, t);
+    for (int k = 0; k < 3; k++)
+        F[k] = Y->m * v[k] + t[k];
+    cross3(Y->h, v, t);
+    matvec3(Y->I, w, n);
+    for (int k = 0; k < 3; k++)
+        n[k] += t[k];
+}
+
+PyDoc_STRVAR(rigid_terms_doc,
+"rigid_terms(model, friction, q, dq, tau, M, p, CTdq, J, g, tau_fric, u)\n\n"
+"MomentumTerms.compute for a tree of revolute joints (model: dynamics._rigid_model; friction:\n"
+"rows c_C, c_S, -1/v_S^2, c_V). Fills M (N, N), p = M dq, CTdq, J (6, N), g, tau_fric (15) and\n"
+"u = tau - tau_fric - g + CTdq in place.");
+
+static PyObject *
+rigid_terms(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    Hold h = {.n = 0, .func = "rigid_terms"};
+    if (nargs != 12) {
+        PyErr_Format(PyExc_TypeError, "rigid_terms: expected 12 arguments, got %zd", nargs);
+        return NULL;
+    }
+    Arr mdl, fr, q, dq, tau, M, p, CT, J, g, tf, u;
+    if (get_arr(&h, args[0], &mdl, "model", -1, -1, 0) < 0)
+        return NULL;
+    Py_ssize_t N = (Py_ssize_t)VE(mdl, 0);
+    if (N < 1 || N > RT_MAX || mdl.view.shape[0] != RT_HDR + RT_JOINT * N) {
+        PyErr_SetString(PyExc_ValueError, "rigid_terms: model is not a packed joint tree");
+        release_all(&h);
+        return NULL;
+    }
+    if (get_arr(&h, args[1], &fr, "friction", 4, N, 0) < 0 || get_arr(&h, args[2], &q, "q", N, -1, 0) < 0
+            || get_arr(&h, args[3], &dq, "dq", N, -1, 0) < 0 || get_arr(&h, args[4], &tau, "tau", N, -1, 0) < 0
+            || get_arr(&h, args[5], &M, "M", N, N, 1) < 0 || get_arr(&h, args[6], &p, "p", N, -1, 1) < 0
+            || get_arr(&h, args[7], &CT, "CTdq", N, -1, 1) < 0 || get_arr(&h, args[8], &J, "J", 6, N, 1) < 0
+            || get_arr(&h, args[9], &g, "g", N, -1, 1) < 0 || get_arr(&h, args[10], &tf, "tau_fric", N, -1, 1) < 0
+            || get_arr(&h, args[11], &u, "u", N, -1, 1) < 0) {
+        release_all(&h);
+        return NULL;
+    }
+    double md[RT_HDR + RT_JOINT * RT_MAX];
+    load(&mdl, RT_HDR + RT_JOINT * N, -1, md);
+    const int tcp_joint = (int)md[1];                     /* pinocchio index, 0 = universe */
+    const double *tcp_p = md + 2, *grav = md + 5;
+    double R[RT_MAX][9], P[RT_MAX][3], a[RT_MAX][3], s[RT_MAX][3], w[RT_MAX][3], v[RT_MAX][3];
+    int par[RT_MAX];
+    Inertia Y[RT_MAX], Yc[RT_MAX];
+    double Hn[RT_MAX][3], HF[RT_MAX][3];                  /* subtree momentum (n, F) */
+    double qd[RT_MAX];
+    for (Py_ssize_t i = 0; i < N; i++)
+        qd[i] = VE(dq, i);
+    /* -- forward: placements, axes, velocities, body inertias ------------------------------ */
+    for (Py_ssize_t i = 0; i < N; i++) {
+        const double *jd = md + RT_HDR + RT_JOINT * i;
+        int pi = (int)jd[0] - 1;                          /* parent as 0-based, −1 = universe */
+        par[i] = pi;
+        const double *Rp = jd + 1, *pp = jd + 10, *ax = jd + 13, *lever = jd + 17, *Il = jd + 20;
+        double R0[9], P0[3];
+        if (pi < 0) {
+            memcpy(R0, Rp, sizeof R0);
+            memcpy(P0, pp, sizeof P0);
+        } else {
+            matmul3(R[pi], Rp, R0);
+            matvec3(R[pi], pp, P0);
+            for (int k = 0; k < 3; k++)
+                P0[k] += P[pi][k];
+        }
+        double qi = VE(q, i), cq = cos(qi), sq = sin(qi), vq = 1.0 - cq;
+        double Rq[9] = {                                  /* Rodrigues, rotation about ax by q */
+            cq + vq * ax[0] * ax[0], vq * ax[0] * ax[1] - sq * ax[2], vq * ax[0] * ax[2] + sq * ax[1],
+            vq * ax[1] * ax[0] + sq * ax[2], cq + vq * ax[1] * ax[1], vq * ax[1] * ax[2] - sq * ax[0],
+            vq * ax[2] * ax[0] - sq * ax[1], vq * ax[2] * ax[1] + sq * ax[0], cq + vq * ax[2] * ax[2]};
+        matmul3(R0, Rq, R[i]);
+        memcpy(P[i], P0, sizeof P0);
+        matvec3(R0, ax, a[i]);
+        cross3(P[i], a[i], s[i]);                         /* S_i = (a_i, p_i × a_i) */
+        for (int k = 0; k < 3; k++) {
+            w[i][k] = (pi < 0 ? 0.0 : w[pi][k]) + a[i][k] * qd[i];
+            v[i][k] = (pi < 0 ? 0.0 : v[pi][k]) + s[i][k] * qd[i];
+        }
+        /* body inertia about the world origin: c = p + R lever, I_O = R I Rᵀ + m(|c|²E − c cᵀ) */
+        double m = jd[16], c[3], RI[9], Rt[9], Iw[9];
+        matvec3(R[i], lever, c);
+        for (int k = 0; k < 3; k++)
+            c[k] += P[i][k];
+        matmul3(R[i], Il, RI);
+        for (int r = 0; r < 3; r++)
+            for (int k = 0; k < 3; k++)
+                Rt[3 * r + k] = R[i][3 * k + r];
+        matmul3(RI, Rt, Iw);
+        double c2 = dot3(c, c);
+        Y[i].m = m;
+        for (int r = 0; r < 3; r++) {
+            Y[i].h[r] = m * c[r];
+            for (int k = 0; k < 3; k++)
+                Y[i].I[3 * r + k] = Iw[3 * r + k] + m * ((r == k ? c2 : 0.0) - c[r] * c[k]);
+        }
+    }
+    /* -- backward: composite inertias and subtree momenta ---------------------------------- */
+    for (Py_ssize_t i = 0; i < N; i++) {
+        Yc[i] = Y[i];
+        inertia_apply(&Y[i], w[i], v[i], Hn[i], HF[i]);
+    }
+    for (Py_ssize_t i = N - 1; i >= 0; i--) {
+        int pi = par[i];
+        if (pi < 0)
+            continue;
+        Yc[pi].m += Yc[i].m;
+        for (int k = 0; k < 3; k++) {
+            Yc[pi].h[k] += Yc[i].h[k];
+            Hn[pi][k] += Hn[i][k];
+            HF[pi][k] += HF[i][k];
+        }
+        for (int k = 0; k < 9; k++)
+            Yc[pi].I[k] += Yc[i].I[k];
+    }
+    /* -- M (CRBA), Cᵀq̇, g ------------------------------------------------------------------ */
+    double Mv[RT_MAX * RT_MAX];
+    memset(Mv, 0, sizeof(double) * (size_t)(N * N));
+    for (Py_ssize_t j = 0; j < N; j++) {
+        double n[3], F[3];
+        inertia_apply(&Yc[j], a[j], s[j], n, F);          /* Ic_j S_j */
+        for (int i = (int)j; i >= 0; i = par[i]) {
+            double mij = dot3(a[i], n) + dot3(s[i], F);
+            Mv[i * N + j] = mij;
+            Mv[j * N + i] = mij;
+        }
+        Mv[j * N + j] += md[RT_HDR + RT_JOINT * j + 29];  /* armature */
+    }
+    for (Py_ssize_t i = 0; i < N; i++) {
+        int pi = par[i];
+        double ct = 0.0;
+        if (pi >= 0) {                                    /* (v_λ ×ₘ S_i) · H_i */
+            double t1[3], t2[3], t3[3];
+            cross3(w[pi], a[i], t1);
+            cross3(w[pi], s[i], t2);
+            cross3(v[pi], a[i], t3);
+            for (int k = 0; k < 3; k++)
+                ct += t1[k] * Hn[i][k] + (t2[k] + t3[k]) * HF[i][k];
+        }
+        VE(CT, i) = ct;
+        double hg[3];
+        cross3(Yc[i].h, grav, hg);
+        VE(g, i) = -(dot3(a[i], hg) + Yc[i].m * dot3(s[i], grav));
+    }
+    for (Py_ssize_t i = 0; i < N; i++) {
+        double pm = 0.0;
+        for (Py_ssize_t j = 0; j < N; j++) {
+            EL(M, i, j) = Mv[i * N + j];
+            pm += Mv[i * N + j] * qd[j];
+        }
+        VE(p, i) = pm;
+    }
+    /* -- J at the TCP (LOCAL_WORLD_ALIGNED) --------------------------------------------------- */
+    for (int r = 0; r < 6; r++)
+        for (Py_ssize_t j = 0; j < N; j++)
+            EL(J, r, j) = 0.0;
+    if (tcp_joint > 0) {
+        int jt = tcp_joint - 1;
+        double pt[3];
+        matvec3(R[jt], tcp_p, pt);
+        for (int k = 0; k < 3; k++)
+            pt[k] += P[jt][k];
+        for (int i = jt; i >= 0; i = par[i]) {
+            double d[3], lin[3];
+            for (int k = 0; k < 3; k++)
+                d[k] = pt[k] - P[i][k];
+            cross3(a[i], d, lin);
+            for (int k = 0; k < 3; k++) {
+                EL(J, k, i) = lin[k];
+                EL(J, 3 + k, i) = a[i][k];
+            }
+        }
+    }
+    /* -- friction (15) and u (4), (5) -------------------------------------------------------- */
+    for (Py_ssize_t i = 0; i < N; i++) {
+        double x = qd[i], sg = (x > 0.0) - (x < 0.0);
+        double e = sg * exp(x * x * EL(fr, 2, i));
+        double f = EL(fr, 3, i) * x + EL(fr, 0, i) * sg + EL(fr, 1, i) * e;
+        VE(tf, i) = f;
+        VE(u, i) = VE(tau, i) - f - VE(g, i) + VE(CT, i);
+    }
+    release_all(&h);
+    Py_RETURN_NONE;
+}
+
 /* --------------------------------------------------------------------------------------------- */
 static PyMethodDef momentum_methods[] = {
+    {"rigid_terms", (PyCFunction)(void (*)(void))rigid_terms, METH_FASTCALL, rigid_terms_doc},
     {"kalman_advance", (PyCFunction)(void (*)(void))kalman_advance, METH_FASTCALL, kalman_advance_doc},
     {"gmo_advance", (PyCFunction)(void (*)(void))gmo_advance, METH_FASTCALL, gmo_advance_doc},
     {"gauss_markov_coefficients", py_gauss_markov_coefficients, METH_VARARGS,

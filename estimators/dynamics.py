@@ -35,6 +35,7 @@ error, which is what a filter that averages over ≫ τ sees; None keeps τ = T�
 from __future__ import annotations
 
 import json
+import os
 
 from abc import abstractmethod
 from collections.abc import Mapping
@@ -61,6 +62,43 @@ _gravity = pin.computeGeneralizedGravity
 _get_frame_jacobian = pin.getFrameJacobian
 _LWA = pin.LOCAL_WORLD_ALIGNED
 _copyto = np.copyto
+
+try:                                   # the compiled terms (estimators/_momentum.c rigid_terms)
+    from ._momentum import rigid_terms as _rigid_terms
+except ImportError:                    # not built: the pinocchio path of MomentumTerms.compute
+    _rigid_terms = None
+if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+    _rigid_terms = None                # (as kalman.PURE_PYTHON: the reference code everywhere)
+
+_REVOLUTE_AXES = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0),
+                  "JointModelRZ": (0.0, 0.0, 1.0)}
+
+
+def _rigid_model(model: pin.Model, fid: int) -> np.ndarray | None:
+    """The model packed for ``rigid_terms`` (layout in estimators/_momentum.c), or None when it
+    has a joint that is not a 1-DOF revolute one (those models take the pinocchio path)."""
+    N = model.nv
+    if model.nq != N or N > 64:
+        return None
+    out = [float(N), 0.0, *model.frames[fid].placement.translation, *model.gravity.linear]
+    out[1] = float(model.frames[fid].parentJoint)
+    for i in range(1, model.njoints):
+        j = model.joints[i]
+        name = j.shortname()
+        if j.nq != 1 or j.nv != 1 or j.idx_v != i - 1:
+            return None
+        if name in _REVOLUTE_AXES:
+            axis = _REVOLUTE_AXES[name]
+        elif name == "JointModelRevoluteUnaligned":
+            axis = tuple(j.extract().axis)
+        else:
+            return None
+        X, Y = model.jointPlacements[i], model.inertias[i]
+        out += [float(model.parents[i]), *X.rotation.ravel(), *X.translation, *axis,
+                Y.mass, *Y.lever, *Y.inertia.ravel(), float(model.armature[i - 1])]
+    packed = np.array(out, dtype=np.float64)
+    packed.setflags(write=False)
+    return packed
 
 
 def spd_solve(S: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -151,6 +189,14 @@ class MomentumTerms:
         qc = self.configuration()
         M0 = pin.crba(model, self.data, qc)
         self._crba_symmetric = bool(np.array_equal(M0, M0.T))
+        # the compiled path: one call for everything compute() does (None: pinocchio's calls)
+        packed = _rigid_model(model, self.frame_id) if _rigid_terms is not None else None
+        self._c_all = self._c_args = None
+        if packed is not None:
+            f = self.friction
+            coef = np.array([f.c_C, f.c_S, f._neg_inv_vS2, f.c_V], dtype=np.float64)
+            self._c_all = self._c_args = (packed, coef, self.q, self.dq, self.tau, self.M, self.p,
+                                          self.CTdq, self.J, self.g, self.tau_fric, self.u)
         # what compute() touches, fetched with one attribute load (the arrays never move)
         self._hot = (model, self.data, self.frame_id, self.M, self.M.dot, self.p, self.dq,
                      self.dq.dot, self.CTdq, self.J, self.g, self.friction._stacked,
@@ -230,8 +276,31 @@ class MomentumTerms:
             self.compute()
             self._computed_key = key
 
+    @property
+    def compiled(self) -> bool:
+        """Whether :meth:`compute` runs the compiled ``rigid_terms`` (settable: False selects the
+        reference; True needs the extension and a model of revolute joints)."""
+        return self._c_args is not None
+
+    @compiled.setter
+    def compiled(self, value: bool) -> None:
+        if value and self._c_all is None:
+            raise RuntimeError("rigid_terms is not available for this model (extension not built, "
+                               "GATEWAYD_PURE_PYTHON set, or a joint that is not revolute)")
+        self._c_args = self._c_all if value else None
+
     def compute(self) -> None:
-        """All terms at the loaded (q, q̇, τ_joint)."""
+        """All terms at the loaded (q, q̇, τ_joint): one call of the compiled ``rigid_terms``
+        where the model is a tree of revolute joints, else :meth:`compute_reference`."""
+        c_args = self._c_args
+        if c_args is not None:
+            _rigid_terms(*c_args)
+        else:
+            self.compute_reference()
+
+    def compute_reference(self) -> None:
+        """:meth:`compute` with pinocchio (crba, Coriolis matrix, frame Jacobian, gravity) and
+        numpy: the reference of the compiled path."""
         (model, data, fid, M, M_dot, p, dq, dq_dot, CTdq, J, g, friction, fric_in, sgn, stribeck,
          tau_fric, u_coef_dot, u_terms, u) = self._hot
         qc = self.q if self._identity_config else self.configuration()

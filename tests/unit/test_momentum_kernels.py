@@ -370,3 +370,122 @@ def test_gmo_advance_checks_arguments(model):
         call(Sigma_r=ro)
     with pytest.raises(TypeError, match="expects 18 arguments"):
         _momentum.gmo_advance(1e-3, *args[:-1])
+
+
+# --------------------------------------------------------------------------------------------
+# rigid-body terms: compiled rigid_terms vs the pinocchio path of MomentumTerms.compute
+# --------------------------------------------------------------------------------------------
+TERMS = ("M", "p", "CTdq", "J", "g", "tau_fric", "u")
+TERMS_TOL = 1e-12          # relative to the term's largest |entry| over the run (observed ≤ 1e-14)
+
+
+def _branched_model():
+    """A tree: a trunk of RZ, RY, unaligned joints and two branches (RX; RZ), random inertias,
+    the TCP on the second branch (the first branch's joint does not support it)."""
+    import pinocchio as pin
+    rng = np.random.default_rng(11)
+    m = pin.Model()
+
+    def add(parent, joint, name):
+        X = pin.SE3(pin.exp3(rng.normal(size=3) * 0.5), rng.normal(size=3) * 0.2)
+        j = m.addJoint(parent, joint, X, name)
+        I = pin.Inertia.Random()
+        m.appendBodyToJoint(j, I, pin.SE3.Identity())
+        return j
+    a = add(0, pin.JointModelRZ(), "j1")
+    b = add(a, pin.JointModelRY(), "j2")
+    c = add(b, pin.JointModelRevoluteUnaligned(np.array([0.6, 0.0, 0.8])), "j3")
+    add(c, pin.JointModelRX(), "left")
+    d = add(c, pin.JointModelRZ(), "right1")
+    e = add(d, pin.JointModelRY(), "right2")
+    m.addFrame(pin.Frame("tcp", e, 0, pin.SE3(np.eye(3), np.array([0.05, -0.02, 0.1])),
+                         pin.FrameType.OP_FRAME))
+    m.armature = rng.uniform(0.0, 0.2, m.nv)
+    return m
+
+
+def _terms_pair(model, frame, friction):
+    from gatewayd.estimators.dynamics import FrictionModel, MomentumTerms
+    f = FrictionModel(**friction) if friction else None
+    return MomentumTerms(model, frame, 6, f)
+
+
+@needs_kernels
+@pytest.mark.parametrize("which", ["arm7", "arm7-config", "tree"])
+def test_rigid_terms_match_pinocchio(model, which):
+    from gatewayd.estimators import dynamics
+    from gatewayd.settings import load_settings
+    if which == "arm7":
+        m, frame, fr = model, arm7.TCP_FRAME, _friction()
+    elif which == "arm7-config":          # identified links and armature (the shipped config)
+        from conftest import CONFIG
+        s = load_settings(CONFIG / "arm7.yaml")
+        p = kalman.KalmanParams.model_validate(s.estimators[0].params)
+        m, frame, fr = dynamics.robot_model(p, s.config_dir), p.tcp_frame, p.friction.model_dump()
+    else:
+        m, frame = _branched_model(), "tcp"
+        fr = {"c_C": 0.3, "c_S": 0.1, "v_S": 0.05, "c_V": 0.2, "n": m.nv}
+    t = _terms_pair(m, frame, fr)
+    assert t.compiled
+    rng = np.random.default_rng(3)
+    diff, scale = dict.fromkeys(TERMS, 0.0), dict.fromkeys(TERMS, 0.0)
+    for k in range(300):
+        t.q[:] = rng.uniform(-np.pi, np.pi, m.nv)
+        t.dq[:] = rng.uniform(-3, 3, m.nv) * (rng.random(m.nv) > 0.25)    # some joints at rest
+        t.tau[:] = rng.normal(size=m.nv) * 5
+        t.compute()
+        c = {n: getattr(t, n).copy() for n in TERMS}
+        t.compute_reference()
+        for n in TERMS:
+            ref = getattr(t, n)
+            diff[n] = max(diff[n], float(np.abs(c[n] - ref).max()))
+            scale[n] = max(scale[n], float(np.abs(ref).max()))
+    worst = {n: diff[n] / scale[n] for n in TERMS}       # relative to the term's scale over the run
+    assert max(worst.values()) <= TERMS_TOL, worst
+    if which == "tree":                  # the branch off the TCP's path has a zero J column
+        assert not np.any(t.J[:, m.getJointId("left") - 1])
+
+
+def test_rigid_terms_decline_other_joints_and_the_switch():
+    import pinocchio as pin
+    from gatewayd.estimators.dynamics import MomentumTerms
+    m = pin.Model()
+    j = m.addJoint(0, pin.JointModelPZ(), pin.SE3.Identity(), "slide")
+    m.appendBodyToJoint(j, pin.Inertia.Random(), pin.SE3.Identity())
+    j2 = m.addJoint(j, pin.JointModelRZ(), pin.SE3.Identity(), "turn")
+    m.appendBodyToJoint(j2, pin.Inertia.Random(), pin.SE3.Identity())
+    m.addFrame(pin.Frame("tcp", j2, 0, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
+    t = MomentumTerms(m, "tcp", 6)
+    assert not t.compiled                  # a prismatic joint: the pinocchio path
+    t.dq[:] = (0.1, -0.2)
+    t.compute()
+    assert np.all(np.isfinite(t.M)) and t.M[0, 0] > 0
+    with pytest.raises(RuntimeError, match="not available"):
+        t.compiled = True
+
+
+@needs_kernels
+def test_kalman_on_compiled_terms_matches_the_reference_terms(model, run):
+    est_c, est_r = _make(KalmanWrenchEstimator, model), _make(KalmanWrenchEstimator, model)
+    assert est_c.terms.compiled
+    est_r.terms.compiled = False
+    rec = _side_by_side({"c": est_c, "r": est_r}, run, KALMAN_STATE)
+    _assert_close_run(rec["c"]["f"], rec["r"]["f"], 1e-10, "wrench")
+    _assert_close_step(rec["c"]["cov"], rec["r"]["cov"], COV_TOL, "covariance")
+
+
+@needs_kernels
+def test_rigid_terms_checks_arguments(model):
+    from gatewayd.estimators.dynamics import MomentumTerms
+    t = MomentumTerms(model, arm7.TCP_FRAME, 6)
+    args = list(t._c_args)
+    with pytest.raises(ValueError, match="packed joint tree"):
+        _momentum.rigid_terms(np.zeros(5), *args[1:])
+    with pytest.raises(ValueError, match="M must have shape"):
+        _momentum.rigid_terms(*args[:5], np.zeros((6, 7)), *args[6:])
+    with pytest.raises(ValueError, match="writable"):
+        ro = np.zeros(7)
+        ro.setflags(write=False)
+        _momentum.rigid_terms(*args[:6], ro, *args[7:])
+    with pytest.raises(TypeError, match="12 arguments"):
+        _momentum.rigid_terms(*args[:11])
