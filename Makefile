@@ -11,7 +11,7 @@ PORT    ?=
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml setup.py estimators/_momentum.c gatewayd/_canio.c
+$(STAMP): pyproject.toml setup.py estimators/_momentum.c gatewayd/_canio.c gatewayd/_codec.c
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[test]"

@@ -2,7 +2,10 @@
 
 - ``gatewayd.estimators._momentum``: the estimator kernels (reference: the numpy code in
   ``gatewayd.estimators.kalman``);
-- ``gatewayd._canio``: the udp_multicast drain (reference: ``gatewayd.canio.unpack_datagram``).
+- ``gatewayd._canio``: the udp_multicast drain and burst send (references:
+  ``gatewayd.canio.unpack_datagram``, ``pack_datagram``);
+- ``gatewayd._codec``: the binary wrench, contact and joints encoders (reference: the codecs'
+  ``binary_reference`` in ``gatewayd.codec``).
 
 ``optional=True``: where an extension cannot be compiled (no C compiler), the package still
 installs and runs the Python reference code.
@@ -12,4 +15,6 @@ from setuptools import Extension, setup
 setup(ext_modules=[Extension("gatewayd.estimators._momentum", ["estimators/_momentum.c"], optional=True,
                              extra_compile_args=["-O2"]),
                    Extension("gatewayd._canio", ["gatewayd/_canio.c"], optional=True,
+                             extra_compile_args=["-O2"]),
+                   Extension("gatewayd._codec", ["gatewayd/_codec.c"], optional=True,
                              extra_compile_args=["-O2"])])

@@ -36,10 +36,18 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import struct
 from functools import lru_cache
 from operator import itemgetter
 from typing import Any, Callable, Iterable, Sequence
+
+try:                   # compiled encoders of the cycle-rate streams (gatewayd/_codec.c)
+    from ._codec import contact_v1 as _contact_v1, joints_v1 as _joints_v1, wrench_v1 as _wrench_v1
+except ImportError:    # not built: the Python encoders below (the reference) do all the work
+    _contact_v1 = _joints_v1 = _wrench_v1 = None
+if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+    _contact_v1 = _joints_v1 = _wrench_v1 = None
 
 try:
     from .errors import DecodeError
@@ -297,6 +305,18 @@ class WrenchCodec(_Codec):
 
     def binary(self, *, seq: int, t: float, force, torque=None, cov, p_contact: float = _NAN,
                contact: bool = False, valid: bool = True) -> bytes:
+        if _wrench_v1 is not None:       # float64 arrays of the right shapes: packed in C
+            b = _wrench_v1((F_VALID if valid else 0) | (F_CONTACT if contact else 0) | self._conv_flag
+                           | (F_HAS_TORQUE if torque is not None else 0), seq, t, force, torque, cov,
+                           p_contact)
+            if b is not None:
+                return b
+        return self.binary_reference(seq=seq, t=t, force=force, torque=torque, cov=cov,
+                                     p_contact=p_contact, contact=contact, valid=valid)
+
+    def binary_reference(self, *, seq: int, t: float, force, torque=None, cov,
+                         p_contact: float = _NAN, contact: bool = False, valid: bool = True) -> bytes:
+        """:meth:`binary` in Python, for any input (the reference of the compiled encoder)."""
         f, tq, ut = self._prep(force, torque, cov)
         flags = ((F_VALID if valid else 0) | (F_CONTACT if contact else 0) | self._conv_flag
                  | (F_HAS_TORQUE if tq is not None else 0))
@@ -395,6 +415,17 @@ class JointsCodec(_Codec):
 
     def binary(self, *, seq: int, t: float, q, dq, tau=None, current=None, valid: bool = True,
                valid_mask: int | None = None) -> bytes:
+        if _joints_v1 is not None:       # float64 arrays of n values: packed in C
+            b = _joints_v1(F_VALID if valid else 0, self.n, seq, t, self._mask(valid, valid_mask),
+                           q, dq, tau, current)
+            if b is not None:
+                return b
+        return self.binary_reference(seq=seq, t=t, q=q, dq=dq, tau=tau, current=current,
+                                     valid=valid, valid_mask=valid_mask)
+
+    def binary_reference(self, *, seq: int, t: float, q, dq, tau=None, current=None,
+                         valid: bool = True, valid_mask: int | None = None) -> bytes:
+        """:meth:`binary` in Python, for any input (the reference of the compiled encoder)."""
         n = self.n
         return _pack(self._st, self.schema, VERSION, F_VALID if valid else 0, n, seq & _U32,
                      _t_ns(t), self._mask(valid, valid_mask), *_vec(q, n, "q"),
@@ -608,6 +639,17 @@ class ContactCodec(_Codec):
 
     def binary(self, *, seq: int, t: float, p_contact: float, contact: bool, threshold: float,
                direction=None, valid: bool = True) -> bytes:
+        if _contact_v1 is not None:      # a float64 direction (or None): packed in C
+            b = _contact_v1((F_VALID if valid else 0) | (F_CONTACT_CONTACT if contact else 0), seq, t,
+                            p_contact, threshold, direction)
+            if b is not None:
+                return b
+        return self.binary_reference(seq=seq, t=t, p_contact=p_contact, contact=contact,
+                                     threshold=threshold, direction=direction, valid=valid)
+
+    def binary_reference(self, *, seq: int, t: float, p_contact: float, contact: bool,
+                         threshold: float, direction=None, valid: bool = True) -> bytes:
+        """:meth:`binary` in Python, for any input (the reference of the compiled encoder)."""
         d = (_NAN, _NAN, _NAN) if direction is None else _vec(direction, 3, "direction")
         flags = (F_VALID if valid else 0) | (F_CONTACT_CONTACT if contact else 0)
         return _pack(_CONTACT, self.schema, VERSION, flags, 0, seq & _U32, _t_ns(t),
