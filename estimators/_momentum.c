@@ -912,8 +912,135 @@ rigid_terms(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_NONE;
 }
 
+/* ---------------------------------------------------------------------------------------------
+ * Small per-step helpers of MomentumEstimator.step and the contact decision (numpy/Python
+ * references in dynamics.py and contact.py; tests/unit/test_momentum_kernels.py compares them)
+ * ------------------------------------------------------------------------------------------- */
+PyDoc_STRVAR(speed_variance_doc,
+"speed_variance(dq, beta, Q_moving, Q_standstill, out): out_i = Q_standstill_i where\n"
+"|dq_i| < beta_i, else Q_moving_i (eq. 16; friction.speed_dependent_variance).");
+
+static PyObject *
+speed_variance(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    Hold h = {.n = 0, .func = "speed_variance"};
+    if (nargs != 5) {
+        PyErr_Format(PyExc_TypeError, "speed_variance: expected 5 arguments, got %zd", nargs);
+        return NULL;
+    }
+    Arr dq, b, qm, qs, out;
+    if (get_arr(&h, args[0], &dq, "dq", -1, -1, 0) < 0) return NULL;
+    Py_ssize_t n = dq.view.shape[0];
+    if (get_arr(&h, args[1], &b, "beta", n, -1, 0) < 0 || get_arr(&h, args[2], &qm, "Q_moving", n, -1, 0) < 0
+            || get_arr(&h, args[3], &qs, "Q_standstill", n, -1, 0) < 0
+            || get_arr(&h, args[4], &out, "out", n, -1, 1) < 0) {
+        release_all(&h);
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < n; i++)
+        VE(out, i) = fabs(VE(dq, i)) < VE(b, i) ? VE(qs, i) : VE(qm, i);
+    release_all(&h);
+    Py_RETURN_NONE;
+}
+
+PyDoc_STRVAR(copy_pairs_doc,
+"copy_pairs(dst, src, dst, src, ...): np.copyto(dst, src) for each pair of float64 arrays of\n"
+"one shape (1-D or 2-D, any strides).");
+
+static PyObject *
+copy_pairs(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    if (nargs % 2 != 0 || nargs > MAX_ARRAYS) {
+        PyErr_SetString(PyExc_TypeError, "copy_pairs: expected (dst, src) pairs");
+        return NULL;
+    }
+    for (Py_ssize_t k = 0; k < nargs; k += 2) {
+        Hold h = {.n = 0, .func = "copy_pairs"};
+        Arr d, s;
+        Py_buffer peek;                                /* the source's shape, then both checked */
+        if (PyObject_GetBuffer(args[k + 1], &peek, PyBUF_STRIDES) < 0)
+            return NULL;
+        int nd = peek.ndim;
+        Py_ssize_t rows = nd >= 1 ? peek.shape[0] : 0, cols = nd == 2 ? peek.shape[1] : -1;
+        PyBuffer_Release(&peek);
+        if (nd != 1 && nd != 2) {
+            PyErr_SetString(PyExc_ValueError, "copy_pairs: arrays must be 1-D or 2-D");
+            return NULL;
+        }
+        if (get_arr(&h, args[k + 1], &s, "src", rows, cols, 0) < 0)
+            return NULL;
+        if (get_arr(&h, args[k], &d, "dst", rows, cols, 1) < 0) {
+            release_all(&h);
+            return NULL;
+        }
+        if (cols < 0)
+            for (Py_ssize_t i = 0; i < rows; i++)
+                VE(d, i) = VE(s, i);
+        else
+            for (Py_ssize_t i = 0; i < rows; i++)
+                for (Py_ssize_t j = 0; j < cols; j++)
+                    EL(d, i, j) = EL(s, i, j);
+        release_all(&h);
+    }
+    Py_RETURN_NONE;
+}
+
+PyDoc_STRVAR(contact_projection_doc,
+"contact_projection(mu, Sigma, level) -> (p, mu_C, sigma_C, d0, d1, d2) | (p, mu_C, sigma_C)\n\n"
+"contact.p_contact_estimated: P_C along the estimated direction, eqs. (10)-(14); the short\n"
+"tuple when the direction is undefined (|mu| zero or not finite).");
+
+static PyObject *
+contact_projection(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    Hold h = {.n = 0, .func = "contact_projection"};
+    if (nargs != 3) {
+        PyErr_Format(PyExc_TypeError, "contact_projection: expected 3 arguments, got %zd", nargs);
+        return NULL;
+    }
+    Arr mu, S;
+    double level;
+    if (get_arr(&h, args[0], &mu, "mu", 3, -1, 0) < 0 || get_arr(&h, args[1], &S, "Sigma", 3, 3, 0) < 0
+            || get_double(&h, args[2], &level, "level") < 0) {
+        release_all(&h);
+        return NULL;
+    }
+    double m0 = VE(mu, 0), m1 = VE(mu, 1), m2 = VE(mu, 2);
+    double s[9];
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            s[3 * i + j] = EL(S, i, j);
+    release_all(&h);
+    double norm = sqrt(m0 * m0 + m1 * m1 + m2 * m2);                    /* μ_C, (12) */
+    if (norm == 0.0 || !isfinite(norm))
+        return Py_BuildValue("(ddd)", 0.5, norm == 0.0 ? 0.0 : norm, Py_NAN);
+    double d0 = m0 / norm, d1 = m1 / norm, d2 = m2 / norm;             /* (10) */
+    double var = (d0 * (d0 * s[0] + d1 * s[1] + d2 * s[2])              /* (11) */
+                  + d1 * (d0 * s[3] + d1 * s[4] + d2 * s[5])
+                  + d2 * (d0 * s[6] + d1 * s[7] + d2 * s[8]));
+    double p, sigma, x = norm - level;
+    if (var > 0.0 && isfinite(var)) {                                  /* (13), (14) */
+        sigma = sqrt(var);
+        p = 0.5 * erfc(-(x / sigma) * (1.0 / sqrt(2.0)));          /* (contact._SQRT1_2) */
+    } else if (!isfinite(var)) {
+        p = 0.5;
+        sigma = Py_HUGE_VAL;
+    } else {
+        p = x > 0.0 ? 1.0 : x == 0.0 ? 0.5 : 0.0;
+        sigma = 0.0;
+    }
+    return Py_BuildValue("(dddddd)", p, norm, sigma, d0, d1, d2);
+}
+
 /* --------------------------------------------------------------------------------------------- */
 static PyMethodDef momentum_methods[] = {
+    {"speed_variance", (PyCFunction)(void (*)(void))speed_variance, METH_FASTCALL, speed_variance_doc},
+    {"copy_pairs", (PyCFunction)(void (*)(void))copy_pairs, METH_FASTCALL, copy_pairs_doc},
+    {"contact_projection", (PyCFunction)(void (*)(void))contact_projection, METH_FASTCALL,
+     contact_projection_doc},
     {"rigid_terms", (PyCFunction)(void (*)(void))rigid_terms, METH_FASTCALL, rigid_terms_doc},
     {"kalman_advance", (PyCFunction)(void (*)(void))kalman_advance, METH_FASTCALL, kalman_advance_doc},
     {"gmo_advance", (PyCFunction)(void (*)(void))gmo_advance, METH_FASTCALL, gmo_advance_doc},

@@ -52,6 +52,7 @@ P_C ≥ ``threshold`` (and μ_C ≥ ``min_force``) and leaves when P_C < ``relea
 from __future__ import annotations
 
 import math
+import os
 from typing import NamedTuple
 
 import numpy as np
@@ -96,12 +97,33 @@ def _quad(S: np.ndarray, d0: float, d1: float, d2: float) -> float:
 
 
 _new_projection = tuple.__new__       # Projection(...) without the namedtuple's Python-level __new__
+
+try:                                  # the compiled projection (estimators/_momentum.c)
+    from ._momentum import contact_projection as _contact_projection
+except ImportError:                   # not built: the Python code of p_contact_estimated
+    _contact_projection = None
+if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+    _contact_projection = None
 _sqrt, _isfinite, _erfc = math.sqrt, math.isfinite, math.erfc
 
 
 def p_contact_estimated(mu: np.ndarray, Sigma: np.ndarray, level: float = 0.0) -> Projection:
     """P_C along the estimated direction û = μ/‖μ‖, eqs. (10)–(14); ``level`` F₀ ≥ 0 gives
-    P(F_C > F₀) (see the module docstring)."""
+    P(F_C > F₀) (see the module docstring). One C call for float64 arrays (the same arithmetic,
+    ``contact_projection``); :func:`p_contact_estimated_reference` otherwise."""
+    if _contact_projection is not None:
+        try:
+            r = _contact_projection(mu, Sigma, level)
+        except (ValueError, TypeError):          # lists, other dtypes: the Python code
+            return p_contact_estimated_reference(mu, Sigma, level)
+        if len(r) == 3:
+            return _new_projection(Projection, (r[0], r[1], r[2], None))
+        return _new_projection(Projection, (r[0], r[1], r[2], np.array(r[3:])))
+    return p_contact_estimated_reference(mu, Sigma, level)
+
+
+def p_contact_estimated_reference(mu: np.ndarray, Sigma: np.ndarray, level: float = 0.0) -> Projection:
+    """:func:`p_contact_estimated` in Python (the reference of the compiled projection)."""
     # (the once-per-cycle path: _quad and _p_from_moments inlined, same arithmetic)
     m0, m1, m2 = mu.tolist() if isinstance(mu, np.ndarray) else map(float, mu)
     norm = _sqrt(m0 * m0 + m1 * m1 + m2 * m2)                                    # μ_C, (12)

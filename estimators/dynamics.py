@@ -63,12 +63,13 @@ _get_frame_jacobian = pin.getFrameJacobian
 _LWA = pin.LOCAL_WORLD_ALIGNED
 _copyto = np.copyto
 
-try:                                   # the compiled terms (estimators/_momentum.c rigid_terms)
-    from ._momentum import rigid_terms as _rigid_terms
-except ImportError:                    # not built: the pinocchio path of MomentumTerms.compute
-    _rigid_terms = None
+try:                                   # compiled terms and step helpers (estimators/_momentum.c)
+    from ._momentum import copy_pairs as _copy_pairs, rigid_terms as _rigid_terms, \
+        speed_variance as _speed_variance
+except ImportError:                    # not built: pinocchio and numpy (the reference code)
+    _copy_pairs = _rigid_terms = _speed_variance = None
 if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
-    _rigid_terms = None                # (as kalman.PURE_PYTHON: the reference code everywhere)
+    _copy_pairs = _rigid_terms = _speed_variance = None   # (as kalman.PURE_PYTHON)
 
 _REVOLUTE_AXES = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0),
                   "JointModelRZ": (0.0, 0.0, 1.0)}
@@ -513,6 +514,10 @@ class MomentumEstimator(Estimator):
         self.t_prev = None
 
     def _store_previous(self) -> None:
+        if _copy_pairs is not None:         # one call for the three copies
+            _copy_pairs(self.u_prev, self.terms.u, self.JT_prev, self.terms.JT,
+                        self.sigma2_p_prev, self.sigma2_p)
+            return
         np.copyto(self.u_prev, self.terms.u)
         np.copyto(self.JT_prev, self.terms.JT)
         np.copyto(self.sigma2_p_prev, self.sigma2_p)
@@ -535,11 +540,15 @@ class MomentumEstimator(Estimator):
             self.n_repeated += 1
             return self._output(t, True, {"repeated": True})
         terms.compute_sample(key)
-        sigma2, mask = self.sigma2_p, self._mask                # (16), as speed_dependent_variance
-        np.abs(terms.dq, sigma2)
-        np.less(sigma2, self.beta, mask)                        # |q̇_i| < β_i
-        np.copyto(sigma2, self.Q_p_moving)
-        np.putmask(sigma2, mask, self.Q_p_standstill)
+        sigma2 = self.sigma2_p                                  # (16), as speed_dependent_variance
+        if _speed_variance is not None:
+            _speed_variance(terms.dq, self.beta, self.Q_p_moving, self.Q_p_standstill, sigma2)
+        else:
+            mask = self._mask
+            np.abs(terms.dq, sigma2)
+            np.less(sigma2, self.beta, mask)                    # |q̇_i| < β_i
+            np.copyto(sigma2, self.Q_p_moving)
+            np.putmask(sigma2, mask, self.Q_p_standstill)
         extra: dict[str, Any]
         if self.initialised:
             dt = t - self.t_prev
@@ -564,8 +573,9 @@ class MomentumEstimator(Estimator):
 
     def _output(self, t: float, valid: bool, extra: dict[str, Any]) -> EstimatorOutput:
         f, P_f = self._estimate()
-        force = f[:3].copy()
-        torque = f[3:6].copy() if self.n_ext == 6 else None
+        fc = f.copy()                       # (the output keeps its own copy: the filter moves on)
+        force = fc[:3]
+        torque = fc[3:6] if self.n_ext == 6 else None
         cov = P_f * self.covariance_scale if self.covariance_scale != 1.0 else P_f.copy()
         wrench = GaussianWrench(t, self.frame, ON_ROBOT, force, torque, cov, valid)
         contact: ContactEstimate = self.detector.update(force, cov[:3, :3], valid)

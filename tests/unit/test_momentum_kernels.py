@@ -489,3 +489,56 @@ def test_rigid_terms_checks_arguments(model):
         _momentum.rigid_terms(*args[:6], ro, *args[7:])
     with pytest.raises(TypeError, match="12 arguments"):
         _momentum.rigid_terms(*args[:11])
+
+
+# --------------------------------------------------------------------------------------------
+# step helpers: speed_variance, copy_pairs, contact_projection (bit-identical to the references)
+# --------------------------------------------------------------------------------------------
+@needs_kernels
+def test_speed_variance_and_copy_pairs_equal_numpy():
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        n = int(rng.integers(1, 10))
+        dq = rng.normal(size=n) * rng.choice([1e-3, 1.0])
+        dq[rng.random(n) < 0.2] = 0.0
+        if rng.random() < 0.1:
+            dq[0] = np.nan
+        beta, qm, qs = rng.uniform(0, 0.01, n), rng.uniform(0, 1, n), rng.uniform(0, 1, n)
+        out = np.empty(n)
+        _momentum.speed_variance(dq, beta, qm, qs, out)
+        ref = np.where(np.abs(dq) < beta, qs, qm)                      # (16)
+        assert np.array_equal(out, ref)
+    J = rng.normal(size=(6, 7))
+    JT, JT_prev = J[:3].T, np.zeros((7, 3))
+    u, u_prev = rng.normal(size=7), np.zeros(7)
+    _momentum.copy_pairs(JT_prev, JT, u_prev, u)
+    assert np.array_equal(JT_prev, JT) and np.array_equal(u_prev, u)
+    with pytest.raises(ValueError, match="shape"):
+        _momentum.copy_pairs(np.zeros(6), u)
+    with pytest.raises(TypeError, match="pairs"):
+        _momentum.copy_pairs(u_prev)
+
+
+@needs_kernels
+def test_contact_projection_is_bit_identical_to_the_python_code():
+    from gatewayd.estimators import contact
+    rng = np.random.default_rng(9)
+    cases = [(np.zeros(3), np.eye(3)), (np.array([np.nan, 0, 0]), np.eye(3)), (np.array([np.inf, 1, 0]), np.eye(3)),
+             (np.array([1.0, 0, 0]), np.zeros((3, 3))), (np.array([1.0, 0, 0]), -np.eye(3)),
+             (np.array([0, 2.0, 0]), np.full((3, 3), np.inf)), (np.array([0, 0, 1e-300]), np.eye(3) * 1e-300)]
+    for _ in range(3000):
+        A = rng.normal(size=(3, 3))
+        cases.append((rng.normal(size=3) * rng.choice([1e-3, 1.0, 50.0]), A @ A.T * rng.choice([1e-6, 1.0])))
+    big = np.zeros((6, 6))
+    for mu, S in cases:
+        big[:3, :3] = S
+        for level in (0.0, 0.7):
+            for Sig in (S, big[:3, :3]):             # (the estimators pass a view of the 6×6)
+                a = contact.p_contact_estimated(mu, Sig, level)
+                b = contact.p_contact_estimated_reference(mu, Sig, level)
+                assert np.array_equal(np.array(a[:3]), np.array(b[:3]), equal_nan=True), (mu, S)
+                assert (a.direction is None) == (b.direction is None)
+                if a.direction is not None:
+                    assert np.array_equal(a.direction, b.direction)
+    a = contact.p_contact_estimated([1.0, 2.0, 2.0], [[1, 0, 0], [0, 1, 0], [0, 0, 1]])   # lists: Python
+    assert a.mu_C == 3.0 and a.p == contact.p_contact_estimated_reference(np.array([1.0, 2, 2]), np.eye(3)).p
