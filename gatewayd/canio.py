@@ -41,6 +41,8 @@ try:                                     # the compiled drain (gatewayd/_canio.c
     from . import _canio
 except ImportError:                      # no C compiler at install: the Python reference below
     _canio = None
+if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+    _canio = None                        # (the reference code everywhere, as the estimators)
 
 #: CiA 301 SYNC: the cycle clock that the core produces (``cycle.sync_producer``) and listens to
 SYNC_ID = 0x080
