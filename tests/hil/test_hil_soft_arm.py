@@ -31,7 +31,7 @@ def test_soft_arm_contacts_over_two_processes(tmp_path, mcast, zport, procs, col
     col = collector(zport, "gatewayd/soft_arm/**")
     sim = procs("sim", "-c", str(cfg))
     col.wait_for(lambda: [w for w in col.of("/wrench/quasi_static") if w["valid"]], 20, "valid estimates")
-    time.sleep(25.0)
+    time.sleep(13.0)               # 200 Hz: > 2000 valid estimates, free phases and contacts
     est = [w for w in col.of("/wrench/quasi_static") if w["valid"]]
     truth = sorted(col.of("/sim/truth/wrench"), key=lambda w: w["t"])
     t_truth = [w["t"] for w in truth]
