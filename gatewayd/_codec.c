@@ -112,22 +112,33 @@ header(unsigned char *o, unsigned flags, unsigned mid16, PyObject *seq, int64_t 
     return put_le(o, (uint64_t)tns, 8);
 }
 
+/* The scalars of a call: flags = args[0], t = args[it] → ns, the floats args[idx[k]] → out[k];
+   0 when one is not a plain number or t is not a finite time (the reference decides). */
+static int
+scalars(PyObject *const *args, Py_ssize_t it, const int *idx, int n, long *flags, int64_t *tns,
+        double *out)
+{
+    *flags = PyLong_AsLong(args[0]);
+    double t = PyFloat_AsDouble(args[it]);
+    for (int k = 0; k < n; k++)
+        out[k] = PyFloat_AsDouble(args[idx[k]]);
+    if (PyErr_Occurred()) {
+        PyErr_Clear();
+        return 0;
+    }
+    return t_ns(t, tns);
+}
+
 /* wrench_v1(flags, seq, t, force, torque | None, cov, p_contact) -> bytes | None */
 static PyObject *
 wrench_v1(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     (void)self;
-    if (nargs != 7)
-        Py_RETURN_NONE;
-    long flags = PyLong_AsLong(args[0]);
-    double t = PyFloat_AsDouble(args[2]);
-    double pc = PyFloat_AsDouble(args[6]);
-    if (PyErr_Occurred()) {
-        PyErr_Clear();
-        Py_RETURN_NONE;
-    }
+    static const int idx[] = {6};
+    long flags;
     int64_t tns;
-    if (!t_ns(t, &tns))
+    double pc;
+    if (nargs != 7 || !scalars(args, 2, idx, 1, &flags, &tns, &pc))
         Py_RETURN_NONE;
     int has_t = args[4] != Py_None;
     Py_ssize_t n = has_t ? 6 : 3;
@@ -166,19 +177,13 @@ static PyObject *
 contact_v1(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     (void)self;
-    if (nargs != 6)
-        Py_RETURN_NONE;
-    long flags = PyLong_AsLong(args[0]);
-    double t = PyFloat_AsDouble(args[2]);
-    double p = PyFloat_AsDouble(args[3]);
-    double th = PyFloat_AsDouble(args[4]);
-    if (PyErr_Occurred()) {
-        PyErr_Clear();
-        Py_RETURN_NONE;
-    }
+    static const int idx[] = {3, 4};
+    long flags;
     int64_t tns;
-    if (!t_ns(t, &tns))
+    double v[2];
+    if (nargs != 6 || !scalars(args, 2, idx, 2, &flags, &tns, v))
         Py_RETURN_NONE;
+    double p = v[0], th = v[1];
     Buf d;
     d.held = 0;
     int has_d = args[5] != Py_None;
@@ -204,18 +209,17 @@ static PyObject *
 joints_v1(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     (void)self;
-    if (nargs != 9)
+    long flags;
+    int64_t tns;
+    if (nargs != 9 || !scalars(args, 3, NULL, 0, &flags, &tns, NULL))
         Py_RETURN_NONE;
-    long flags = PyLong_AsLong(args[0]);
     Py_ssize_t n = PyLong_AsSsize_t(args[1]);
-    double t = PyFloat_AsDouble(args[3]);
     unsigned long long mask = PyLong_AsUnsignedLongLong(args[4]);
     if (PyErr_Occurred()) {
         PyErr_Clear();
         Py_RETURN_NONE;
     }
-    int64_t tns;
-    if (n < 1 || n > 64 || !t_ns(t, &tns))
+    if (n < 1 || n > 64)
         Py_RETURN_NONE;
     Buf a[4];
     for (int k = 0; k < 4; k++)

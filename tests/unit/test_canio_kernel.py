@@ -230,20 +230,6 @@ def test_compiled_drain_hands_on_at_most_a_batch_and_keeps_the_rest(mcast, monke
 
 
 @needs_kernel
-def test_compiled_drain_reports_a_dead_socket_as_a_bus_error(mcast):
-    group, port = mcast
-    rx = _bus(group, port)
-    io = frame_io(rx)
-    try:
-        io._sock.close()                          # the descriptor goes away under the reader
-        with pytest.raises(can.CanOperationError) as e:
-            io.read_ready()
-        assert e.value.error_code is not None
-    finally:
-        rx.shutdown()
-
-
-@needs_kernel
 def test_compiled_datagram_bytes_equal_the_reference():
     pk = msgpack.Packer(use_bin_type=True)
     rng = random.Random(7)
@@ -289,12 +275,15 @@ def test_a_sent_burst_reaches_python_can_in_order(mcast, compiled):
 
 
 @needs_kernel
-def test_a_burst_on_a_closed_socket_is_counted_lost(mcast):
+def test_a_closed_socket_is_a_bus_error_and_a_burst_on_it_is_lost(mcast):
     group, port = mcast
-    tx = _bus(group, port)
-    io = frame_io(tx)
+    bus = _bus(group, port)
+    io = frame_io(bus)
     try:
-        io._sock.close()
+        io._sock.close()                          # the descriptor goes away under the reader
+        with pytest.raises(can.CanOperationError) as e:
+            io.read_ready()
+        assert e.value.error_code is not None
         assert io.send_frames([canio.Frame(0x181, b"\1")] * 3) == 3 and io.send_errors == 3
     finally:
-        tx.shutdown()
+        bus.shutdown()
