@@ -164,6 +164,10 @@ def test_view_serves_a_live_hil_pair(tmp_path, mcast, zport, procs, collector):
     wait_until(lambda: "samples/s on" in view.output and "gatewayd view gatewayd/fbg_tendon" in view.output,
                "the view's status line naming the daemon", 20.0, info=lambda: view.output, poll=0.1)
 
+    # the test's own subscriber must be receiving before the view's samples are compared with it
+    # (a fresh-clone CI run connected it after the view's first valid samples)
+    col.wait_for(lambda: [w for w in col.of("/wrench/fbg_cosserat") if w["valid"]], 20.0,
+                 "valid wrenches at the test's Zenoh subscriber")
     topics = ["/wrench/fbg_cosserat", "/joints", "/scene", "/tf", "/fbg/shape", "/health"]
 
     def enough(got):
