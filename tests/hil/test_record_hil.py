@@ -103,7 +103,11 @@ def test_record_writes_every_stream_with_its_schema(tmp_path, mcast, zport, proc
         assert list(js.name) == j["names"] == ["tendon1", "tendon2", "tendon3", "tendon4"]
         for got, want in ((js.position, j["q"]), (js.velocity, j["dq"]), (js.effort, j["tau"])):
             assert all(_same(float(a), b) for a, b in zip(got, want)), (got, want)
-    assert matched > 0.9 * min(len(recs), len(live)) and matched > 200, (matched, len(recs), len(live))
+    # both saw the daemon over different windows (the test's subscriber keeps receiving after the
+    # recorder's Ctrl-C): compare where both were listening
+    lo, hi = min(m.sequence for _, _, m in recs), max(m.sequence for _, _, m in recs)
+    both = sum(lo <= s <= hi for s in live)
+    assert matched > 0.9 * both and matched > 200, (matched, len(recs), len(live), both)
 
     # wrench (published binary): geometry_msgs/msg/WrenchStamped, its frame from <prefix>/meta
     frame = next(e["frame"] for e in meta_reply["estimators"] if e["name"] == "fbg_rigid")
