@@ -97,6 +97,7 @@ def _quad(S: np.ndarray, d0: float, d1: float, d2: float) -> float:
 
 
 _new_projection = tuple.__new__       # Projection(...) without the namedtuple's Python-level __new__
+_ndarray = np.ndarray
 
 try:                                  # the compiled projection (estimators/_momentum.c)
     from ._momentum import contact_projection as _contact_projection
@@ -111,10 +112,10 @@ def p_contact_estimated(mu: np.ndarray, Sigma: np.ndarray, level: float = 0.0) -
     """P_C along the estimated direction û = μ/‖μ‖, eqs. (10)–(14); ``level`` F₀ ≥ 0 gives
     P(F_C > F₀) (see the module docstring). One C call for float64 arrays (the same arithmetic,
     ``contact_projection``); :func:`p_contact_estimated_reference` otherwise."""
-    if _contact_projection is not None:
+    if _contact_projection is not None and type(mu) is _ndarray and type(Sigma) is _ndarray:
         try:
             r = _contact_projection(mu, Sigma, level)
-        except (ValueError, TypeError):          # lists, other dtypes: the Python code
+        except (ValueError, TypeError):          # other dtypes or shapes: the Python code
             return p_contact_estimated_reference(mu, Sigma, level)
         if len(r) == 3:
             return _new_projection(Projection, (r[0], r[1], r[2], None))

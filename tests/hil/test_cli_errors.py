@@ -8,6 +8,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from conftest import ROOT, derived_config, free_port, udp_bus
 
 
@@ -43,6 +45,7 @@ def test_a_missing_file_is_one_line(tmp_path):
         assert "nope." in out and len([ln for ln in out.splitlines() if ln.strip()]) <= 2, out
 
 
+@pytest.mark.slow        # 13 s (a 20 s log simulated first): make test-slow, as the docs' command lines
 def test_ctrl_c_never_prints_a_traceback(tmp_path):
     """Ctrl-C in the middle of work — `calibrate` on a long log, `replay --realtime` — stops
     it without a traceback."""
