@@ -12,8 +12,9 @@ tools see them. The runtime's cycle collects its payloads (:meth:`next_seq`, bou
 hands them over in one :meth:`put_cycle` at its end; everything else publishes through
 :meth:`publish`. Puts spread over a cycle each wake Zenoh's transmit thread for a write of its
 own: the same seven arm7 puts cost ≈ 40 µs in one burst against ≈ 90 µs spread over the cycle
-(in the putting thread; ≈ 200 µs per cycle for the whole process), bench/README.md. The JointState mirror rides on the joints
-stream's encoder (wrapped in :meth:`add`, only when enabled): the runtime needs no hook of its own.
+(in the putting thread; ≈ 200 µs per cycle for the whole process; bench/README.md). The
+JointState mirror rides on the joints stream's encoder (wrapped in :meth:`add`, only when
+enabled): the runtime needs no hook of its own.
 """
 from __future__ import annotations
 
