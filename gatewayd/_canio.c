@@ -31,8 +31,6 @@
 #define MAX_ID_EXT 0x1FFFFFFFLL
 #define MAX_ID_STD 0x7FFLL
 
-static char *g_buf = NULL;             /* CHUNK × bufsize bytes, grown on demand (GIL-protected) */
-static Py_ssize_t g_bufsize = 0;
 
 /* ---------------------------------------------------------------------------------------------
  * msgpack, the subset python-can writes
@@ -210,8 +208,12 @@ now_s(void)
 }
 
 /*
- * drain_udp(fd, bufsize, max_frames, timestamps, fd_bus, frame_type)
+ * drain_udp(fd, buffer, bufsize, max_frames, timestamps, fd_bus, frame_type)
  *     -> (items, malformed, undecided, errno)
+ *
+ * buffer: a writable buffer of the caller's (a bytearray per reader), at least bufsize bytes;
+ * up to len(buffer) // bufsize datagrams (≤ 64) are received per recvmmsg(). Its own, because
+ * building a Frame runs Python code, during which another thread may drain another socket.
  *
  * items: the datagrams in arrival order, each a Frame, or (bytes, t) where the reference must
  * decide (``undecided`` of them); malformed: datagrams that are not frames (skipped); errno: 0,
@@ -223,25 +225,25 @@ drain_udp(PyObject *self, PyObject *args)
 {
     (void)self;
     int fd, want_ts, fd_bus;
+    Py_buffer rx;
     Py_ssize_t bufsize, max_frames;
     PyObject *frame_type;
-    if (!PyArg_ParseTuple(args, "innppO:drain_udp", &fd, &bufsize, &max_frames, &want_ts, &fd_bus,
-                          &frame_type))
+    if (!PyArg_ParseTuple(args, "iw*nnppO:drain_udp", &fd, &rx, &bufsize, &max_frames, &want_ts,
+                          &fd_bus, &frame_type))
         return NULL;
-    if (bufsize <= 0 || max_frames <= 0) {
-        PyErr_SetString(PyExc_ValueError, "drain_udp: bufsize and max_frames must be positive");
+    if (bufsize <= 0 || max_frames <= 0 || rx.len < bufsize) {
+        PyBuffer_Release(&rx);
+        PyErr_SetString(PyExc_ValueError,
+                        "drain_udp: bufsize and max_frames must be positive, the buffer >= bufsize");
         return NULL;
     }
-    if (bufsize > g_bufsize) {
-        char *nb = PyMem_RawRealloc(g_buf, (size_t)CHUNK * (size_t)bufsize);
-        if (nb == NULL)
-            return PyErr_NoMemory();
-        g_buf = nb;
-        g_bufsize = bufsize;
-    }
+    Py_ssize_t slots = rx.len / bufsize < CHUNK ? rx.len / bufsize : CHUNK;
+    char *base = (char *)rx.buf;
     PyObject *items = PyList_New(0);
-    if (items == NULL)
+    if (items == NULL) {
+        PyBuffer_Release(&rx);
         return NULL;
+    }
     struct mmsghdr msgs[CHUNK];
     struct iovec iov[CHUNK];
     union { char b[CMSG_SPACE(sizeof(struct timespec))]; struct cmsghdr align; } ctl[CHUNK];
@@ -249,9 +251,9 @@ drain_udp(PyObject *self, PyObject *args)
     int err = 0;
     while (PyList_GET_SIZE(items) < max_frames) {        /* (malformed datagrams do not count) */
         Py_ssize_t room = max_frames - PyList_GET_SIZE(items);
-        unsigned int want = (unsigned int)(room < CHUNK ? room : CHUNK);
+        unsigned int want = (unsigned int)(room < slots ? room : slots);
         for (unsigned int k = 0; k < want; k++) {
-            iov[k].iov_base = g_buf + (size_t)k * (size_t)bufsize;
+            iov[k].iov_base = base + (size_t)k * (size_t)bufsize;
             iov[k].iov_len = (size_t)bufsize;
             memset(&msgs[k].msg_hdr, 0, sizeof(struct msghdr));
             msgs[k].msg_hdr.msg_iov = &iov[k];
@@ -291,12 +293,14 @@ drain_udp(PyObject *self, PyObject *args)
             int r = decode(b, len, t, fd_bus, frame_type, &f);
             if (r < 0) {
                 Py_DECREF(items);
+                PyBuffer_Release(&rx);
                 return NULL;
             }
             if (r == 0) {                                    /* the reference decides */
                 f = Py_BuildValue("(y#d)", (const char *)b, (Py_ssize_t)len, t);
                 if (f == NULL) {
                     Py_DECREF(items);
+                    PyBuffer_Release(&rx);
                     return NULL;
                 }
                 undecided++;
@@ -308,6 +312,7 @@ drain_udp(PyObject *self, PyObject *args)
             if (PyList_Append(items, f) < 0) {
                 Py_DECREF(f);
                 Py_DECREF(items);
+                PyBuffer_Release(&rx);
                 return NULL;
             }
             Py_DECREF(f);
@@ -315,6 +320,7 @@ drain_udp(PyObject *self, PyObject *args)
         if ((unsigned int)n < want)
             break;                                           /* drained */
     }
+    PyBuffer_Release(&rx);
     return Py_BuildValue("(Nnni)", items, malformed, undecided, err);
 }
 
@@ -474,7 +480,7 @@ send_udp(PyObject *self, PyObject *args)
     }
     Py_ssize_t total = PySequence_Fast_GET_SIZE(seq), sent = 0, failed = 0;
     int last_err = 0;
-    static unsigned char bufs[CHUNK][DGRAM_MAX];
+    unsigned char bufs[CHUNK][DGRAM_MAX];                /* (per call: frame_fields runs Python code) */
     struct mmsghdr msgs[CHUNK];
     struct iovec iov[CHUNK];
     for (Py_ssize_t base = 0; base < total; base += CHUNK) {
@@ -517,7 +523,7 @@ send_udp(PyObject *self, PyObject *args)
 
 static PyMethodDef methods[] = {
     {"drain_udp", drain_udp, METH_VARARGS,
-     "drain_udp(fd, bufsize, max_frames, timestamps, fd_bus, frame_type) -> "
+     "drain_udp(fd, buffer, bufsize, max_frames, timestamps, fd_bus, frame_type) -> "
      "(items, malformed, undecided, errno): every queued python-can udp_multicast datagram"},
     {"send_udp", send_udp, METH_VARARGS,
      "send_udp(fd, group, port, frames) -> (sent, failed, errno): the frames as python-can "

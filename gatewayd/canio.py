@@ -197,6 +197,7 @@ class UdpMulticastIO(FrameIO):
         self._packer = msgpack.Packer(use_bin_type=True)
         self.send_errors = 0
         self.compiled = _canio is not None      # False: read with the Python reference only
+        self._rxbuf = bytearray(64 * self._bufsize)  # this reader's recvmmsg() buffers (_canio.c)
 
     def read(self, timeout: float) -> list[Any]:
         try:
@@ -214,7 +215,7 @@ class UdpMulticastIO(FrameIO):
     def read_ready(self) -> list[Any]:
         if not self.compiled:
             return self.read_ready_reference()
-        items, bad, undecided, err = _canio.drain_udp(self._fd, self._bufsize, MAX_BATCH,
+        items, bad, undecided, err = _canio.drain_udp(self._fd, self._rxbuf, self._bufsize, MAX_BATCH,
                                                       bool(self._anc), self._fd_bus, Frame)
         self.malformed += bad
         if undecided:                      # datagrams of an unusual shape: the reference judges

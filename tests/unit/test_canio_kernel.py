@@ -287,3 +287,49 @@ def test_a_closed_socket_is_a_bus_error_and_a_burst_on_it_is_lost(mcast):
         assert io.send_frames([canio.Frame(0x181, b"\1")] * 3) == 3 and io.send_errors == 3
     finally:
         bus.shutdown()
+
+
+@needs_kernel
+def test_two_threads_draining_two_buses_keep_their_own_frames(mcast):
+    """Building a Frame runs Python code, so the interpreter may switch threads inside a drain:
+    each reader has its own receive buffers (a shared one would hand one bus the other's data)."""
+    import sys
+    import threading
+    group, port = mcast
+    groups = [group, group.rsplit(".", 1)[0] + "." + str((int(group.rsplit(".", 1)[1]) % 250) + 1)]
+    buses = [_bus(g, port) for g in groups]
+    ios = [frame_io(b) for b in buses]
+    n = 3000
+    got: list[list[tuple[int, int]]] = [[], []]
+    done = threading.Event()
+
+    def reader(k):
+        while not done.is_set() or ios[k].read(0.0):
+            for f in ios[k].read(0.01):
+                got[k].append((f.arbitration_id, struct.unpack("<I", f.data)[0]))
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)                  # switch threads as often as the interpreter can
+    threads = [threading.Thread(target=reader, args=(k,)) for k in (0, 1)]
+    for th in threads:
+        th.start()
+    sock, pk = _sender(), msgpack.Packer(use_bin_type=True)
+    try:
+        for i in range(n):
+            for k in (0, 1):
+                sock.sendto(pack_datagram(pk, 0x100 + k, struct.pack("<I", i)), (groups[k], port))
+            if i % 100 == 99:            # bursts: every drain unpacks many datagrams
+                time.sleep(0.004)
+        time.sleep(0.2)
+    finally:
+        done.set()
+        for th in threads:
+            th.join(5)
+        sys.setswitchinterval(old)
+        sock.close()
+        for b in buses:
+            b.shutdown()
+    for k in (0, 1):
+        assert {a for a, _ in got[k]} == {0x100 + k}, f"bus {k} got another bus's frames"
+        seq = [i for _, i in got[k]]
+        assert seq == sorted(seq) and len(seq) > 0.95 * n, (k, len(seq))
