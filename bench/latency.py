@@ -21,8 +21,9 @@ not the CAN wire. Both clocks are the same host clock. Subscriber callbacks only
 Keys: ``joints`` and ``wrench/<name>`` for every estimator in the config (``--keys`` overrides;
 SPEC's latency target is for the wrench stream: p50 ≤ 0.4 ms, p99 ≤ 1.5 ms). Also reported: the
 daemon's CPU (% of one core, /proc/<pid>/stat utime+stime over the window), its RSS at the start
-and end of the window (/proc/<pid>/status VmRSS), the simulator's and this process's CPU, and
-the daemon's own cycle counters (health stream) over the window. Benchmarks print; they never
+and end of the window (/proc/<pid>/status VmRSS) with its open descriptors and threads, the
+simulator's and this process's CPU, and the daemon's own cycle counters (health stream) over
+the window. Benchmarks print; they never
 assert.
 
     .venv/bin/python bench/latency.py [--duration 20] [--warmup 3] [--config config/arm7.yaml]
@@ -159,6 +160,22 @@ def rss_kb(pid: int) -> int | None:
     except OSError:
         pass
     return None
+
+
+def fds_threads(pid: int) -> tuple[int | None, int | None]:
+    """(open file descriptors, threads) of a process, from /proc (a leak shows as growth)."""
+    try:
+        fds = len(os.listdir(f"/proc/{pid}/fd"))
+    except OSError:
+        fds = None
+    threads = None
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("Threads:"):
+                threads = int(line.split()[1])
+    except OSError:
+        pass
+    return fds, threads
 
 
 def machine_cpu() -> tuple[float, float] | None:
@@ -406,6 +423,7 @@ def main(argv: list[str] | None = None) -> int:
         c0 = {c.name: cpu_times(c.pid) for c in children}
         x0 = ctx_switches(daemon.pid)
         r0 = rss_kb(daemon.pid)
+        ft0 = fds_threads(daemon.pid)
         s0 = self_cpu_seconds()
         m0, la0 = machine_cpu(), loadavg()
         t0 = time.monotonic()
@@ -424,6 +442,7 @@ def main(argv: list[str] | None = None) -> int:
         c1 = {c.name: cpu_times(c.pid) for c in children}
         x1 = ctx_switches(daemon.pid)
         r1 = rss_kb(daemon.pid)
+        ft1 = fds_threads(daemon.pid)
         s1 = self_cpu_seconds()
         m1, la1 = machine_cpu(), loadavg()
         if args.rt_all is not None:
@@ -467,6 +486,8 @@ def main(argv: list[str] | None = None) -> int:
                   "loadavg": [la0, la1],
                   "daemon_rss_kb": {"start": r0, "end": r1,
                                     "growth": None if r0 is None or r1 is None else r1 - r0},
+                  "daemon_fds": {"start": ft0[0], "end": ft1[0]},
+                  "daemon_threads": {"start": ft0[1], "end": ft1[1]},
                   "health": health, "cpus": os.cpu_count()}
         _report(result, prefix)
         if args.json:
@@ -652,6 +673,9 @@ def _report(r: dict, prefix: str) -> None:
     if rss["start"] is not None and rss["end"] is not None:
         print(f"daemon RSS {rss['start'] / 1024:.1f} → {rss['end'] / 1024:.1f} MiB "
               f"(growth {rss['growth'] / 1024:+.2f} MiB over {r['window_s']:.0f} s; SPEC: < 2 MB over 10 min)")
+    fds, thr = r.get("daemon_fds", {}), r.get("daemon_threads", {})
+    if fds.get("start") is not None and thr.get("start") is not None:
+        print(f"daemon open fds {fds['start']} → {fds['end']}, threads {thr['start']} → {thr['end']}")
     h = r["health"]
     per = _cpu_per_cycle_us(r)
     if per is not None:
