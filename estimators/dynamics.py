@@ -540,15 +540,12 @@ class MomentumEstimator(Estimator):
             self.n_repeated += 1
             return self._output(t, True, {"repeated": True})
         terms.compute_sample(key)
-        sigma2 = self.sigma2_p                                  # (16), as speed_dependent_variance
+        sigma2 = self.sigma2_p                                  # (16)
         if _speed_variance is not None:
             _speed_variance(terms.dq, self.beta, self.Q_p_moving, self.Q_p_standstill, sigma2)
         else:
-            mask = self._mask
-            np.abs(terms.dq, sigma2)
-            np.less(sigma2, self.beta, mask)                    # |q̇_i| < β_i
-            np.copyto(sigma2, self.Q_p_moving)
-            np.putmask(sigma2, mask, self.Q_p_standstill)
+            speed_dependent_variance(terms.dq, self.beta, self.Q_p_standstill, self.Q_p_moving,
+                                     out=sigma2, work=self._mask)
         extra: dict[str, Any]
         if self.initialised:
             dt = t - self.t_prev

@@ -496,6 +496,7 @@ def test_rigid_terms_checks_arguments(model):
 # --------------------------------------------------------------------------------------------
 @needs_kernels
 def test_speed_variance_and_copy_pairs_equal_numpy():
+    from gatewayd.estimators.friction import speed_dependent_variance
     rng = np.random.default_rng(4)
     for _ in range(200):
         n = int(rng.integers(1, 10))
@@ -506,7 +507,7 @@ def test_speed_variance_and_copy_pairs_equal_numpy():
         beta, qm, qs = rng.uniform(0, 0.01, n), rng.uniform(0, 1, n), rng.uniform(0, 1, n)
         out = np.empty(n)
         _momentum.speed_variance(dq, beta, qm, qs, out)
-        ref = np.where(np.abs(dq) < beta, qs, qm)                      # (16)
+        ref = speed_dependent_variance(dq, beta, qs, qm)               # (16), the numpy reference
         assert np.array_equal(out, ref)
     J = rng.normal(size=(6, 7))
     JT, JT_prev = J[:3].T, np.zeros((7, 3))
