@@ -987,6 +987,44 @@ copy_pairs(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_NONE;
 }
 
+/* P_C of N(μ, S) along û = μ/‖μ‖ (eqs. 10-14): out = (p, μ_C, σ_C, d0, d1, d2); returns 6, or 3
+   when the direction is undefined (‖μ‖ zero or not finite: out = (0.5, ‖μ‖ or 0, nan)). */
+static int
+project(double m0, double m1, double m2, const double *s, double level, double *out)
+{
+    double norm = sqrt(m0 * m0 + m1 * m1 + m2 * m2);                    /* μ_C, (12) */
+    if (norm == 0.0 || !isfinite(norm)) {
+        out[0] = 0.5;
+        out[1] = norm == 0.0 ? 0.0 : norm;
+        out[2] = Py_NAN;
+        return 3;
+    }
+    double d0 = m0 / norm, d1 = m1 / norm, d2 = m2 / norm;             /* (10) */
+    double var = (d0 * (d0 * s[0] + d1 * s[1] + d2 * s[2])              /* (11) */
+                  + d1 * (d0 * s[3] + d1 * s[4] + d2 * s[5])
+                  + d2 * (d0 * s[6] + d1 * s[7] + d2 * s[8]));
+    double p, sigma, x = norm - level;
+    if (var > 0.0 && isfinite(var)) {                                  /* (13), (14) */
+        sigma = sqrt(var);
+        p = 0.5 * erfc(-(x / sigma) * (1.0 / sqrt(2.0)));          /* (contact._SQRT1_2) */
+    } else if (!isfinite(var)) {
+        p = 0.5;
+        sigma = Py_HUGE_VAL;
+    } else {
+        p = x > 0.0 ? 1.0 : x == 0.0 ? 0.5 : 0.0;
+        sigma = 0.0;
+    }
+    out[0] = p, out[1] = norm, out[2] = sigma, out[3] = d0, out[4] = d1, out[5] = d2;
+    return 6;
+}
+
+static PyObject *
+projection_tuple(const double *r, int n)
+{
+    return n == 3 ? Py_BuildValue("(ddd)", r[0], r[1], r[2])
+                  : Py_BuildValue("(dddddd)", r[0], r[1], r[2], r[3], r[4], r[5]);
+}
+
 PyDoc_STRVAR(contact_projection_doc,
 "contact_projection(mu, Sigma, level) -> (p, mu_C, sigma_C, d0, d1, d2) | (p, mu_C, sigma_C)\n\n"
 "contact.p_contact_estimated: P_C along the estimated direction, eqs. (10)-(14); the short\n"
@@ -1009,30 +1047,55 @@ contact_projection(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
         return NULL;
     }
     double m0 = VE(mu, 0), m1 = VE(mu, 1), m2 = VE(mu, 2);
-    double s[9];
+    double s[9], r[6];
     for (int i = 0; i < 3; i++)
         for (int j = 0; j < 3; j++)
             s[3 * i + j] = EL(S, i, j);
     release_all(&h);
-    double norm = sqrt(m0 * m0 + m1 * m1 + m2 * m2);                    /* μ_C, (12) */
-    if (norm == 0.0 || !isfinite(norm))
-        return Py_BuildValue("(ddd)", 0.5, norm == 0.0 ? 0.0 : norm, Py_NAN);
-    double d0 = m0 / norm, d1 = m1 / norm, d2 = m2 / norm;             /* (10) */
-    double var = (d0 * (d0 * s[0] + d1 * s[1] + d2 * s[2])              /* (11) */
-                  + d1 * (d0 * s[3] + d1 * s[4] + d2 * s[5])
-                  + d2 * (d0 * s[6] + d1 * s[7] + d2 * s[8]));
-    double p, sigma, x = norm - level;
-    if (var > 0.0 && isfinite(var)) {                                  /* (13), (14) */
-        sigma = sqrt(var);
-        p = 0.5 * erfc(-(x / sigma) * (1.0 / sqrt(2.0)));          /* (contact._SQRT1_2) */
-    } else if (!isfinite(var)) {
-        p = 0.5;
-        sigma = Py_HUGE_VAL;
-    } else {
-        p = x > 0.0 ? 1.0 : x == 0.0 ? 0.5 : 0.0;
-        sigma = 0.0;
+    return projection_tuple(r, project(m0, m1, m2, s, level, r));
+}
+
+PyDoc_STRVAR(wrench_output_doc,
+"wrench_output(f, P_f, kappa, level, force, torque | None, cov) -> contact_projection's tuple\n\n"
+"MomentumEstimator._output in one call: force = f[:3], torque = f[3:6] (n_ext = 6), cov = kappa *\n"
+"P_f (a copy when kappa is 1), and the contact projection of N(force, cov[:3, :3]) at level.");
+
+static PyObject *
+wrench_output(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    Hold h = {.n = 0, .func = "wrench_output"};
+    if (nargs != 7) {
+        PyErr_Format(PyExc_TypeError, "wrench_output: expected 7 arguments, got %zd", nargs);
+        return NULL;
     }
-    return Py_BuildValue("(dddddd)", p, norm, sigma, d0, d1, d2);
+    int six = args[5] != Py_None;
+    Py_ssize_t n = six ? 6 : 3;
+    Arr f, P, force, torque, cov;
+    double kappa, level;
+    if (get_arr(&h, args[0], &f, "f", n, -1, 0) < 0 || get_arr(&h, args[1], &P, "P_f", n, n, 0) < 0
+            || get_double(&h, args[2], &kappa, "kappa") < 0 || get_double(&h, args[3], &level, "level") < 0
+            || get_arr(&h, args[4], &force, "force", 3, -1, 1) < 0
+            || (six && get_arr(&h, args[5], &torque, "torque", 3, -1, 1) < 0)
+            || get_arr(&h, args[6], &cov, "cov", n, n, 1) < 0) {
+        release_all(&h);
+        return NULL;
+    }
+    for (int i = 0; i < 3; i++) {
+        VE(force, i) = VE(f, i);
+        if (six)
+            VE(torque, i) = VE(f, 3 + i);
+    }
+    for (Py_ssize_t i = 0; i < n; i++)
+        for (Py_ssize_t j = 0; j < n; j++)
+            EL(cov, i, j) = kappa == 1.0 ? EL(P, i, j) : EL(P, i, j) * kappa;     /* κ·Σ */
+    double s[9], r[6];
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            s[3 * i + j] = EL(cov, i, j);
+    double m0 = VE(force, 0), m1 = VE(force, 1), m2 = VE(force, 2);
+    release_all(&h);
+    return projection_tuple(r, project(m0, m1, m2, s, level, r));
 }
 
 /* --------------------------------------------------------------------------------------------- */
@@ -1041,6 +1104,7 @@ static PyMethodDef momentum_methods[] = {
     {"copy_pairs", (PyCFunction)(void (*)(void))copy_pairs, METH_FASTCALL, copy_pairs_doc},
     {"contact_projection", (PyCFunction)(void (*)(void))contact_projection, METH_FASTCALL,
      contact_projection_doc},
+    {"wrench_output", (PyCFunction)(void (*)(void))wrench_output, METH_FASTCALL, wrench_output_doc},
     {"rigid_terms", (PyCFunction)(void (*)(void))rigid_terms, METH_FASTCALL, rigid_terms_doc},
     {"kalman_advance", (PyCFunction)(void (*)(void))kalman_advance, METH_FASTCALL, kalman_advance_doc},
     {"gmo_advance", (PyCFunction)(void (*)(void))gmo_advance, METH_FASTCALL, gmo_advance_doc},

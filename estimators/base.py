@@ -17,7 +17,7 @@ ON_ROBOT = "on_robot"   # wrench the environment applies to the robot
 BY_ROBOT = "by_robot"   # wrench the robot applies to the environment (= -on_robot)
 
 
-@dataclass
+@dataclass(slots=True)
 class GaussianWrench:
     """A wrench estimate N(mean, cov) at a frame, with the time of its newest input.
 
@@ -38,7 +38,7 @@ class GaussianWrench:
         return self.force if self.torque is None else np.concatenate((self.force, self.torque))
 
 
-@dataclass
+@dataclass(slots=True)
 class ContactEstimate:
     """Contact probability derived from a GaussianWrench (see estimators.contact)."""
 
@@ -49,7 +49,7 @@ class ContactEstimate:
     valid: bool = True
 
 
-@dataclass
+@dataclass(slots=True)
 class EstimatorOutput:
     wrench: GaussianWrench
     contact: ContactEstimate

@@ -239,6 +239,11 @@ class ContactDetector:
             proj = p_contact_estimated(mu, Sigma, self.force_level)
         else:
             proj = p_contact_known(mu, Sigma, self.direction, self.force_level)
+        return self.decide(proj)
+
+    def decide(self, proj: Projection) -> ContactEstimate:
+        """The hysteresis decision on a valid estimate's projection (:meth:`update` computes
+        it; an estimator that has it already, e.g. from a compiled output step, calls this)."""
         self.last = proj
         if self.in_contact:
             if proj.p < self.release or proj.mu_C < self.release_force:

@@ -47,7 +47,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PositiveFloat
 from scipy.linalg.lapack import dposv as _dposv
 
 from .base import ON_ROBOT, ContactEstimate, Estimator, EstimatorOutput, GaussianWrench, SetupContext
-from .contact import ContactDetector, ContactParams
+from .contact import ContactDetector, ContactParams, Projection, _new_projection
 from .friction import (FrictionModel, FrictionParams, NonNegPerJoint, PosPerJoint, per_joint,  # noqa: F401
                        speed_dependent_variance)
 from .identification import consistency_problem, with_inertial
@@ -62,14 +62,16 @@ _gravity = pin.computeGeneralizedGravity
 _get_frame_jacobian = pin.getFrameJacobian
 _LWA = pin.LOCAL_WORLD_ALIGNED
 _copyto = np.copyto
+_multiply = np.multiply
+_empty, _array = np.empty, np.array
 
 try:                                   # compiled terms and step helpers (estimators/_momentum.c)
     from ._momentum import copy_pairs as _copy_pairs, rigid_terms as _rigid_terms, \
-        speed_variance as _speed_variance
+        speed_variance as _speed_variance, wrench_output as _wrench_output
 except ImportError:                    # not built: pinocchio and numpy (the reference code)
-    _copy_pairs = _rigid_terms = _speed_variance = None
+    _copy_pairs = _rigid_terms = _speed_variance = _wrench_output = None
 if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
-    _copy_pairs = _rigid_terms = _speed_variance = None   # (as kalman.PURE_PYTHON)
+    _copy_pairs = _rigid_terms = _speed_variance = _wrench_output = None   # (as kalman.PURE_PYTHON)
 
 _REVOLUTE_AXES = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0),
                   "JointModelRZ": (0.0, 0.0, 1.0)}
@@ -446,7 +448,7 @@ class MomentumEstimator(Estimator):
         self.Q_p_moving = per_joint(params.Q_p_moving, N, "Q_p_moving") * self._corr(
             params.Q_p_correlation_moving_s, N, "Q_p_correlation_moving_s")
         self.beta = per_joint(params.beta, N, "beta")
-        self.covariance_scale = float(params.covariance_scale)
+        self.covariance_scale = params.covariance_scale
         self.detector = ContactDetector.from_params(params.contact)
         # shared workspace
         self.sigma2_p = np.zeros(N)            # (16) at the current sample
@@ -461,6 +463,16 @@ class MomentumEstimator(Estimator):
         self.n_resets = 0
         self.n_reanchors = 0
         self.n_repeated = 0
+
+    @property
+    def covariance_scale(self) -> float:
+        """κ: the published covariance is κ·Σ."""
+        return self._kappa_f
+
+    @covariance_scale.setter
+    def covariance_scale(self, value: float) -> None:
+        self._kappa_f = float(value)
+        self._kappa = np.array(self._kappa_f)
 
     def _corr(self, tau: Any, N: int, name: str) -> np.ndarray:
         """τ/T₀ per joint (1 for white noise)."""
@@ -534,7 +546,8 @@ class MomentumEstimator(Estimator):
         terms = self.terms
         joints = inputs["joints"]
         # shared terms: this sample (time, source arrays) may be loaded and computed already
-        key = (t, id(joints["q"] if isinstance(joints, Mapping) else joints.q)) if terms.shared else None
+        key = (t, id(joints["q"] if isinstance(joints, dict) or isinstance(joints, Mapping)
+                     else joints.q)) if terms.shared else None
         terms.load_sample(joints, key)
         if self.initialised and t <= self.t_prev:        # repeated/out-of-order sample: no update
             self.n_repeated += 1
@@ -569,11 +582,32 @@ class MomentumEstimator(Estimator):
         return self._output(t, True, extra)
 
     def _output(self, t: float, valid: bool, extra: dict[str, Any]) -> EstimatorOutput:
+        det = self.detector
+        if _wrench_output is not None and det.direction is None:
+            return self._output_compiled(t, valid, extra)
+        return self._output_reference(t, valid, extra)
+
+    def _output_compiled(self, t: float, valid: bool, extra: dict[str, Any]) -> EstimatorOutput:
+        """:meth:`_output_reference` with the copies, κ·Σ and the contact projection in one
+        call (``wrench_output``): the same arithmetic, fewer small numpy calls."""
+        f, P_f = self._estimate()
+        det, n = self.detector, self.n_ext
+        force, cov = _empty(3), _empty((n, n))
+        torque = _empty(3) if n == 6 else None
+        r = _wrench_output(f, P_f, self._kappa_f, det.force_level, force, torque, cov)
+        wrench = GaussianWrench(t, self.frame, ON_ROBOT, force, torque, cov, valid)
+        if not valid:
+            return EstimatorOutput(wrench, det.update(force, cov[:3, :3], False), extra)
+        proj = _new_projection(Projection, (r[0], r[1], r[2], None if len(r) == 3 else _array(r[3:])))
+        return EstimatorOutput(wrench, det.decide(proj), extra)
+
+    def _output_reference(self, t: float, valid: bool, extra: dict[str, Any]) -> EstimatorOutput:
         f, P_f = self._estimate()
         fc = f.copy()                       # (the output keeps its own copy: the filter moves on)
         force = fc[:3]
         torque = fc[3:6] if self.n_ext == 6 else None
-        cov = P_f * self.covariance_scale if self.covariance_scale != 1.0 else P_f.copy()
+        # κ·Σ; (a 0-d array operand: numpy's Python-float path costs a few µs more per call)
+        cov = _multiply(P_f, self._kappa) if self.covariance_scale != 1.0 else P_f.copy()
         wrench = GaussianWrench(t, self.frame, ON_ROBOT, force, torque, cov, valid)
         contact: ContactEstimate = self.detector.update(force, cov[:3, :3], valid)
         return EstimatorOutput(wrench, contact, extra)

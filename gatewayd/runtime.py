@@ -16,7 +16,6 @@ import time
 from typing import Any, Callable
 
 import can
-import numpy as np
 
 from . import codec, plugins
 from .cycle import CycleTrigger, TimerThread
@@ -137,7 +136,6 @@ class Runtime:
                 pub.add(sname, codec.codec_for(spec))
         pub.finish()                         # (publish.encodings checked against these: FILE:LINE)
         self.codecs, self.encodings = pub.codecs, pub.encodings
-        self._weights = np.array([1 << i for i in range(64)], dtype=np.uint64)
         self.meta_server = None
         self.token = None
         self.tokens: list[Any] = []                   # <prefix>/alive and the discovery token
@@ -262,17 +260,15 @@ class Runtime:
         nseq, hold = pub.next_seq, batch.append
         mirror = pub.mirror_ros2 if pub.mirrors else None
         fresh_all, newest = self._fresh_all, self._newest
-        for gname, g, stream, enc, kw, weights in self._group_plan:
-            fresh = g.fresh(now)
-            fresh_all[gname] = valid = bool(fresh.all())
-            t = g.newest()
+        for gname, g, stream, enc, kw, has_mask in self._group_plan:
+            valid, t, mask = g.summary(now)
+            fresh_all[gname] = valid
             if not math.isfinite(t):
                 t = now                    # never measured: the sample is invalid and says so
             newest[gname] = t
             if stream is None:
                 continue
-            if weights is not None:             # valid_mask: bit i = signal i fresh
-                mask = int(np.dot(fresh[:64], weights))
+            if has_mask:                        # valid_mask: bit i = signal i fresh
                 hold((stream, enc(seq=nseq(stream), t=t, valid=valid, valid_mask=mask, **kw)))
             else:
                 hold((stream, enc(seq=nseq(stream), t=t, valid=valid, **kw)))
@@ -282,17 +278,22 @@ class Runtime:
                 kw = values.get(sname)
                 if kw is not None:
                     hold((sname, self.codecs[sname](seq=nseq(sname), **kw)))
-        for e, inputs, groups_ok, st, w_name, w_enc, c_name, c_enc in self._est_plan:
-            valid = groups_ok and all([fresh_all[g] for g in e.inputs])
-            t = max([newest[g] for g in e.inputs]) if groups_ok else now
-            t0 = time.perf_counter()
+        clock = time.perf_counter
+        for e, inputs, groups, st, w_name, w_enc, c_name, c_enc in self._est_plan:
+            if groups is None:                  # an input group this setup does not have
+                valid, t = False, now
+            elif len(groups) == 1:
+                valid, t = fresh_all[groups[0]], newest[groups[0]]
+            else:
+                valid, t = all([fresh_all[g] for g in groups]), max([newest[g] for g in groups])
+            t0 = clock()
             try:
                 out = e.step(t, inputs, valid)
             except Exception:
                 st["errors"] += 1
                 log.exception("estimator %s failed", e.name)
                 continue
-            st["step_us"] = 0.98 * st["step_us"] + 0.02 * (time.perf_counter() - t0) * 1e6
+            st["step_us"] = 0.98 * st["step_us"] + 0.02e6 * (clock() - t0)
             st["steps"] += 1
             w_, c_ = out.wrench, out.contact
             ok = bool(w_.valid and valid)
@@ -321,17 +322,17 @@ class Runtime:
         for gname, g in self.state.groups.items():
             spec = GROUP_CODECS.get(gname)
             if spec is None:
-                self._group_plan.append((gname, g, None, None, None, None))
+                self._group_plan.append((gname, g, None, None, None, False))
                 continue
             kw = {f: g.values[f] for f in spec[2]}          # the state's arrays, updated in place
-            weights = self._weights[:min(len(g), 64)] if spec[3] else None
-            self._group_plan.append((gname, g, spec[0], self.codecs[spec[0]], kw, weights))
+            self._group_plan.append((gname, g, spec[0], self.codecs[spec[0]], kw, spec[3]))
         self._driver_plan = [(d, names) for d, names in zip(self.drivers, self._driver_streams) if names]
         self._last_out: dict[str, Any] = {}
         self._est_plan = []
         for e, inputs in zip(self.estimators, self._est_inputs):
             w_name, c_name = f"wrench/{e.name}", f"contact/{e.name}"
-            self._est_plan.append((e, inputs, len(inputs) == len(e.inputs), self.est_stats[e.name],
+            groups = tuple(e.inputs) if len(inputs) == len(e.inputs) else None
+            self._est_plan.append((e, inputs, groups, self.est_stats[e.name],
                                    w_name, self.codecs[w_name], c_name, self.codecs[c_name]))
 
     def publish(self, name: str, payload_of_seq: Callable[[int], bytes]) -> None:

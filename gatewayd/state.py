@@ -9,11 +9,21 @@ source time is younger than its max age at the time of the cycle.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+try:                                     # the compiled group summary (gatewayd/_state.c)
+    from ._state import summary as _summary
+except ImportError:                      # not built: SignalGroup.summary_reference
+    _summary = None
+if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+    _summary = None
+
+_WEIGHTS = np.array([1 << i for i in range(64)], dtype=np.uint64)
 
 
 def sample_age(stamp: float, now: float) -> float | None:
@@ -114,6 +124,21 @@ class SignalGroup:
     def newest(self) -> float:
         """Source time of the newest input of the group (the time a sample carries)."""
         return float(self.stamp.max()) if len(self.stamp) else float("nan")
+
+    def summary(self, now: float) -> tuple[bool, float, int]:
+        """What a cycle needs of the group at ``now``: (all signals fresh, :meth:`newest`, the
+        valid_mask: bit i set when signal i < 64 is fresh); :meth:`fresh` is updated too. The
+        compiled ``_state.summary`` where it is built, else :meth:`summary_reference`."""
+        if _summary is not None:
+            r = _summary(now, self.stamp, self.max_age, self.ok, self._age, self._fresh)
+            if r is not None:
+                return r
+        return self.summary_reference(now)
+
+    def summary_reference(self, now: float) -> tuple[bool, float, int]:
+        """:meth:`summary` with numpy: the reference of the compiled path."""
+        fresh = self.fresh(now)
+        return bool(fresh.all()), self.newest(), int(np.dot(fresh[:64], _WEIGHTS[:min(len(fresh), 64)]))
 
 
 class StateStore:

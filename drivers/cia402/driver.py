@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 from typing import Any, Sequence
 
@@ -34,6 +35,13 @@ from .frames import (
     VELOCITY_UNIT, PdoLayout, compile_layout, emcy_description,
     error_register_names, lookup_object, statusword_state, tpdo_cob_id,
 )
+
+try:                                     # the compiled cycle update (drivers/cia402/_update.c)
+    from . import _update
+except ImportError:                      # not built: the reference below
+    _update = None
+if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+    _update = None
 
 log = logging.getLogger("gatewayd.cia402")
 
@@ -144,6 +152,17 @@ class Cia402Driver(Driver):
         self._step_tol = [2.0 * abs(k) for k in self.k_pos.tolist()]
         self._bad = [False] * n
         self.implausible = 0
+        # the compiled update works on these same lists and arrays (update_reference's state)
+        self._c_static = (tuple(tuple(x for pair in p_ for x in pair) for p_ in self._plan),
+                          tuple(self._sw_field), tuple(self.slot_node), self.nodes,
+                          tuple(tuple(sl) for sl in self._node_slots), tuple(self._first_slot),
+                          self._one_slot, self._regs, self._reg_arr.reshape(-1), self.k_pos,
+                          self.k_vel, self.k_cur, self.k_tq, self.k_i2t, self.offset, self.has_vel,
+                          self.has_cur, self._no_vel, self._all_cur, self.v_max, self._step_tol,
+                          self._dq_l, self._t_prev_l, self._q_prev_l, self._sync_prev_l, self._bad,
+                          float(self.sync_period_s), self.hb_timeout_s, PLAUSIBLE_MARGIN,
+                          HB_OPERATIONAL)
+        self.compiled = _update is not None and n <= 63
         # start-up over SDO/NMT (configure: true), created in bind() on the source's bus
         self.setup = None
         self._setup_thread: threading.Thread | None = None
@@ -273,13 +292,36 @@ class Cia402Driver(Driver):
         return on_emcy
 
     # -- cycle -----------------------------------------------------------------------------
-    def update(self, blocks: list[Any], now: float) -> None:
+    def _block_views(self, blocks: list[Any]) -> tuple:
         views = self._views
         if views is None or views[0] is not blocks[0]:
             blk = blocks[0]
             views = self._views = (blk, blk.field("q"), blk.field("dq"), blk.field("tau"),
                                    blk.field("current"), blk.stamp, blk.ok)
-        _, q, dq, tau, cur, blk_stamp, blk_ok = views
+        return views
+
+    def update(self, blocks: list[Any], now: float) -> None:
+        """The raw registers of this cycle to SI joint values: the compiled kernel
+        (``_update.c``) where it is built (``compiled``), else :meth:`update_reference`."""
+        if self.compiled:
+            _, q, dq, tau, cur, blk_stamp, blk_ok = self._block_views(blocks)
+            bits = _update.update(self._c_static, self.raw, self.slot_t, self.slot_sync, now, q, dq,
+                                  tau, cur, blk_stamp, self._stamp, blk_ok)
+            if bits is not None:
+                if bits:
+                    self._count_implausible(bits)
+                return
+        self.update_reference(blocks, now)
+
+    def _count_implausible(self, bits: int) -> None:
+        for j, nd in enumerate(self.nodes):
+            if bits >> j & 1:
+                self.implausible += 1
+                nd.implausible += 1
+
+    def update_reference(self, blocks: list[Any], now: float) -> None:
+        """:meth:`update` in Python: the reference of the compiled kernel."""
+        _, q, dq, tau, cur, blk_stamp, blk_ok = self._block_views(blocks)
         raw, regs = self.raw, self._regs
         for s, plan in enumerate(self._plan):
             vals = raw[s]

@@ -543,3 +543,41 @@ def test_contact_projection_is_bit_identical_to_the_python_code():
                     assert np.array_equal(a.direction, b.direction)
     a = contact.p_contact_estimated([1.0, 2.0, 2.0], [[1, 0, 0], [0, 1, 0], [0, 0, 1]])   # lists: Python
     assert a.mu_C == 3.0 and a.p == contact.p_contact_estimated_reference(np.array([1.0, 2, 2]), np.eye(3)).p
+
+
+@needs_kernels
+@pytest.mark.parametrize("cls, n_ext, kappa", [(KalmanWrenchEstimator, 6, 0.595), (KalmanWrenchEstimator, 3, 1.0),
+                                               (MomentumObserverEstimator, 6, 35.54),
+                                               (WeightedMomentumObserverEstimator, 3, 2.0)])
+def test_compiled_output_equals_the_reference(model, run, cls, n_ext, kappa):
+    """MomentumEstimator._output_compiled (wrench_output: copies, κ·Σ, projection in one call)
+    against _output_reference, on the same filter state each step: the same wrench, covariance
+    and contact decision bit for bit, valid and invalid steps, detector state carried along."""
+    from gatewayd.estimators import contact
+    est = _make(cls, model, n_ext, covariance_scale=kappa,
+                contact={"threshold": 0.9, "force_level": 1.0, "min_force": 2.0, "release_force": 1.0})
+    scratch, det_a, det_b = (contact.ContactDetector.from_params(est.params.contact) for _ in range(3))
+    ts, inputs = run
+    decisions = set()
+    for k, (t, inp) in enumerate(zip(ts, inputs)):
+        est.detector = scratch                     # (step's own output: not compared)
+        est.step(t, inp, True)
+        valid = k % 97 != 3
+        est.detector = det_a
+        a = est._output_compiled(t, valid, {})
+        est.detector = det_b
+        b = est._output_reference(t, valid, {})
+        for x, y in ((a.wrench.force, b.wrench.force), (a.wrench.cov, b.wrench.cov)):
+            assert x.tobytes() == y.tobytes() and x.shape == y.shape
+        assert (a.wrench.torque is None) == (b.wrench.torque is None) == (n_ext == 3)
+        if n_ext == 6:
+            assert a.wrench.torque.tobytes() == b.wrench.torque.tobytes()
+        assert (a.wrench.t, a.wrench.valid, a.wrench.frame) == (b.wrench.t, b.wrench.valid, b.wrench.frame)
+        ca, cb = a.contact, b.contact
+        assert (ca.p_contact, ca.contact, ca.threshold, ca.valid) == (cb.p_contact, cb.contact, cb.threshold, cb.valid)
+        assert (ca.direction is None) == (cb.direction is None)
+        if ca.direction is not None:
+            assert ca.direction.tobytes() == cb.direction.tobytes()
+        assert not np.shares_memory(a.wrench.force, est._estimate()[0])   # the output keeps its own copy
+        decisions.add(ca.contact)
+    assert decisions == {True, False}                  # the run enters and leaves contact
