@@ -456,6 +456,10 @@ class MomentumEstimator(Estimator):
         self.u_prev = np.zeros(N)
         self.JT_prev = np.zeros((N, n_ext))
         self.sigma2_p_prev = np.zeros(N)
+        # the compiled helpers' arguments (the arrays never move): σ² (16) here, the previous
+        # sample's copies at the first step (a subclass may place JT_prev in its own workspace)
+        self._sv_args = (terms.dq, self.beta, self.Q_p_moving, self.Q_p_standstill, self.sigma2_p)
+        self._prev_pairs: tuple | None = None
         # counters and timing
         self.initialised = False
         self.t_prev: float | None = None
@@ -527,8 +531,11 @@ class MomentumEstimator(Estimator):
 
     def _store_previous(self) -> None:
         if _copy_pairs is not None:         # one call for the three copies
-            _copy_pairs(self.u_prev, self.terms.u, self.JT_prev, self.terms.JT,
-                        self.sigma2_p_prev, self.sigma2_p)
+            pairs = self._prev_pairs
+            if pairs is None:
+                pairs = self._prev_pairs = (self.u_prev, self.terms.u, self.JT_prev, self.terms.JT,
+                                            self.sigma2_p_prev, self.sigma2_p)
+            _copy_pairs(*pairs)
             return
         np.copyto(self.u_prev, self.terms.u)
         np.copyto(self.JT_prev, self.terms.JT)
@@ -555,7 +562,7 @@ class MomentumEstimator(Estimator):
         terms.compute_sample(key)
         sigma2 = self.sigma2_p                                  # (16)
         if _speed_variance is not None:
-            _speed_variance(terms.dq, self.beta, self.Q_p_moving, self.Q_p_standstill, sigma2)
+            _speed_variance(*self._sv_args)
         else:
             speed_dependent_variance(terms.dq, self.beta, self.Q_p_standstill, self.Q_p_moving,
                                      out=sigma2, work=self._mask)

@@ -127,10 +127,12 @@ truth(const Val *v)
 
 /*
  * The frame of one datagram as unpack_datagram() builds it: 1 and *out set (a Frame, or None
- * for a datagram that is not a valid frame), or 0 when the reference must judge it.
+ * for a datagram that is not a valid frame), 2 for a valid standard frame whose id is not set
+ * in ``accept`` (a 2048-bit map; NULL: every id), or 0 when the reference must judge it.
  */
 static int
-decode(const unsigned char *b, size_t len, double t, int fd_bus, PyObject *frame_type, PyObject **out)
+decode(const unsigned char *b, size_t len, double t, int fd_bus, PyObject *frame_type,
+       const unsigned char *accept, PyObject **out)
 {
     size_t pos = 0, npairs;
     if (len == 0) return 0;
@@ -171,6 +173,10 @@ decode(const unsigned char *b, size_t len, double t, int fd_bus, PyObject *frame
         *out = Py_None;
         return 1;
     }
+    if (accept != NULL && !ext && !((accept[id >> 3] >> (id & 7)) & 1)) {
+        *out = NULL;                                    /* an id the reader does not take */
+        return 2;
+    }
     PyObject *args[8];
     args[0] = PyLong_FromLongLong(id);
     args[1] = PyBytes_FromStringAndSize((const char *)data.p, (Py_ssize_t)data.n);
@@ -208,8 +214,8 @@ now_s(void)
 }
 
 /*
- * drain_udp(fd, buffer, bufsize, max_frames, timestamps, fd_bus, frame_type)
- *     -> (items, malformed, undecided, errno)
+ * drain_udp(fd, buffer, bufsize, max_frames, timestamps, fd_bus, frame_type[, accept])
+ *     -> (items, malformed, undecided, errno, filtered)
  *
  * buffer: a writable buffer of the caller's (a bytearray per reader), at least bufsize bytes;
  * up to len(buffer) // bufsize datagrams (≤ 64) are received per recvmmsg(). Its own, because
@@ -218,7 +224,8 @@ now_s(void)
  * items: the datagrams in arrival order, each a Frame, or (bytes, t) where the reference must
  * decide (``undecided`` of them); malformed: datagrams that are not frames (skipped); errno: 0,
  * or the receive error when nothing was read (with datagrams read, they are returned and the
- * next call reports it).
+ * next call reports it). accept: None, or 256 bytes, bit (id & 7) of byte id >> 3 set for each
+ * standard id to keep; the others are skipped before a Frame is built (``filtered``).
  */
 static PyObject *
 drain_udp(PyObject *self, PyObject *args)
@@ -227,10 +234,19 @@ drain_udp(PyObject *self, PyObject *args)
     int fd, want_ts, fd_bus;
     Py_buffer rx;
     Py_ssize_t bufsize, max_frames;
-    PyObject *frame_type;
-    if (!PyArg_ParseTuple(args, "iw*nnppO:drain_udp", &fd, &rx, &bufsize, &max_frames, &want_ts,
-                          &fd_bus, &frame_type))
+    PyObject *frame_type, *accept_obj = Py_None;
+    if (!PyArg_ParseTuple(args, "iw*nnppO|O:drain_udp", &fd, &rx, &bufsize, &max_frames, &want_ts,
+                          &fd_bus, &frame_type, &accept_obj))
         return NULL;
+    const unsigned char *accept = NULL;
+    if (accept_obj != Py_None) {
+        if (!PyBytes_Check(accept_obj) || PyBytes_GET_SIZE(accept_obj) != 256) {
+            PyBuffer_Release(&rx);
+            PyErr_SetString(PyExc_ValueError, "drain_udp: accept must be None or 256 bytes");
+            return NULL;
+        }
+        accept = (const unsigned char *)PyBytes_AS_STRING(accept_obj);
+    }
     if (bufsize <= 0 || max_frames <= 0 || rx.len < bufsize) {
         PyBuffer_Release(&rx);
         PyErr_SetString(PyExc_ValueError,
@@ -247,7 +263,7 @@ drain_udp(PyObject *self, PyObject *args)
     struct mmsghdr msgs[CHUNK];
     struct iovec iov[CHUNK];
     union { char b[CMSG_SPACE(sizeof(struct timespec))]; struct cmsghdr align; } ctl[CHUNK];
-    Py_ssize_t malformed = 0, undecided = 0;
+    Py_ssize_t malformed = 0, undecided = 0, filtered = 0;
     int err = 0;
     while (PyList_GET_SIZE(items) < max_frames) {        /* (malformed datagrams do not count) */
         Py_ssize_t room = max_frames - PyList_GET_SIZE(items);
@@ -290,7 +306,11 @@ drain_udp(PyObject *self, PyObject *args)
             const unsigned char *b = (const unsigned char *)iov[k].iov_base;
             size_t len = msgs[k].msg_len;
             PyObject *f = NULL;
-            int r = decode(b, len, t, fd_bus, frame_type, &f);
+            int r = decode(b, len, t, fd_bus, frame_type, accept, &f);
+            if (r == 2) {
+                filtered++;
+                continue;
+            }
             if (r < 0) {
                 Py_DECREF(items);
                 PyBuffer_Release(&rx);
@@ -321,7 +341,7 @@ drain_udp(PyObject *self, PyObject *args)
             break;                                           /* drained */
     }
     PyBuffer_Release(&rx);
-    return Py_BuildValue("(Nnni)", items, malformed, undecided, err);
+    return Py_BuildValue("(Nnnin)", items, malformed, undecided, err, filtered);
 }
 
 
@@ -523,8 +543,8 @@ send_udp(PyObject *self, PyObject *args)
 
 static PyMethodDef methods[] = {
     {"drain_udp", drain_udp, METH_VARARGS,
-     "drain_udp(fd, buffer, bufsize, max_frames, timestamps, fd_bus, frame_type) -> "
-     "(items, malformed, undecided, errno): every queued python-can udp_multicast datagram"},
+     "drain_udp(fd, buffer, bufsize, max_frames, timestamps, fd_bus, frame_type[, accept]) -> "
+     "(items, malformed, undecided, errno, filtered): every queued python-can udp_multicast datagram"},
     {"send_udp", send_udp, METH_VARARGS,
      "send_udp(fd, group, port, frames) -> (sent, failed, errno): the frames as python-can "
      "udp_multicast datagrams, one sendmmsg()"},

@@ -32,7 +32,7 @@ import select
 import socket
 import struct
 import time
-from typing import Any
+from typing import Any, Iterable
 
 import can
 import msgpack
@@ -177,6 +177,10 @@ class FrameIO:
                 failed += 1
         return failed
 
+    def accept_only(self, ids: Iterable[int] | None) -> None:
+        """Keep only standard frames with these ids (None: all). Here a no-op: python-can's own
+        receive path applies the bus's filters (``bus.set_filters``); see UdpMulticastIO."""
+
     def close(self) -> None:
         pass
 
@@ -198,6 +202,28 @@ class UdpMulticastIO(FrameIO):
         self.send_errors = 0
         self.compiled = _canio is not None      # False: read with the Python reference only
         self._rxbuf = bytearray(64 * self._bufsize)  # this reader's recvmmsg() buffers (_canio.c)
+        self._accept: bytes | None = None
+        self.filtered = 0                       # standard frames of ids this reader does not take
+
+    def accept_only(self, ids: Iterable[int] | None) -> None:
+        """Keep only standard frames with these ids (and every extended frame); the others are
+        dropped in the drain, before a frame object is built, and counted in ``filtered``.
+        On udp_multicast every node hears the whole group, its own frames included: an emulator
+        that handles a handful of ids skips its own TPDOs this way. None: keep every frame."""
+        if ids is None:
+            self._accept = None
+            return
+        bits = bytearray(256)
+        for i in ids:
+            if not 0 <= i <= 0x7FF:
+                raise ValueError(f"0x{i:X} is not a standard CAN id")
+            bits[i >> 3] |= 1 << (i & 7)
+        self._accept = bytes(bits)
+
+    def _accepts(self, f: Any) -> bool:
+        acc = self._accept
+        i = f.arbitration_id
+        return acc is None or f.is_extended_id or bool(acc[i >> 3] >> (i & 7) & 1)
 
     def read(self, timeout: float) -> list[Any]:
         try:
@@ -215,9 +241,11 @@ class UdpMulticastIO(FrameIO):
     def read_ready(self) -> list[Any]:
         if not self.compiled:
             return self.read_ready_reference()
-        items, bad, undecided, err = _canio.drain_udp(self._fd, self._rxbuf, self._bufsize, MAX_BATCH,
-                                                      bool(self._anc), self._fd_bus, Frame)
+        items, bad, undecided, err, filtered = _canio.drain_udp(
+            self._fd, self._rxbuf, self._bufsize, MAX_BATCH, bool(self._anc), self._fd_bus, Frame,
+            self._accept)
         self.malformed += bad
+        self.filtered += filtered
         if undecided:                      # datagrams of an unusual shape: the reference judges
             judged = []
             for it in items:
@@ -225,6 +253,9 @@ class UdpMulticastIO(FrameIO):
                     it = unpack_datagram(it[0], it[1], self._fd_bus)
                     if it is None:
                         self.malformed += 1
+                        continue
+                    if not self._accepts(it):
+                        self.filtered += 1
                         continue
                 judged.append(it)
             items = judged
@@ -258,6 +289,9 @@ class UdpMulticastIO(FrameIO):
             f = unpack_datagram(raw, t, fd_bus)
             if f is None:
                 self.malformed += 1
+                continue
+            if not self._accepts(f):
+                self.filtered += 1
                 continue
             out.append(f)
         return out

@@ -154,14 +154,18 @@ def _drain(io: UdpMulticastIO, n_expected: int, timeout: float = 2.0) -> list:
     got, deadline = [], time.time() + timeout
     while time.time() < deadline:
         got += io.read(0.05)
-        if len(got) + io.malformed >= n_expected:
+        if len(got) + io.malformed + io.filtered >= n_expected:
             break
     return got
 
 
+#: an emulator's accept set: a few standard ids (the rest of the corpus is dropped in the drain)
+ACCEPT = set(range(0x000, 0x0A0)) | {0x601, 0x7FF}
+
+
 @needs_kernel
-@pytest.mark.parametrize("fd", [False, True])
-def test_compiled_and_reference_drains_agree_on_every_datagram(mcast, fd):
+@pytest.mark.parametrize("fd, accept", [(False, None), (True, None), (False, ACCEPT), (True, ACCEPT)])
+def test_compiled_and_reference_drains_agree_on_every_datagram(mcast, fd, accept):
     group, port = mcast
     kw = {"port": port, "fd": fd}
     rx_c = open_bus("udp_multicast", group, options=kw)
@@ -169,6 +173,8 @@ def test_compiled_and_reference_drains_agree_on_every_datagram(mcast, fd):
     io_c, io_py = frame_io(rx_c), frame_io(rx_py)
     assert isinstance(io_c, UdpMulticastIO) and io_c.compiled
     io_py.compiled = False
+    for io in (io_c, io_py):
+        io.accept_only(accept)
     tx = _sender()
     corpus = _corpus(random.Random(1234))
     try:
@@ -178,23 +184,30 @@ def test_compiled_and_reference_drains_agree_on_every_datagram(mcast, fd):
             t0 = time.time()
             for raw in chunk:
                 tx.sendto(raw, (group, port))
-            mal_c, mal_py = io_c.malformed, io_py.malformed
+            mal_c, mal_py, fil_c, fil_py = io_c.malformed, io_py.malformed, io_c.filtered, io_py.filtered
             a, b = _drain(io_c, len(chunk)), _drain(io_py, len(chunk))
             time.sleep(0.02)
             a += io_c.read(0.0)
             b += io_py.read(0.0)
             assert _frames(a) == _frames(b), f"datagrams {k}…{k + len(chunk)}"
             assert io_c.malformed - mal_c == io_py.malformed - mal_py
-            assert len(a) + io_c.malformed - mal_c == len(chunk)
+            assert io_c.filtered - fil_c == io_py.filtered - fil_py
+            assert len(a) + io_c.malformed - mal_c + io_c.filtered - fil_c == len(chunk)
+            if accept is not None:
+                assert all(f.is_extended_id or f.arbitration_id in accept for f in a)
             for fa, fb in zip(a, b):              # kernel receive times, one per datagram
                 assert abs(fa.timestamp - fb.timestamp) < 0.05
                 assert t0 - 0.01 <= fa.timestamp <= time.time()
             got_c += a
             got_py += b
-        assert len(got_c) >= 40 and io_c.malformed >= 40     # the corpus has both kinds
+        assert len(got_c) >= (40 if accept is None else 20) and io_c.malformed >= 40   # both kinds
+        if accept is None:
+            assert io_c.filtered == io_py.filtered == 0
+        else:                                                 # kept and dropped standard ids
+            assert io_c.filtered >= 20
         if not fd:
             assert not any(f.is_fd for f in got_c)
-        else:
+        elif accept is None:
             assert any(f.is_fd and len(f.data) == 12 for f in got_c)
     finally:
         tx.close()
