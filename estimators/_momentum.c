@@ -1098,6 +1098,49 @@ wrench_output(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
     return projection_tuple(r, project(m0, m1, m2, s, level, r));
 }
 
+PyDoc_STRVAR(prefix_product3_doc,
+"prefix_product3(E, out): out[k] = E[0] E[1] ... E[k] for E, out of shape (n, 9), each row a\n"
+"row-major 3x3 matrix (out may be E). fbg_shape._prefix_product: the same products in sequence\n"
+"(the reference pairs them as a Hillis-Steele scan: equal to round-off).");
+
+static PyObject *
+prefix_product3(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    Hold h = {.n = 0, .func = "prefix_product3"};
+    if (nargs != 2) {
+        PyErr_Format(PyExc_TypeError, "prefix_product3: expected 2 arguments, got %zd", nargs);
+        return NULL;
+    }
+    Arr E, O;
+    if (get_arr(&h, args[0], &E, "E", -1, 9, 0) < 0) {
+        release_all(&h);
+        return NULL;
+    }
+    Py_ssize_t n = E.view.shape[0];
+    if (get_arr(&h, args[1], &O, "out", n, 9, 1) < 0) {
+        release_all(&h);
+        return NULL;
+    }
+    double acc[9], e[9], t[9];
+    for (Py_ssize_t k = 0; k < n; k++) {
+        for (int i = 0; i < 9; i++)
+            e[i] = EL(E, k, i);
+        if (k == 0) {
+            memcpy(acc, e, sizeof acc);
+        } else {
+            for (int i = 0; i < 3; i++)
+                for (int j = 0; j < 3; j++)
+                    t[3 * i + j] = acc[3 * i] * e[j] + acc[3 * i + 1] * e[3 + j] + acc[3 * i + 2] * e[6 + j];
+            memcpy(acc, t, sizeof acc);
+        }
+        for (int i = 0; i < 9; i++)
+            EL(O, k, i) = acc[i];
+    }
+    release_all(&h);
+    Py_RETURN_NONE;
+}
+
 /* --------------------------------------------------------------------------------------------- */
 static PyMethodDef momentum_methods[] = {
     {"speed_variance", (PyCFunction)(void (*)(void))speed_variance, METH_FASTCALL, speed_variance_doc},
@@ -1105,6 +1148,8 @@ static PyMethodDef momentum_methods[] = {
     {"contact_projection", (PyCFunction)(void (*)(void))contact_projection, METH_FASTCALL,
      contact_projection_doc},
     {"wrench_output", (PyCFunction)(void (*)(void))wrench_output, METH_FASTCALL, wrench_output_doc},
+    {"prefix_product3", (PyCFunction)(void (*)(void))prefix_product3, METH_FASTCALL,
+     prefix_product3_doc},
     {"rigid_terms", (PyCFunction)(void (*)(void))rigid_terms, METH_FASTCALL, rigid_terms_doc},
     {"kalman_advance", (PyCFunction)(void (*)(void))kalman_advance, METH_FASTCALL, kalman_advance_doc},
     {"gmo_advance", (PyCFunction)(void (*)(void))gmo_advance, METH_FASTCALL, gmo_advance_doc},

@@ -53,10 +53,19 @@ b_* the bending strain per unit radius (state-dependent, cheap). σ_r from Table
 """
 from __future__ import annotations
 
+import os
 from typing import Any, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+try:                                   # the compiled prefix product (estimators/_momentum.c)
+    from ._momentum import prefix_product3 as _prefix3
+except ImportError:                    # not built: the numpy scan
+    _prefix3 = None
+if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+    _prefix3 = None
+_F64 = np.dtype(np.float64)
 
 __all__ = [
     "TABLE_I_RADII_UM", "TABLE_I_STD_UM", "LENGTH_M", "N_FIBRES", "N_SITES", "P_E", "K_T",
@@ -240,8 +249,19 @@ _EXP_BASIS5 = _EXP_BASIS[1:].copy()
 
 
 def _prefix_product(E: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> np.ndarray:
-    """out[k] = E[0] E[1] … E[k] (Hillis–Steele scan: ⌈log₂ n⌉ batched products). Returns the
-    buffer holding the result (out or tmp); E may be ``out`` itself."""
+    """out[k] = E[0] E[1] … E[k] for stacks of 3×3 matrices. Returns the buffer holding the
+    result (out or tmp); E may be ``out`` itself. The compiled ``prefix_product3`` (the products
+    in sequence, one call) for C-contiguous float64 stacks, else :func:`_prefix_product_reference`."""
+    if (_prefix3 is not None and E.flags.c_contiguous and out.flags.c_contiguous
+            and E.dtype == _F64 and out.dtype == _F64 and E.shape == out.shape and E.shape[1:] == (3, 3)):
+        n = len(E)
+        _prefix3(E.reshape(n, 9), out.reshape(n, 9))
+        return out
+    return _prefix_product_reference(E, out, tmp)
+
+
+def _prefix_product_reference(E: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> np.ndarray:
+    """:func:`_prefix_product` with numpy: a Hillis–Steele scan, ⌈log₂ n⌉ batched products."""
     n = len(E)
     a, b = out, tmp
     if E is not out:

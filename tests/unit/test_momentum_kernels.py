@@ -581,3 +581,34 @@ def test_compiled_output_equals_the_reference(model, run, cls, n_ext, kappa):
         assert not np.shares_memory(a.wrench.force, est._estimate()[0])   # the output keeps its own copy
         decisions.add(ca.contact)
     assert decisions == {True, False}                  # the run enters and leaves contact
+
+
+@needs_kernels
+@pytest.mark.parametrize("n", [1, 2, 3, 8, 41, 129])
+def test_prefix_product_equals_the_numpy_scan(n):
+    """fbg_shape._prefix_product (prefix_product3: the products in sequence) against the numpy
+    Hillis–Steele scan it replaces: equal to round-off, also in place (E is out), and a stack
+    that is not C-contiguous takes the numpy path."""
+    from gatewayd.estimators import fbg_shape
+    rng = np.random.default_rng(n)
+    A = rng.normal(size=(n, 3, 3))
+    E = np.linalg.qr(A)[0] * rng.uniform(0.8, 1.2, (n, 1, 1))      # rotations, scaled a little
+    ref = fbg_shape._prefix_product_reference(E.copy(), np.empty_like(E), np.empty_like(E))
+    seq = np.empty_like(E)
+    seq[0] = E[0]
+    for k in range(1, n):
+        seq[k] = seq[k - 1] @ E[k]
+    out = np.empty_like(E)
+    got = fbg_shape._prefix_product(E, out, np.empty_like(E))
+    assert got is out
+    scale = max(1.0, float(np.abs(ref).max()))
+    assert np.abs(got - ref).max() <= 64 * np.finfo(float).eps * scale * max(n, 1)
+    assert np.abs(got - seq).max() <= 8 * np.finfo(float).eps * scale * max(n, 1)
+    inplace = E.copy()
+    assert np.array_equal(fbg_shape._prefix_product(inplace, inplace, np.empty_like(E)), got)
+    strided = np.empty((n, 3, 6))[:, :, ::2]                          # not C-contiguous
+    strided[...] = E
+    assert np.abs(fbg_shape._prefix_product(strided, np.empty_like(E), np.empty_like(E)) - ref).max() \
+        <= 64 * np.finfo(float).eps * scale * max(n, 1)
+    with pytest.raises(ValueError, match="shape"):
+        _momentum.prefix_product3(E.reshape(n, 9), np.empty((n + 1, 9)))
