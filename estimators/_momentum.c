@@ -30,6 +30,47 @@ typedef struct {
     Py_ssize_t rs, cs;       /* strides in elements */
 } Arr;
 
+/* A float64 array's buffer acquired once and held (``pin(array)``): the estimators build their
+   kernels' argument tuples once, from arrays that never move, and pass them pinned, so a call
+   does not acquire and release each buffer again (≈ 0.16 µs an array, 16 arrays a Kalman step).
+   The pin holds a reference to the array; numpy refuses to resize an array with a buffer held. */
+typedef struct {
+    PyObject_HEAD
+    Py_buffer view;
+    int writable;
+} Pinned;
+
+static void
+pinned_dealloc(Pinned *self)
+{
+    PyBuffer_Release(&self->view);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static PyObject *
+pinned_array(Pinned *self, void *closure)
+{
+    (void)closure;
+    PyObject *a = self->view.obj ? self->view.obj : Py_None;
+    Py_INCREF(a);
+    return a;
+}
+
+static PyGetSetDef pinned_getset[] = {
+    {"array", (getter)pinned_array, NULL, "the pinned array", NULL},
+    {NULL, NULL, NULL, NULL, NULL},
+};
+
+static PyTypeObject PinnedType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "gatewayd.estimators._momentum.Pinned",
+    .tp_basicsize = sizeof(Pinned),
+    .tp_dealloc = (destructor)pinned_dealloc,
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "A float64 array's buffer, held for the kernels (pin(array)).",
+    .tp_getset = pinned_getset,
+};
+
 #define EL(a, i, j) ((a).p[(i) * (a).rs + (j) * (a).cs])
 #define VE(a, i) ((a).p[(i) * (a).rs])
 
@@ -57,13 +98,22 @@ get_arr(Hold *h, PyObject *obj, Arr *a, const char *name, Py_ssize_t rows, Py_ss
 {
     int ndim = cols < 0 ? 1 : 2;
     int flags = PyBUF_STRIDES | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, &a->view, flags) < 0) {
+    int pinned = Py_IS_TYPE(obj, &PinnedType);
+    if (pinned) {                            /* held already: its view, nothing to release */
+        if (writable && !((Pinned *)obj)->writable) {
+            PyErr_Format(PyExc_ValueError, "%s: %s must be a writable float64 array (pinned "
+                         "read-only)", h->func, name);
+            return -1;
+        }
+        a->view = ((Pinned *)obj)->view;
+    } else if (PyObject_GetBuffer(obj, &a->view, flags) < 0) {
         PyErr_Clear();
         PyErr_Format(PyExc_ValueError, "%s: %s must be a%s float64 array, got %.100s", h->func,
                      name, writable ? " writable" : "", Py_TYPE(obj)->tp_name);
         return -1;
     }
     Py_buffer *v = &a->view;
+#define PyBuffer_Release(v) do { if (!pinned) PyBuffer_Release(v); } while (0)
     const char *fmt = v->format ? v->format : "B";
     if (fmt[0] == '@' || fmt[0] == '=' || fmt[0] == '<')   /* native little-endian: "d" */
         fmt++;
@@ -106,8 +156,10 @@ get_arr(Hold *h, PyObject *obj, Arr *a, const char *name, Py_ssize_t rows, Py_ss
     a->p = (double *)v->buf;
     a->rs = v->strides[0] / 8;
     a->cs = ndim == 2 ? v->strides[1] / 8 : 0;
-    h->held[h->n++] = a;
+    if (!pinned)
+        h->held[h->n++] = a;
     return 0;
+#undef PyBuffer_Release
 }
 
 static int
@@ -959,12 +1011,15 @@ copy_pairs(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
     for (Py_ssize_t k = 0; k < nargs; k += 2) {
         Hold h = {.n = 0, .func = "copy_pairs"};
         Arr d, s;
-        Py_buffer peek;                                /* the source's shape, then both checked */
-        if (PyObject_GetBuffer(args[k + 1], &peek, PyBUF_STRIDES) < 0)
+        Py_buffer peek, *pv = &peek;                   /* the source's shape, then both checked */
+        if (Py_IS_TYPE(args[k + 1], &PinnedType))
+            pv = &((Pinned *)args[k + 1])->view;
+        else if (PyObject_GetBuffer(args[k + 1], &peek, PyBUF_STRIDES) < 0)
             return NULL;
-        int nd = peek.ndim;
-        Py_ssize_t rows = nd >= 1 ? peek.shape[0] : 0, cols = nd == 2 ? peek.shape[1] : -1;
-        PyBuffer_Release(&peek);
+        int nd = pv->ndim;
+        Py_ssize_t rows = nd >= 1 ? pv->shape[0] : 0, cols = nd == 2 ? pv->shape[1] : -1;
+        if (pv == &peek)
+            PyBuffer_Release(&peek);
         if (nd != 1 && nd != 2) {
             PyErr_SetString(PyExc_ValueError, "copy_pairs: arrays must be 1-D or 2-D");
             return NULL;
@@ -1141,6 +1196,30 @@ prefix_product3(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_NONE;
 }
 
+PyDoc_STRVAR(pin_doc,
+"pin(array) -> Pinned: the array's buffer acquired once, for the kernels' argument tuples (the\n"
+"kernels read a Pinned as the array itself, without acquiring its buffer per call).");
+
+static PyObject *
+pin(PyObject *module, PyObject *obj)
+{
+    (void)module;
+    Pinned *p = PyObject_New(Pinned, &PinnedType);
+    if (p == NULL)
+        return NULL;
+    p->writable = 1;
+    if (PyObject_GetBuffer(obj, &p->view, PyBUF_STRIDES | PyBUF_FORMAT | PyBUF_WRITABLE) < 0) {
+        PyErr_Clear();
+        p->writable = 0;
+        if (PyObject_GetBuffer(obj, &p->view, PyBUF_STRIDES | PyBUF_FORMAT) < 0) {
+            p->view.obj = NULL;
+            Py_DECREF(p);            /* (dealloc releases nothing: view.obj is NULL) */
+            return NULL;
+        }
+    }
+    return (PyObject *)p;
+}
+
 /* --------------------------------------------------------------------------------------------- */
 static PyMethodDef momentum_methods[] = {
     {"speed_variance", (PyCFunction)(void (*)(void))speed_variance, METH_FASTCALL, speed_variance_doc},
@@ -1150,12 +1229,31 @@ static PyMethodDef momentum_methods[] = {
     {"wrench_output", (PyCFunction)(void (*)(void))wrench_output, METH_FASTCALL, wrench_output_doc},
     {"prefix_product3", (PyCFunction)(void (*)(void))prefix_product3, METH_FASTCALL,
      prefix_product3_doc},
+    {"pin", pin, METH_O, pin_doc},
     {"rigid_terms", (PyCFunction)(void (*)(void))rigid_terms, METH_FASTCALL, rigid_terms_doc},
     {"kalman_advance", (PyCFunction)(void (*)(void))kalman_advance, METH_FASTCALL, kalman_advance_doc},
     {"gmo_advance", (PyCFunction)(void (*)(void))gmo_advance, METH_FASTCALL, gmo_advance_doc},
     {"gauss_markov_coefficients", py_gauss_markov_coefficients, METH_VARARGS,
      gauss_markov_coefficients_doc},
     {NULL, NULL, 0, NULL},
+};
+
+static int
+momentum_exec(PyObject *m)
+{
+    if (PyType_Ready(&PinnedType) < 0)
+        return -1;
+    Py_INCREF(&PinnedType);
+    if (PyModule_AddObject(m, "Pinned", (PyObject *)&PinnedType) < 0) {
+        Py_DECREF(&PinnedType);
+        return -1;
+    }
+    return 0;
+}
+
+static PyModuleDef_Slot momentum_slots[] = {
+    {Py_mod_exec, momentum_exec},
+    {0, NULL},
 };
 
 static struct PyModuleDef momentum_module = {
@@ -1165,6 +1263,7 @@ static struct PyModuleDef momentum_module = {
              "reference).",
     .m_size = 0,
     .m_methods = momentum_methods,
+    .m_slots = momentum_slots,
 };
 
 PyMODINIT_FUNC

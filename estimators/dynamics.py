@@ -66,12 +66,21 @@ _multiply = np.multiply
 _empty, _array = np.empty, np.array
 
 try:                                   # compiled terms and step helpers (estimators/_momentum.c)
-    from ._momentum import copy_pairs as _copy_pairs, rigid_terms as _rigid_terms, \
+    from ._momentum import copy_pairs as _copy_pairs, pin as _pin, rigid_terms as _rigid_terms, \
         speed_variance as _speed_variance, wrench_output as _wrench_output
 except ImportError:                    # not built: pinocchio and numpy (the reference code)
-    _copy_pairs = _rigid_terms = _speed_variance = _wrench_output = None
+    _copy_pairs = _pin = _rigid_terms = _speed_variance = _wrench_output = None
 if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
-    _copy_pairs = _rigid_terms = _speed_variance = _wrench_output = None   # (as kalman.PURE_PYTHON)
+    _copy_pairs = _pin = _rigid_terms = _speed_variance = _wrench_output = None   # (as kalman.PURE_PYTHON)
+
+
+def pinned(args: tuple) -> tuple:
+    """A kernel's argument tuple, built once, with each array's buffer held (``_momentum.pin``):
+    the call then skips acquiring and releasing every buffer. Only for arrays that never move
+    (the workspaces); other items are kept as they are."""
+    if _pin is None:
+        return args
+    return tuple(_pin(a) if type(a) is np.ndarray else a for a in args)
 
 _REVOLUTE_AXES = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0),
                   "JointModelRZ": (0.0, 0.0, 1.0)}
@@ -198,8 +207,9 @@ class MomentumTerms:
         if packed is not None:
             f = self.friction
             coef = np.array([f.c_C, f.c_S, f._neg_inv_vS2, f.c_V], dtype=np.float64)
-            self._c_all = self._c_args = (packed, coef, self.q, self.dq, self.tau, self.M, self.p,
-                                          self.CTdq, self.J, self.g, self.tau_fric, self.u)
+            self._c_all = self._c_args = pinned((packed, coef, self.q, self.dq, self.tau, self.M,
+                                                 self.p, self.CTdq, self.J, self.g, self.tau_fric,
+                                                 self.u))
         # what compute() touches, fetched with one attribute load (the arrays never move)
         self._hot = (model, self.data, self.frame_id, self.M, self.M.dot, self.p, self.dq,
                      self.dq.dot, self.CTdq, self.J, self.g, self.friction._stacked,
@@ -458,7 +468,8 @@ class MomentumEstimator(Estimator):
         self.sigma2_p_prev = np.zeros(N)
         # the compiled helpers' arguments (the arrays never move): σ² (16) here, the previous
         # sample's copies at the first step (a subclass may place JT_prev in its own workspace)
-        self._sv_args = (terms.dq, self.beta, self.Q_p_moving, self.Q_p_standstill, self.sigma2_p)
+        self._sv_args = pinned((terms.dq, self.beta, self.Q_p_moving, self.Q_p_standstill,
+                                self.sigma2_p))
         self._prev_pairs: tuple | None = None
         # counters and timing
         self.initialised = False
@@ -533,8 +544,8 @@ class MomentumEstimator(Estimator):
         if _copy_pairs is not None:         # one call for the three copies
             pairs = self._prev_pairs
             if pairs is None:
-                pairs = self._prev_pairs = (self.u_prev, self.terms.u, self.JT_prev, self.terms.JT,
-                                            self.sigma2_p_prev, self.sigma2_p)
+                pairs = self._prev_pairs = pinned((self.u_prev, self.terms.u, self.JT_prev,
+                                                   self.terms.JT, self.sigma2_p_prev, self.sigma2_p))
             _copy_pairs(*pairs)
             return
         np.copyto(self.u_prev, self.terms.u)

@@ -51,7 +51,7 @@ import scipy.linalg
 from pydantic import Field, PositiveFloat
 from scipy.linalg.lapack import dposv as _dposv
 
-from .dynamics import MomentumEstimator, MomentumParams, MomentumTerms, per_ext, spd_solve  # noqa: F401 (re-export)
+from .dynamics import MomentumEstimator, MomentumParams, MomentumTerms, per_ext, pinned, spd_solve  # noqa: F401 (re-export)
 from .friction import NonNegPerJoint, PosPerJoint, per_joint
 
 try:                                                   # the compiled kernels (estimators/_momentum.c)
@@ -334,7 +334,7 @@ class _KernelChoice:
         elif value == "c":
             if _momentum is None:
                 raise RuntimeError("the compiled kernels (gatewayd.estimators._momentum) are not built")
-            self._c_args = self._kernel_args()
+            self._c_args = pinned(self._kernel_args())
         else:
             raise ValueError(f"kernel must be 'c' or 'numpy', got {value!r}")
 

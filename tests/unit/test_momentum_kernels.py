@@ -33,8 +33,9 @@ from gatewayd.sim import arm7
 
 _momentum = kalman._momentum
 needs_kernels = pytest.mark.skipif(
-    _momentum is None, reason="gatewayd.estimators._momentum is not built (no C compiler at install "
-                              "time): only the numpy path exists, nothing to compare")
+    _momentum is None or kalman.PURE_PYTHON,
+    reason="gatewayd.estimators._momentum is not built (no C compiler at install time) or "
+           "GATEWAYD_PURE_PYTHON is set: only the numpy path runs, nothing to compare")
 
 STEPS = 2500
 EPOCH = 1.7e9
@@ -299,7 +300,7 @@ def test_momentum_observer_singular_jacobian_falls_back_to_pinv(model, run, cls,
         d = np.abs(np.diag(np.linalg.cholesky((JT.T * w) @ JT)))
         assert d.min() < gc.rcond * d.max()
     assert not _momentum.gmo_advance(1e-3, *[a.copy() if isinstance(a, np.ndarray) else a
-                                             for a in gc._c_args])
+                                             for a in (getattr(b, "array", b) for b in gc._c_args)])
     f0 = gc.f.copy()
     gc._advance(1e-3)
     gn._advance(1e-3)
@@ -612,3 +613,35 @@ def test_prefix_product_equals_the_numpy_scan(n):
         <= 64 * np.finfo(float).eps * scale * max(n, 1)
     with pytest.raises(ValueError, match="shape"):
         _momentum.prefix_product3(E.reshape(n, 9), np.empty((n + 1, 9)))
+
+
+@needs_kernels
+def test_pinned_arguments_are_read_as_the_arrays_themselves():
+    """_momentum.pin: a kernel reads a Pinned as its array (same results as the plain array),
+    writes through it, refuses a read-only one where it writes, and keeps the array alive."""
+    import gc as _gc
+    rng = np.random.default_rng(3)
+    dq, beta, qm, qs = rng.normal(size=7) * 0.02, np.full(7, 0.01), rng.uniform(size=7), rng.uniform(size=7)
+    out_plain, out_pinned = np.zeros(7), np.zeros(7)
+    _momentum.speed_variance(dq, beta, qm, qs, out_plain)
+    p_out = _momentum.pin(out_pinned)
+    _momentum.speed_variance(*(_momentum.pin(a) for a in (dq, beta, qm, qs)), p_out)
+    assert np.array_equal(out_plain, out_pinned) and p_out.array is out_pinned
+    ro = np.zeros(7)
+    ro.setflags(write=False)
+    with pytest.raises(ValueError, match="out must be a writable float64 array"):
+        _momentum.speed_variance(dq, beta, qm, qs, _momentum.pin(ro))
+    with pytest.raises(ValueError, match="beta must have shape"):
+        _momentum.speed_variance(dq, _momentum.pin(np.zeros(6)), qm, qs, out_plain)
+    JT = rng.normal(size=(6, 7))[:3].T                       # a strided view, pinned
+    dst = np.zeros((7, 3))
+    _momentum.copy_pairs(_momentum.pin(dst), _momentum.pin(JT))
+    assert np.array_equal(dst, JT)
+    held = _momentum.pin(np.arange(7.0))                     # the pin holds the only reference
+    _gc.collect()
+    assert np.array_equal(held.array, np.arange(7.0))
+    ws = np.zeros(7)
+    pinned_ws = _momentum.pin(ws)
+    with pytest.raises(ValueError, match="cannot resize"):
+        ws.resize(3)                                         # a pinned workspace cannot move
+    assert pinned_ws.array is ws
