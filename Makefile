@@ -12,7 +12,7 @@ PORT    ?=
 install: $(STAMP)
 
 $(STAMP): pyproject.toml setup.py estimators/_momentum.c gatewayd/_canio.c gatewayd/_codec.c \
-         gatewayd/_state.c drivers/cia402/_update.c
+         gatewayd/_state.c gatewayd/_vector.h drivers/cia402/_update.c
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[test]"

@@ -24,6 +24,8 @@ setup(ext_modules=[Extension("gatewayd.estimators._momentum", ["estimators/_mome
                    Extension("gatewayd._codec", ["gatewayd/_codec.c"], optional=True,
                              extra_compile_args=["-O2"]),
                    Extension("gatewayd.drivers.cia402._update", ["drivers/cia402/_update.c"],
-                             optional=True, extra_compile_args=["-O2", "-ffp-contract=off"]),
-                   Extension("gatewayd._state", ["gatewayd/_state.c"], optional=True,
+                             include_dirs=["gatewayd"], depends=["gatewayd/_vector.h"], optional=True,
+                             extra_compile_args=["-O2", "-ffp-contract=off"]),
+                   Extension("gatewayd._state", ["gatewayd/_state.c"], include_dirs=["gatewayd"],
+                             depends=["gatewayd/_vector.h"], optional=True,
                              extra_compile_args=["-O2"])])

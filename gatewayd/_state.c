@@ -13,23 +13,7 @@
 #include <math.h>
 #include <string.h>
 
-static int
-get(PyObject *obj, Py_buffer *v, Py_ssize_t n, const char *fmt, Py_ssize_t itemsize, int *held)
-{
-    *held = 0;
-    if (!PyObject_CheckBuffer(obj))
-        return 0;
-    if (PyObject_GetBuffer(obj, v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
-        PyErr_Clear();
-        return 0;
-    }
-    *held = 1;
-    const char *f = v->format ? v->format : "B";
-    if (f[0] == '@' || f[0] == '=' || f[0] == '<')
-        f++;
-    return strcmp(f, fmt) == 0 && v->itemsize == itemsize && v->ndim == 1
-           && (n < 0 || v->shape[0] == n);
-}
+#include "_vector.h"
 
 /* summary(now, stamp, max_age, ok, age_out, fresh_out) -> (all fresh, newest, mask) | None */
 static PyObject *
@@ -47,14 +31,12 @@ summary(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     int held[5] = {0, 0, 0, 0, 0};
     static const char *fmt[5] = {"d", "d", "?", "d", "?"};
     static const Py_ssize_t size[5] = {8, 8, 1, 8, 1};
-    int ok = get(args[1], &v[0], -1, "d", 8, &held[0]);
+    int ok = held[0] = get_vector(args[1], &v[0], -1, "d", 8, 0);
     Py_ssize_t n = ok ? v[0].shape[0] : 0;
-    for (int k = 1; ok && k < 5; k++)
-        ok = get(args[1 + k], &v[k], n, fmt[k], size[k], &held[k]);
+    for (int k = 1; ok && k < 5; k++)                    /* (age and fresh are written) */
+        ok = held[k] = get_vector(args[1 + k], &v[k], n, fmt[k], size[k], k >= 3);
     PyObject *result = Py_None;
     Py_INCREF(result);
-    if (ok && (v[3].readonly || v[4].readonly))
-        ok = 0;
     if (ok) {
         const double *stamp = v[0].buf, *max_age = v[1].buf;
         const char *drv_ok = v[2].buf;

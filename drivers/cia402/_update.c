@@ -16,6 +16,8 @@
 #include <math.h>
 #include <string.h>
 
+#include "_vector.h"
+
 #define MAX_JOINTS 63
 
 typedef struct {
@@ -23,28 +25,11 @@ typedef struct {
     int held;
 } Buf;
 
-/* A C-contiguous vector of n items of the format fmt ("d" float64, "?" bool); 0: not that. */
+/* a vector argument (gatewayd/_vector.h), writable: every array the update touches is */
 static int
 get(PyObject *obj, Buf *b, Py_ssize_t n, const char *fmt, Py_ssize_t itemsize)
 {
-    b->held = 0;
-    if (!PyObject_CheckBuffer(obj))
-        return 0;
-    if (PyObject_GetBuffer(obj, &b->view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0) {
-        PyErr_Clear();
-        return 0;
-    }
-    b->held = 1;
-    const char *f = b->view.format ? b->view.format : "B";
-    if (f[0] == '@' || f[0] == '=' || f[0] == '<')
-        f++;
-    if (strcmp(f, fmt) != 0 || b->view.itemsize != itemsize || b->view.ndim != 1
-        || b->view.shape[0] != n) {
-        PyBuffer_Release(&b->view);
-        b->held = 0;
-        return 0;
-    }
-    return 1;
+    return b->held = get_vector(obj, &b->view, n, fmt, itemsize, 1);
 }
 
 static void
