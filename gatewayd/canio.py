@@ -178,8 +178,11 @@ class FrameIO:
         return failed
 
     def accept_only(self, ids: Iterable[int] | None) -> None:
-        """Keep only standard frames with these ids (None: all). Here a no-op: python-can's own
-        receive path applies the bus's filters (``bus.set_filters``); see UdpMulticastIO."""
+        """Keep only standard frames with these ids (None: all): the bus's own filters
+        (``bus.set_filters``: kernel filters on SocketCAN), which python-can's receive path
+        applies. UdpMulticastIO, which reads around python-can, drops them in its drain."""
+        self.bus.set_filters(None if ids is None else
+                             [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
 
     def close(self) -> None:
         pass

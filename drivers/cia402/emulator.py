@@ -452,7 +452,6 @@ class Cia402Emulator:
         for d in self.drives:
             self.network[d.node_id] = d.node
         ids = [NMT_ID, SYNC_ID] + [SDO_REQUEST_BASE + d.node_id for d in self.drives]
-        bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
         self.io.accept_only(ids)             # (udp_multicast: its drain skips our own TPDOs)
 
     def drive(self, node_id: int) -> EmulatedDrive:

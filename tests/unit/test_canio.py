@@ -165,3 +165,27 @@ def test_frames_of_several_buses_are_dispatched_in_receive_time_order():
     assert seen == [("can0", 0x80), ("can0", 0x181), ("can1", 0x182), ("can0", 0x80), ("can0", 0x181),
                     ("can1", 0x182)]
     assert a.frames == 4 and b.frames == 2
+
+
+def test_accept_only_on_a_python_can_bus_sets_its_filters():
+    """FrameIO.accept_only is the bus's own set_filters (kernel filters on SocketCAN; python-can
+    filters here, on a virtual bus): frames of other ids never reach read()."""
+    rx = can.Bus(interface="virtual", channel="accept-only", receive_own_messages=False)
+    tx = can.Bus(interface="virtual", channel="accept-only")
+    io = frame_io(rx)
+    assert not isinstance(io, UdpMulticastIO)
+    try:
+        io.accept_only([0x000, 0x601])
+        for i in (0x181, 0x601, 0x701, 0x000):
+            tx.send(can.Message(arbitration_id=i, data=b"\x01\x00", is_extended_id=False))
+        got = []
+        wait_until(lambda: got.extend(io.read(0.05)) or len(got) >= 2, "the two accepted frames", 2.0)
+        time.sleep(0.05)
+        got += io.read(0.01)
+        assert [f.arbitration_id for f in got] == [0x601, 0x000]
+        io.accept_only(None)                                  # every id again
+        tx.send(can.Message(arbitration_id=0x181, data=b"", is_extended_id=False))
+        assert [f.arbitration_id for f in io.read(1.0)] == [0x181]
+    finally:
+        rx.shutdown()
+        tx.shutdown()
