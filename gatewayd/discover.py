@@ -28,16 +28,21 @@ class DaemonInfo:
         return (self.meta or {}).get("robot") or self.prefix.rsplit("/", 1)[-1]
 
 
-def prefixes(session: Any, timeout: float = 1.0) -> list[str]:
+def prefixes(session: Any, timeout: float = 1.0, rounds: int = 1) -> list[str]:
     """Prefixes of the live daemons: discovery tokens, and ``gatewayd/*/alive`` of daemons that
-    predate them (sorted, unique)."""
+    predate them (sorted, unique). ``rounds`` > 1 asks again 0.2 s apart and takes the union:
+    for a one-shot answer (echo's "nothing came") that must not miss a daemon whose token reply
+    was late on a loaded machine."""
     out: set[str] = set()
-    for key, strip in ((f"{DISCOVERY}/**", len(DISCOVERY) + 1), ("gatewayd/*/alive", None)):
-        for reply in session.liveliness().get(key, timeout=timeout):
-            if reply.ok is None:
-                continue
-            k = str(reply.ok.key_expr)
-            out.add(k[strip:] if strip else k[: -len("/alive")])
+    for r in range(rounds):
+        if r:
+            time.sleep(0.2)
+        for key, strip in ((f"{DISCOVERY}/**", len(DISCOVERY) + 1), ("gatewayd/*/alive", None)):
+            for reply in session.liveliness().get(key, timeout=timeout):
+                if reply.ok is None:
+                    continue
+                k = str(reply.ok.key_expr)
+                out.add(k[strip:] if strip else k[: -len("/alive")])
     return sorted(out)
 
 
@@ -51,8 +56,8 @@ def fetch_meta(session: Any, prefix: str, timeout: float = 1.0) -> dict[str, Any
     return None
 
 
-def daemons(session: Any, timeout: float = 1.0) -> list[DaemonInfo]:
-    return [DaemonInfo(p, fetch_meta(session, p, timeout)) for p in prefixes(session, timeout)]
+def daemons(session: Any, timeout: float = 1.0, rounds: int = 1) -> list[DaemonInfo]:
+    return [DaemonInfo(p, fetch_meta(session, p, timeout)) for p in prefixes(session, timeout, rounds)]
 
 
 def list_table(found: list[DaemonInfo]) -> list[str]:
@@ -75,7 +80,7 @@ def list_table(found: list[DaemonInfo]) -> list[str]:
 
 def nothing_came(session: Any, keyexpr: str, endpoints: list[str], waited_s: float) -> str:
     """echo's message when no sample matched: which daemons are reachable, and what they publish."""
-    found = daemons(session, timeout=1.0)
+    found = daemons(session, timeout=1.0, rounds=2)
     where = ", ".join(endpoints) or "the configured endpoints"
     if not found:
         return (f"gatewayd echo: nothing on {keyexpr!r} after {waited_s:.0f} s, and no gatewayd is reachable "

@@ -88,7 +88,8 @@ def test_three_daemons_behind_a_router(tmp_path, router, procs):
     assert r.returncode == 0 and len(r.stdout.splitlines()) == 3, r.stderr
     # a key nobody publishes: exit 1, and the message says what is there
     r = cli("echo", "gatewayd/arm7_x/joints", "--timeout", "2", "--connect", router)
-    assert r.returncode == 1 and "reachable: gatewayd/arm7_a, gatewayd/arm7_b, plant3/line2/arm7_c" in r.stderr
+    assert r.returncode == 1 and "reachable: gatewayd/arm7_a, gatewayd/arm7_b, plant3/line2/arm7_c" in r.stderr, \
+        (r.stderr, [(d.p.poll(), d.output[-2000:]) for d in ds])
 
     # record, connected to the router only: every daemon's streams, the custom prefix's too
     out = tmp_path / "fleet.mcap"
