@@ -416,9 +416,10 @@ class _NoTask:
 class Cia402Emulator:
     """Drives of one bus, fed by a plant exposing ``step()``, ``q_meas``, ``dq_meas``, ``tau_joint_meas``.
 
-    With ``steps_plant`` (the first CiA 402 emulator of a simulation) each SYNC advances the plant
-    and then calls ``after_step(t, plant)``; a second emulator on another bus only sends what
-    the plant shows when its own SYNC comes.
+    With ``steps_plant`` (the first CiA 402 emulator of a simulation) each SYNC advances the plant,
+    calls ``before_send(t, plant)`` (observers of the step: ground truth), sends SYNC and TPDOs,
+    then calls ``after_step(t, plant)`` (the emulators of further buses); a second emulator on
+    another bus only sends what the plant shows when its own SYNC comes.
     """
 
     def __init__(self, bus: can.BusABC, nodes: list[NodeParams], plant: Any, *, period_s: float,
@@ -428,6 +429,7 @@ class Cia402Emulator:
         self.bus = bus
         self.steps_plant = steps_plant
         self.after_step = on_step
+        self.before_send: Callable[[float, Any], None] | None = None
         self.joint_offset = joint_offset
         self.preconfigured = preconfigured
         self.drives = [EmulatedDrive(n, preconfigured=preconfigured, heartbeat_s=heartbeat_s)
@@ -507,7 +509,9 @@ class Cia402Emulator:
 
         With ``sync_frame`` (this emulator produces SYNC) the SYNC goes out right before the
         TPDOs it triggers, after the plant step: the daemon sees SYNC and TPDOs as one burst,
-        as on a real bus where the drives answer within microseconds."""
+        as on a real bus where the drives answer within microseconds. The step's observers
+        (``before_send``) run before the burst, so that the simulator's own work is done when
+        the daemon's begins (on a robot the drives do not share the PC's cores)."""
         out: list[Any] = []
         with self._lock:
             if self.steps_plant:
@@ -526,6 +530,8 @@ class Cia402Emulator:
                 if d.heartbeat_s > 0 and now >= d.next_hb:
                     d.next_hb = now + d.heartbeat_s
                     out.append(Frame(HEARTBEAT_BASE + d.node_id, bytes((d.nmt,))))
+        if self.steps_plant and self.before_send is not None:
+            self.before_send(now, self.plant)
         self.send_errors += self.io.send_frames(out)       # one burst (one sendmmsg on udp_multicast)
         if self.steps_plant and self.after_step is not None:
             self.after_step(now, self.plant)
@@ -535,8 +541,8 @@ class Cia402Emulator:
         not step the plant sends its bus's SYNC and TPDOs now and reads its bus; a follower
         waits for its SYNC."""
         if self.sync_mode == "produce" and not self.steps_plant and not self._stop.is_set():
-            self.cycle(t, sync_sent=True, sync_frame=self._sync_frame)
             self._drain()
+            self.cycle(t, sync_sent=True, sync_frame=self._sync_frame)
 
     def _sync_loop(self) -> None:
         period_ns = int(self.period_s * 1e9)
@@ -544,8 +550,11 @@ class Cia402Emulator:
         sync = self._sync_frame
         while not self._stop.is_set():
             next_ns += period_ns
-            self.cycle(time.time(), sync_sent=True, sync_frame=sync)
+            # the bus is read before the cycle, not after it: what the drives hear (their own
+            # frames looped back on udp_multicast, SDO, NMT) waits at most one period, and the
+            # time right after the TPDOs — when the daemon turns them into samples — stays free
             self._drain()
+            self.cycle(time.time(), sync_sent=True, sync_frame=sync)
             delay = next_ns - time.perf_counter_ns()
             if delay > 0:
                 time.sleep(delay * 1e-9)

@@ -4,7 +4,9 @@
 it to the emulator of every source of the config (each driver class offers ``make_emulator``,
 see docs/plugins.md). An emulator that steps the plant itself (the CiA 402 drives, on SYNC)
 drives the simulation; otherwise a plant clock thread steps it at ``sim.rate_hz``. After each
-step every emulator's ``on_step`` runs, then the simulator's own ``on_step`` (ground truth).
+step the simulator's own ``on_step`` (ground truth) runs first, then every other emulator's
+``on_step``; the stepping emulator sends its frames between the two, so that the frames of
+every bus leave in SYNC-bus-first order and the simulator's work is over when they do.
 """
 from __future__ import annotations
 
@@ -108,18 +110,23 @@ class Simulator:
             self.emulators.append(emu)
         self.stepper = stepper
         if stepper is not None:
+            stepper.before_send = self._observe
             stepper.after_step = self._after_step
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.steps = 0
 
-    def _after_step(self, t: float, plant: Any) -> None:
+    def _observe(self, t: float, plant: Any) -> None:
+        """The step's observers (ground truth), before any emulator reports the step."""
         self.steps += 1
+        if self.on_step is not None:
+            self.on_step(t, plant)
+
+    def _after_step(self, t: float, plant: Any) -> None:
+        """The emulators that do not step the plant report it (after the stepping one)."""
         for e in self.emulators:
             if e is not self.stepper:
                 e.on_step(t, plant)
-        if self.on_step is not None:
-            self.on_step(t, plant)
 
     def _clock(self) -> None:
         rate = self.settings.sim.rate_hz or self.settings.cycle.rate_hz
@@ -128,7 +135,9 @@ class Simulator:
         while not self._stop.is_set():
             next_ns += period_ns
             self.plant.step()
-            self._after_step(time.time(), self.plant)
+            t = time.time()
+            self._observe(t, self.plant)
+            self._after_step(t, self.plant)
             delay = next_ns - time.perf_counter_ns()
             if delay > 0:
                 time.sleep(delay * 1e-9)
