@@ -1196,6 +1196,231 @@ prefix_product3(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_NONE;
 }
 
+/* a, b, c of exp(ω̂) = I + a ω̂ + b ω̂² and ∫₀¹ exp(τω̂) dτ e3 = e3 + b ω̂ e3 + c ω̂² e3 for θ² = t2,
+   in the regime fbg_shape picks for the whole stack from its largest θ² (t2max): the series to θ⁴
+   below θ² = 0.01 (ExpWorkspace), to θ⁶ below 0.09 (_coeffs), else the closed forms (θ < 1e-4:
+   two terms) — the same operations in the same order as the numpy code */
+static void
+exp_coeffs(double t2, double t2max, double *a, double *b, double *c)
+{
+    if (t2max < 0.01) {
+        *a = (t2 * (1.0 / 120.0) + (-1.0 / 6.0)) * t2 + 1.0;
+        *b = (t2 * (1.0 / 720.0) + (-1.0 / 24.0)) * t2 + 0.5;
+        *c = (t2 * (1.0 / 5040.0) + (-1.0 / 120.0)) * t2 + 1.0 / 6.0;
+    } else if (t2max < 0.09) {
+        *a = (((t2 * (-1.0 / 5040.0)) + 1.0 / 120.0) * t2 - 1.0 / 6.0) * t2 + 1.0;
+        *b = (((t2 * (-1.0 / 40320.0)) + 1.0 / 720.0) * t2 - 1.0 / 24.0) * t2 + 0.5;
+        *c = (((t2 * (-1.0 / 362880.0)) + 1.0 / 5040.0) * t2 - 1.0 / 120.0) * t2 + 1.0 / 6.0;
+    } else {
+        double th = sqrt(t2);
+        if (th < 1e-4) {
+            *a = 1.0 - t2 / 6.0;
+            *b = 0.5 - t2 / 24.0;
+            *c = 1.0 / 6.0 - t2 / 120.0;
+        } else {
+            double sn = sin(th), cs = cos(th);
+            *a = sn / th;
+            *b = (1.0 - cs) / (th * th);
+            *c = (th - sn) / (th * th * th);
+        }
+    }
+}
+
+PyDoc_STRVAR(shape_integrate_doc,
+"shape_integrate(kappa_mid, h, w, E, R, dr, r): FbgShape.integrate after κ is interpolated, eqs.\n"
+"(15)-(16): w_j = h_j κ_j (M, 2); E[j+1] = exp(ŵ_j) with E[0] = I (M+1, 9, row-major 3x3);\n"
+"R[k] = E[0] ... E[k]; dr_j = R_j h_j (b w_y, -b w_x, 1 - c θ²) (M, 3); r[k+1] = Σ_{j<=k} dr_j\n"
+"((M+1, 3), r[0] kept). The reference is the numpy path of FbgShape.integrate (equal to round-off).");
+
+static PyObject *
+shape_integrate(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    Hold h = {.n = 0, .func = "shape_integrate"};
+    if (nargs != 7) {
+        PyErr_Format(PyExc_TypeError, "shape_integrate: expected 7 arguments, got %zd", nargs);
+        return NULL;
+    }
+    Arr K, H, W, E, R, D, P;
+    if (get_arr(&h, args[0], &K, "kappa_mid", -1, 2, 0) < 0) {
+        release_all(&h);
+        return NULL;
+    }
+    Py_ssize_t M = K.view.shape[0];
+    if (get_arr(&h, args[1], &H, "h", M, -1, 0) < 0 || get_arr(&h, args[2], &W, "w", M, 2, 1) < 0
+            || get_arr(&h, args[3], &E, "E", M + 1, 9, 1) < 0
+            || get_arr(&h, args[4], &R, "R", M + 1, 9, 1) < 0
+            || get_arr(&h, args[5], &D, "dr", M, 3, 1) < 0
+            || get_arr(&h, args[6], &P, "r", M + 1, 3, 1) < 0) {
+        release_all(&h);
+        return NULL;
+    }
+    double t2max = 0.0;
+    for (Py_ssize_t j = 0; j < M; j++) {
+        double hj = VE(H, j);
+        double wx = EL(K, j, 0) * hj, wy = EL(K, j, 1) * hj;
+        EL(W, j, 0) = wx;
+        EL(W, j, 1) = wy;
+        double t2 = wx * wx + wy * wy;
+        if (t2 > t2max)
+            t2max = t2;
+    }
+    static const double I9[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+    double acc[9], e[9], t[9];
+    memcpy(acc, I9, sizeof acc);
+    for (int i = 0; i < 9; i++) {
+        EL(E, 0, i) = I9[i];
+        EL(R, 0, i) = I9[i];
+    }
+    double px = 0.0, py = 0.0, pz = 0.0;
+    for (Py_ssize_t j = 0; j < M; j++) {
+        double wx = EL(W, j, 0), wy = EL(W, j, 1), hj = VE(H, j);
+        double t2 = wx * wx + wy * wy, a, b, c;
+        exp_coeffs(t2, t2max, &a, &b, &c);
+        double bxx = b * (wx * wx), bxy = b * (wx * wy), byy = b * (wy * wy);
+        double ax = a * wx, ay = a * wy;
+        /* dr_j = R_j dl_j with R_j the product so far (before this step's exp) */
+        double l0 = hj * (wy * b), l1 = hj * -(wx * b), l2 = hj * (1.0 - c * t2);
+        double d0 = (acc[0] * l0 + acc[1] * l1) + acc[2] * l2;
+        double d1 = (acc[3] * l0 + acc[4] * l1) + acc[5] * l2;
+        double d2 = (acc[6] * l0 + acc[7] * l1) + acc[8] * l2;
+        EL(D, j, 0) = d0;
+        EL(D, j, 1) = d1;
+        EL(D, j, 2) = d2;
+        px += d0;
+        py += d1;
+        pz += d2;
+        EL(P, j + 1, 0) = px;
+        EL(P, j + 1, 1) = py;
+        EL(P, j + 1, 2) = pz;
+        e[0] = 1.0 + -byy;          e[1] = bxy;          e[2] = ay;
+        e[3] = bxy;                 e[4] = 1.0 + -bxx;   e[5] = -ax;
+        e[6] = -ay;                 e[7] = ax;           e[8] = 1.0 + (-bxx + -byy);
+        for (int i = 0; i < 9; i++)
+            EL(E, j + 1, i) = e[i];
+        for (int i = 0; i < 3; i++)
+            for (int k = 0; k < 3; k++)
+                t[3 * i + k] = acc[3 * i] * e[k] + acc[3 * i + 1] * e[3 + k] + acc[3 * i + 2] * e[6 + k];
+        memcpy(acc, t, sizeof acc);
+        for (int i = 0; i < 9; i++)
+            EL(R, j + 1, i) = acc[i];
+    }
+    release_all(&h);
+    Py_RETURN_NONE;
+}
+
+PyDoc_STRVAR(rigid_chain_doc,
+"rigid_chain(theta, ell, ell0, half, H, Rmid, t3, d, p, dp, A3): the geometry of the rigid-link\n"
+"FBG model, eqs. (3), (13): half = θ/2 (n, 2); H_i = exp(half_i^) (n, 9, row-major 3x3);\n"
+"R_mid,i = H_1 (H_1 H_2) ... (H_{i-1} H_i); t3_i = R_mid,i H_i e3; d_i = ℓ_i t3_i; p_0 kept,\n"
+"p_{i+1} = Σ_{j<=i} d_j + ℓ0 e3; dp_i = p_n - p_i; A3_i = [R_mid,i e_x × dp_i, R_mid,i e_y × dp_i]\n"
+"(n, 6). The reference is the numpy path of RigidLinkForceEstimator._solve (equal to round-off).");
+
+static PyObject *
+rigid_chain(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    Hold h = {.n = 0, .func = "rigid_chain"};
+    if (nargs != 11) {
+        PyErr_Format(PyExc_TypeError, "rigid_chain: expected 11 arguments, got %zd", nargs);
+        return NULL;
+    }
+    double ell0 = PyFloat_AsDouble(args[2]);
+    if (ell0 == -1.0 && PyErr_Occurred())
+        return NULL;
+    Arr Th, L, Hf, Hm, Rm, T3, D, P, DP, A;
+    if (get_arr(&h, args[0], &Th, "theta", -1, 2, 0) < 0) {
+        release_all(&h);
+        return NULL;
+    }
+    Py_ssize_t n = Th.view.shape[0];
+    if (n < 1) {
+        release_all(&h);
+        PyErr_SetString(PyExc_ValueError, "rigid_chain: theta must have at least one row");
+        return NULL;
+    }
+    if (get_arr(&h, args[1], &L, "ell", n, -1, 0) < 0 || get_arr(&h, args[3], &Hf, "half", n, 2, 1) < 0
+            || get_arr(&h, args[4], &Hm, "H", n, 9, 1) < 0
+            || get_arr(&h, args[5], &Rm, "Rmid", n, 9, 1) < 0
+            || get_arr(&h, args[6], &T3, "t3", n, 3, 1) < 0
+            || get_arr(&h, args[7], &D, "d", n, 3, 1) < 0
+            || get_arr(&h, args[8], &P, "p", n + 1, 3, 1) < 0
+            || get_arr(&h, args[9], &DP, "dp", n, 3, 1) < 0
+            || get_arr(&h, args[10], &A, "A3", n, 6, 1) < 0) {
+        release_all(&h);
+        return NULL;
+    }
+    double t2max = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double wx = EL(Th, i, 0) * 0.5, wy = EL(Th, i, 1) * 0.5;
+        EL(Hf, i, 0) = wx;
+        EL(Hf, i, 1) = wy;
+        double t2 = wx * wx + wy * wy;
+        if (t2 > t2max)
+            t2max = t2;
+    }
+    double acc[9], prev[9], e[9], g[9], t[9];
+    double px = 0.0, py = 0.0, pz = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double wx = EL(Hf, i, 0), wy = EL(Hf, i, 1);
+        double t2 = wx * wx + wy * wy, a, b, c;
+        exp_coeffs(t2, t2max, &a, &b, &c);
+        double bxx = b * (wx * wx), bxy = b * (wx * wy), byy = b * (wy * wy);
+        double ax = a * wx, ay = a * wy;
+        e[0] = 1.0 + -byy;          e[1] = bxy;          e[2] = ay;
+        e[3] = bxy;                 e[4] = 1.0 + -bxx;   e[5] = -ax;
+        e[6] = -ay;                 e[7] = ax;           e[8] = 1.0 + (-bxx + -byy);
+        for (int k = 0; k < 9; k++)
+            EL(Hm, i, k) = e[k];
+        if (i == 0) {                                    /* G_1 = H_1 */
+            memcpy(acc, e, sizeof acc);
+        } else {                                         /* G_i = H_{i-1} H_i; R_mid,i = R_mid,i-1 G_i */
+            for (int r = 0; r < 3; r++)
+                for (int k = 0; k < 3; k++)
+                    g[3 * r + k] = prev[3 * r] * e[k] + prev[3 * r + 1] * e[3 + k] + prev[3 * r + 2] * e[6 + k];
+            for (int r = 0; r < 3; r++)
+                for (int k = 0; k < 3; k++)
+                    t[3 * r + k] = acc[3 * r] * g[k] + acc[3 * r + 1] * g[3 + k] + acc[3 * r + 2] * g[6 + k];
+            memcpy(acc, t, sizeof acc);
+        }
+        memcpy(prev, e, sizeof prev);
+        for (int k = 0; k < 9; k++)
+            EL(Rm, i, k) = acc[k];
+        double l = VE(L, i);
+        double t0 = (acc[0] * e[2] + acc[1] * e[5]) + acc[2] * e[8];
+        double t1 = (acc[3] * e[2] + acc[4] * e[5]) + acc[5] * e[8];
+        double tz = (acc[6] * e[2] + acc[7] * e[5]) + acc[8] * e[8];
+        EL(T3, i, 0) = t0;
+        EL(T3, i, 1) = t1;
+        EL(T3, i, 2) = tz;
+        double d0 = t0 * l, d1 = t1 * l, d2 = tz * l;
+        EL(D, i, 0) = d0;
+        EL(D, i, 1) = d1;
+        EL(D, i, 2) = d2;
+        px += d0;
+        py += d1;
+        pz += d2;
+        EL(P, i + 1, 0) = px;
+        EL(P, i + 1, 1) = py;
+        EL(P, i + 1, 2) = pz + ell0;
+    }
+    double tx = EL(P, n, 0), ty = EL(P, n, 1), tzp = EL(P, n, 2);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double q0 = tx - EL(P, i, 0), q1 = ty - EL(P, i, 1), q2 = tzp - EL(P, i, 2);
+        EL(DP, i, 0) = q0;
+        EL(DP, i, 1) = q1;
+        EL(DP, i, 2) = q2;
+        for (int cc = 0; cc < 2; cc++) {                 /* (R_mid,i e_c) × Δp_i */
+            double r0 = EL(Rm, i, cc), r1 = EL(Rm, i, 3 + cc), r2 = EL(Rm, i, 6 + cc);
+            EL(A, i, 3 * cc + 0) = r1 * q2 - r2 * q1;
+            EL(A, i, 3 * cc + 1) = r2 * q0 - r0 * q2;
+            EL(A, i, 3 * cc + 2) = r0 * q1 - r1 * q0;
+        }
+    }
+    release_all(&h);
+    Py_RETURN_NONE;
+}
+
 PyDoc_STRVAR(pin_doc,
 "pin(array) -> Pinned: the array's buffer acquired once, for the kernels' argument tuples (the\n"
 "kernels read a Pinned as the array itself, without acquiring its buffer per call).");
@@ -1229,6 +1454,9 @@ static PyMethodDef momentum_methods[] = {
     {"wrench_output", (PyCFunction)(void (*)(void))wrench_output, METH_FASTCALL, wrench_output_doc},
     {"prefix_product3", (PyCFunction)(void (*)(void))prefix_product3, METH_FASTCALL,
      prefix_product3_doc},
+    {"shape_integrate", (PyCFunction)(void (*)(void))shape_integrate, METH_FASTCALL,
+     shape_integrate_doc},
+    {"rigid_chain", (PyCFunction)(void (*)(void))rigid_chain, METH_FASTCALL, rigid_chain_doc},
     {"pin", pin, METH_O, pin_doc},
     {"rigid_terms", (PyCFunction)(void (*)(void))rigid_terms, METH_FASTCALL, rigid_terms_doc},
     {"kalman_advance", (PyCFunction)(void (*)(void))kalman_advance, METH_FASTCALL, kalman_advance_doc},

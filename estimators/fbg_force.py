@@ -101,6 +101,7 @@ in ``extra`` are workspace views, valid until the next ``step``.
 from __future__ import annotations
 
 import math
+import os
 from typing import Any, ClassVar, Literal, Mapping, Sequence
 
 import numpy as np
@@ -111,6 +112,13 @@ from gatewayd.streams import StreamSpec
 from .base import ON_ROBOT, Estimator, EstimatorOutput, GaussianWrench, SetupContext
 from .contact import ContactDetector, ContactParams
 from .fbg_shape import ExpWorkspace, FbgShape, Layout, ShapeParams, exp_so3_xy, per_site, _prefix_product
+
+try:                                   # the compiled chain geometry (estimators/_momentum.c)
+    from ._momentum import rigid_chain as _rigid_chain
+except ImportError:                    # not built: the numpy code
+    _rigid_chain = None
+if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+    _rigid_chain = None
 
 __all__ = ["EI_DEFAULT", "TendonParams", "FbgForceParams", "RigidLinkParams", "CosseratParams",
            "RigidLinkForceEstimator", "CosseratForceEstimator", "tendon_moment_matrix",
@@ -566,6 +574,7 @@ class RigidLinkForceEstimator(_FbgForceEstimator):
         self._sk_c = np.zeros((n, 3, 3))
         self._sk_d = np.zeros((n, 3, 3))
         self.Rmid = self._Pa
+        self.compiled = _rigid_chain is not None   # _chain in one call (False: the numpy path)
 
     @property
     def q_theta(self) -> np.ndarray:
@@ -619,6 +628,36 @@ class RigidLinkForceEstimator(_FbgForceEstimator):
         kv = sh.kappa_sites if lay.n == sh.n_sites else sh.kappa_sites[lay.idx]
         theta = self.theta
         np.dot(d["C"], kv, out=theta)                                      # (9)–(11)
+        if self.compiled:                                                  # (3), (13) in one call
+            self._chain_compiled(d)
+        else:
+            self._chain(d)
+        # (12): τ_ext = K_θ θ − τ_ac
+        b = d["b2"]
+        np.multiply(theta, self._K_col, out=b)
+        b -= self.m_ac
+        self.t_tip = self._t3[n - 1, :, 0]
+        self._lsq(d, self.t_tip)                                           # (14)
+        Bbig = None
+        if self._full:
+            Bbig = self._full_jacobian(d, self.Rmid, self._d, self._dp)
+        self._covariance(d, kv, Bbig, None if self.params.stiffness_rel_std == 0 else
+                         (d["b_aug"][:2 * n] + np.tile(self.m_ac, n)))
+        self._shape_done = False
+
+    def _chain_compiled(self, d: dict) -> None:
+        """:meth:`_chain` in one call (``_momentum.rigid_chain``)."""
+        n = self.n
+        G = self._Pa
+        _rigid_chain(self.theta, self.ell, self.ell0, self._half, self._ex.E.reshape(n, 9),
+                     G.reshape(n, 9), self._t3.reshape(n, 3), self._d, self.p, self._dp,
+                     d["A_rows"].reshape(n, 6))
+        self.Rmid = G
+
+    def _chain(self, d: dict) -> None:
+        """The chain's geometry from θ: mid frames, link vectors, joints, and the rows A of (13)."""
+        n = self.n
+        theta = self.theta
         # (3): R_i^{i−1} = exp(θ̂_i) = H_i², H_i = exp(θ̂_i/2). Mid frames R_mid,i = R_{i−1} H_i
         # = R_mid,i−1 H_{i−1} H_i: one prefix product over G_1 = H_1, G_i = H_{i−1} H_i
         np.multiply(theta, 0.5, out=self._half)
@@ -638,18 +677,6 @@ class RigidLinkForceEstimator(_FbgForceEstimator):
         np.subtract(p[n], p[:n], out=dp)                                   # r_F(s_i) = p_tip − p_i
         # (13): (J_cpᵀ F)_i,c = (R_mid,i e_c × Δp_i) · F, c = x, y (bending axes)
         np.einsum("ikl,jkc,jl->jci", EPS3, Rmid[:, :, :2], dp, out=d["A3"])
-        # (12): τ_ext = K_θ θ − τ_ac
-        b = d["b2"]
-        np.multiply(theta, self._K_col, out=b)
-        b -= self.m_ac
-        self.t_tip = t3[n - 1, :, 0]
-        self._lsq(d, self.t_tip)                                           # (14)
-        Bbig = None
-        if self._full:
-            Bbig = self._full_jacobian(d, Rmid, dvec, dp)
-        self._covariance(d, kv, Bbig, None if self.params.stiffness_rel_std == 0 else
-                         (d["b_aug"][:2 * n] + np.tile(self.m_ac, n)))
-        self._shape_done = False
 
     def _full_jacobian(self, d: dict, Rmid, dvec, dp) -> np.ndarray:
         """[∂(b − A F)/∂ε | ∂b/∂T] with the geometric terms: the world rotation w_j = R_mid,j δθ_j

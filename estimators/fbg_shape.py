@@ -59,12 +59,13 @@ from typing import Any, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-try:                                   # the compiled prefix product (estimators/_momentum.c)
+try:                                   # the compiled kernels (estimators/_momentum.c)
     from ._momentum import prefix_product3 as _prefix3
-except ImportError:                    # not built: the numpy scan
-    _prefix3 = None
+    from ._momentum import shape_integrate as _integrate3
+except ImportError:                    # not built: the numpy code
+    _prefix3 = _integrate3 = None
 if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
-    _prefix3 = None
+    _prefix3 = _integrate3 = None
 _F64 = np.dtype(np.float64)
 
 __all__ = [
@@ -450,6 +451,7 @@ class FbgShape:
         self._h_sign = np.array([0.0, 0.0, 1.0])
         self._h_neg = self.h[:, None] * np.array([-1.0, 1.0, 1.0])
         self._dr = np.zeros((M_, 3))
+        self.compiled = _integrate3 is not None    # integrate() in one call (False: the numpy path)
         self._kcov = np.zeros((n, 2, 2))
         self._bcal = np.zeros((n, 3))
         self._layouts: dict[int, Layout] = {}
@@ -538,6 +540,11 @@ class FbgShape:
             kx = km[:, 0].copy()
             km[:, 0] = c * kx - s * km[:, 1]
             km[:, 1] = s * kx + c * km[:, 1]
+        if self.compiled:                                                    # the same, one call
+            E, R = self._E, self._Pa
+            _integrate3(km, self.h, w, E.reshape(-1, 9), R.reshape(-1, 9), self._dr, self.r)
+            self.R = R
+            return
         np.multiply(km, self.h[:, None], out=w)                              # ω_j = h_j u_j
         ex = self._ex
         ex(w)                                                                # exp(h û), (16)

@@ -615,6 +615,75 @@ def test_prefix_product_equals_the_numpy_scan(n):
         _momentum.prefix_product3(E.reshape(n, 9), np.empty((n + 1, 9)))
 
 
+def _fbg_samples(seed: int, n: int = 24):
+    """(wavelengths, tendon torques) of shapes from almost straight (the θ⁴ series) through the
+    θ⁶ series to the closed forms (κ up to ≈ 30 1/m), twisted and not, with one dead grating."""
+    from gatewayd.estimators.fbg_shape import FbgShape
+    rng = np.random.default_rng(seed)
+    sh = FbgShape()
+    out = []
+    for k in range(n):
+        scale = (0.01, 0.5, 3.0, 30.0)[k % 4]
+        kap = np.outer(np.linspace(1.0, 0.1, sh.n_sites), rng.normal(0, scale, 2))
+        lam = sh.wavelengths_from_curvature(kap, 1e-5)
+        if k % 7 == 3:
+            lam = lam.copy()
+            lam[5] = np.nan                                        # a site drops out: a sub-layout
+        out.append((lam, rng.uniform(0.0, 0.04, 4)))
+    return out
+
+
+@needs_kernels
+def test_shape_integrate_equals_the_numpy_integration():
+    """FbgShape.integrate on shape_integrate against its numpy path, with and without twist:
+    frames, centre line, steps and exp maps equal to round-off, in every exp-map regime."""
+    from gatewayd.estimators.fbg_shape import FbgShape
+    rng = np.random.default_rng(11)
+    a, b = FbgShape(), FbgShape()
+    assert a.compiled
+    b.compiled = False
+    for scale in (1e-6, 0.3, 3.0, 20.0, 80.0):                      # θ² below 0.01, 0.09, above
+        for k in range(6):
+            kap = rng.normal(0, scale, (a.n_sites, 2))
+            a.kappa_sites[:] = kap
+            b.kappa_sites[:] = kap
+            psi = rng.normal(0, 0.2, a.M) if k % 2 else None
+            a.integrate(None, psi)
+            b.integrate(None, psi)
+            for x, y in ((a.R, b.R), (a.r, b.r), (a._dr, b._dr), (a._E, b._E), (a._w, b._w)):
+                assert np.abs(x - y).max() <= 32 * np.finfo(float).eps * max(1.0, float(np.abs(y).max()))
+            assert np.allclose(np.einsum("jab,jcb->jac", a.R, a.R), np.eye(3), atol=1e-12)
+    with pytest.raises(ValueError, match="kappa_mid"):
+        _momentum.shape_integrate(np.zeros((a.M, 3)), a.h, a._w, a._E.reshape(-1, 9),
+                                  a._Pa.reshape(-1, 9), a._dr, a.r)
+
+
+@needs_kernels
+@pytest.mark.parametrize("model", ["fbg_rigid", "fbg_cosserat"])
+def test_fbg_estimators_equal_their_numpy_paths(model):
+    """Both FBG force estimators with the compiled geometry (rigid_chain, shape_integrate)
+    against the same estimators on numpy, step by step: force, covariance, tip and shape agree
+    to round-off (1e-12 of their scale)."""
+    from gatewayd.estimators.fbg_force import CosseratForceEstimator, RigidLinkForceEstimator
+    cls = RigidLinkForceEstimator if model == "fbg_rigid" else CosseratForceEstimator
+    a, b = cls.default(), cls.default()
+    assert a.shape.compiled and (model == "fbg_cosserat" or a.compiled)
+    b.shape.compiled = False
+    if model == "fbg_rigid":
+        b.compiled = False
+    for k, (lam, tau) in enumerate(_fbg_samples(5)):
+        oa = a.step(k * 5e-3, {"gratings": {"wavelength": lam}, "joints": {"tau": tau}}, True)
+        ob = b.step(k * 5e-3, {"gratings": {"wavelength": lam}, "joints": {"tau": tau}}, True)
+        assert oa.wrench.valid == ob.wrench.valid
+        for x, y in ((oa.wrench.force, ob.wrench.force), (oa.wrench.cov, ob.wrench.cov),
+                     (a.tip_position, b.tip_position)):
+            assert np.abs(x - y).max() <= 1e-12 * max(1e-300, float(np.abs(y).max())), (k, x, y)
+    if model == "fbg_rigid":
+        assert np.abs(a.p - b.p).max() <= 1e-15 and np.abs(a.Rmid - b.Rmid).max() <= 1e-14
+        with pytest.raises(TypeError, match="11 arguments"):
+            _momentum.rigid_chain(a.theta)
+
+
 @needs_kernels
 def test_pinned_arguments_are_read_as_the_arrays_themselves():
     """_momentum.pin: a kernel reads a Pinned as its array (same results as the plain array),
