@@ -13,6 +13,10 @@
  *   gauss_markov_coefficients   the (g₁, e, c₁, c₂, c₃) of kalman.gauss_markov_coefficients.
  *   rigid_terms     dynamics.MomentumTerms.compute (M, p, Cᵀq̇, J, g, friction, u) for trees of
  *                   revolute joints; the reference is its pinocchio path.
+ *   quasi_static_terms   quasi_static.QuasiStaticEstimator._terms (Pilch et al., eqs. 2-14).
+ *   contact_projection, wrench_output   contact.p_contact_estimated; the momentum output step.
+ *   prefix_product3, shape_integrate, rigid_chain   the FBG shape integration and rigid chain
+ *                   (fbg_shape.py, fbg_force.py).
  *
  * Matrices are row-major in the comments: X[i][j] is row i, column j.
  */
@@ -1421,6 +1425,120 @@ rigid_chain(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_NONE;
 }
 
+PyDoc_STRVAR(quasi_static_terms_doc,
+"quasi_static_terms(stacked, p_ext, g, J, dm_k, sqrt_eps, level, tc, tau_ext, Gamma_pinv, F, S,\n"
+"                   Sigma_F) -> (stat, dyn) | None | False\n\n"
+"QuasiStaticEstimator._terms (eqs. 2-14) after N(q) = g and the TCP Jacobian J (6x7, J_LWA):\n"
+"tc = stacked [p; 1] = [tau_act; delta_fric/3], delta_fric clamped at 0; tau_ext = g - tau_act (2);\n"
+"Gamma^T = J[:3]; Gamma_pinv = (Gamma^T Gamma + eps I)^-1 Gamma^T by Cholesky, eps = sqrt_eps^2\n"
+"(4); F = Gamma_pinv tau_ext (4); S[s] = (delta_fric/3 + dm_k[s])^2 (8); Sigma_F[s] (2x9, each row\n"
+"a row-major 3x3) = Gamma_pinv diag(S[s]) Gamma_pinv^T (9); stat, dyn: contact_projection's tuples\n"
+"of N(F, Sigma_F[s]) at level (10-14). None: the 3x3 matrix is not positive definite (dposv's\n"
+"info > 0); False: F not finite. The reference is the numpy path (equal to round-off).");
+
+static PyObject *
+quasi_static_terms(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    Hold h = {.n = 0, .func = "quasi_static_terms"};
+    if (nargs != 13) {
+        PyErr_Format(PyExc_TypeError, "quasi_static_terms: expected 13 arguments, got %zd", nargs);
+        return NULL;
+    }
+    Arr St, Pe, Gv, J, Dm, Tc, Te, X, Fo, So, Sf;
+    double se, level;
+    if (get_arr(&h, args[1], &Pe, "p_ext", -1, -1, 0) < 0) {
+        release_all(&h);
+        return NULL;
+    }
+    Py_ssize_t m = Pe.view.shape[0];
+    if (get_arr(&h, args[0], &St, "stacked", 14, m, 0) < 0 || get_arr(&h, args[2], &Gv, "g", 7, -1, 0) < 0
+            || get_arr(&h, args[3], &J, "J", 6, 7, 0) < 0 || get_arr(&h, args[4], &Dm, "dm_k", 2, 7, 0) < 0
+            || get_double(&h, args[5], &se, "sqrt_eps") < 0 || get_double(&h, args[6], &level, "level") < 0
+            || get_arr(&h, args[7], &Tc, "tc", 14, -1, 1) < 0
+            || get_arr(&h, args[8], &Te, "tau_ext", 7, -1, 1) < 0
+            || get_arr(&h, args[9], &X, "Gamma_pinv", 3, 7, 1) < 0
+            || get_arr(&h, args[10], &Fo, "F", 3, -1, 1) < 0 || get_arr(&h, args[11], &So, "S", 2, 7, 1) < 0
+            || get_arr(&h, args[12], &Sf, "Sigma_F", 2, 9, 1) < 0) {
+        release_all(&h);
+        return NULL;
+    }
+    double tc[14], te[7], gt[21], Gm[9], L[9], dinv[3];
+    for (int i = 0; i < 14; i++) {                          /* [τ_act; δ_fric/3] = stacked [p; 1] */
+        double acc = 0.0;
+        for (Py_ssize_t j = 0; j < m; j++)
+            acc += EL(St, i, j) * VE(Pe, j);
+        tc[i] = acc;
+    }
+    for (int i = 7; i < 14; i++)
+        if (tc[i] < 0.0)                                    /* δ_fric ≥ 0 (NaN kept) */
+            tc[i] = 0.0;
+    for (int i = 0; i < 14; i++)
+        VE(Tc, i) = tc[i];
+    for (int i = 0; i < 7; i++) {
+        te[i] = VE(Gv, i) - tc[i];                          /* τ̂_ext = N(q) − τ_act       (2) */
+        VE(Te, i) = te[i];
+    }
+    for (int r = 0; r < 3; r++)                             /* Γᵀ = J_LWA,trans            (3) */
+        for (int k = 0; k < 7; k++)
+            gt[7 * r + k] = EL(J, r, k);
+    double eps = se * se;
+    for (int r = 0; r < 3; r++)                             /* ΓᵀΓ + εI */
+        for (int c = 0; c < 3; c++) {
+            double acc = 0.0;
+            for (int k = 0; k < 7; k++)
+                acc += gt[7 * r + k] * gt[7 * c + k];
+            Gm[3 * r + c] = r == c ? acc + eps : acc;
+        }
+    if (cholesky(Gm, L, dinv, 3) < 0) {
+        release_all(&h);
+        Py_RETURN_NONE;
+    }
+    cholesky_solve(L, dinv, gt, 3, 7);                      /* Γ_r⁺ = (ΓᵀΓ + εI)⁻¹Γᵀ      (4) */
+    double f[3];
+    for (int r = 0; r < 3; r++) {
+        double acc = 0.0;
+        for (int k = 0; k < 7; k++) {
+            EL(X, r, k) = gt[7 * r + k];
+            acc += gt[7 * r + k] * te[k];
+        }
+        f[r] = acc;                                         /* F̂ = Γ_r⁺ τ̂_ext            (4) */
+        VE(Fo, r) = acc;
+    }
+    double sig[2][9];
+    for (int s = 0; s < 2; s++) {
+        double w[7];
+        for (int k = 0; k < 7; k++) {
+            double v = tc[7 + k] + EL(Dm, s, k);            /* (δ_fric + δ_model,⋆)/3 */
+            w[k] = v * v;                                   /* diag Σ_⋆                   (8) */
+            EL(So, s, k) = w[k];
+        }
+        for (int r = 0; r < 3; r++)                         /* Γ_r⁺ Σ_⋆ Γ_r⁺ᵀ             (9) */
+            for (int c = 0; c < 3; c++) {
+                double acc = 0.0;
+                for (int k = 0; k < 7; k++)
+                    acc += gt[7 * r + k] * w[k] * gt[7 * c + k];
+                sig[s][3 * r + c] = acc;
+                EL(Sf, s, 3 * r + c) = acc;
+            }
+    }
+    release_all(&h);
+    if (!isfinite(f[0] + f[1] + f[2]))
+        Py_RETURN_FALSE;
+    double r0[6], r1[6];
+    int n0 = project(f[0], f[1], f[2], sig[0], level, r0);
+    int n1 = project(f[0], f[1], f[2], sig[1], level, r1);
+    PyObject *a = projection_tuple(r0, n0), *b = a ? projection_tuple(r1, n1) : NULL;
+    if (b == NULL) {
+        Py_XDECREF(a);
+        return NULL;
+    }
+    PyObject *out = PyTuple_Pack(2, a, b);
+    Py_DECREF(a);
+    Py_DECREF(b);
+    return out;
+}
+
 PyDoc_STRVAR(pin_doc,
 "pin(array) -> Pinned: the array's buffer acquired once, for the kernels' argument tuples (the\n"
 "kernels read a Pinned as the array itself, without acquiring its buffer per call).");
@@ -1457,6 +1575,8 @@ static PyMethodDef momentum_methods[] = {
     {"shape_integrate", (PyCFunction)(void (*)(void))shape_integrate, METH_FASTCALL,
      shape_integrate_doc},
     {"rigid_chain", (PyCFunction)(void (*)(void))rigid_chain, METH_FASTCALL, rigid_chain_doc},
+    {"quasi_static_terms", (PyCFunction)(void (*)(void))quasi_static_terms, METH_FASTCALL,
+     quasi_static_terms_doc},
     {"pin", pin, METH_O, pin_doc},
     {"rigid_terms", (PyCFunction)(void (*)(void))rigid_terms, METH_FASTCALL, rigid_terms_doc},
     {"kalman_advance", (PyCFunction)(void (*)(void))kalman_advance, METH_FASTCALL, kalman_advance_doc},

@@ -72,19 +72,22 @@ into the model's velocity order (the kinematic chain rot1 seg1 rot2 seg2 rot3 se
 Joint inputs are matched by name (joints group names = model joint names); unnamed inputs are in
 the paper's order. Pressures are matched by chamber name; unnamed ones are in ``chambers`` order.
 
-Hot path: the workspace is preallocated (Model/Data split as in ``base``); one ``np.dot`` of
-[[A, b], [C/3, δ_fric,0/3]] with [p; 1] gives τ_act and δ_fric/3, ΓᵀΓ + εI is one product of
-[Γᵀ | √ε I] with itself, eq. (4) one LAPACK ``dposv``, both Σ_F,⋆ one batched product. What still
-allocates per step: the arrays Pinocchio and LAPACK return, the contact projections' floats and
-the output objects (copies, so a consumer never sees the workspace change). Run
-``python -m gatewayd.estimators.quasi_static`` for a step-time micro-benchmark (≈ 20 µs best
-batch, ≈ 22 µs median on the 2-core development machine, ≈ 23 / 24 µs with a ctrl_direction;
-target ≤ 25 µs).
+Hot path: the workspace is preallocated (Model/Data split as in ``base``). After pinocchio's
+N(q) and J_LWA, eqs. (2)–(14) are one C call (``_momentum.quasi_static_terms``: [[A, b], [C/3,
+δ_fric,0/3]] [p; 1] gives τ_act and δ_fric/3, ΓᵀΓ + εI by Cholesky, F̂, both Σ_F,⋆ and P_C along
+the estimated direction under each); :meth:`QuasiStaticEstimator._terms` is its numpy reference
+(one ``np.dot`` for τ_act and δ_fric/3, [Γᵀ | √ε I] times itself for ΓᵀΓ + εI, LAPACK ``dposv``,
+one batched product for both Σ_F,⋆), used with ``GATEWAYD_PURE_PYTHON=1`` or without the
+extension, and tested equal to round-off. What still allocates per step: the arrays pinocchio
+returns, the projections and the output objects (copies, so a consumer never sees the workspace
+change). Run ``python -m gatewayd.estimators.quasi_static`` for a step-time micro-benchmark of
+both paths in one run (target ≤ 25 µs; docs/estimators.md has the figures).
 """
 from __future__ import annotations
 
 import logging
 import math
+import os
 from typing import Any, ClassVar, Literal, Mapping, Sequence
 
 import numpy as np
@@ -93,7 +96,9 @@ import scipy.linalg
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .base import ON_ROBOT, Estimator, EstimatorOutput, GaussianWrench, SetupContext
-from .contact import ContactDetector, ContactParams, p_contact_estimated, p_contact_known
+from .dynamics import pinned
+from .contact import (ContactDetector, ContactParams, Projection, _new_projection, p_contact_estimated,
+                      p_contact_known)
 from .model import frame_id, load_model
 from .soft_arm_actuation import PAPER_JOINTS, Actuation, ActuationParams
 
@@ -103,6 +108,13 @@ DELTA_MODEL_DYN = (2.0, 1.5, 0.3, 2.0, 2.0, 2.0, 2.0)
 
 _dposv = scipy.linalg.lapack.dposv
 log = logging.getLogger("gatewayd.estimators.quasi_static")
+
+try:                                   # the compiled terms (estimators/_momentum.c)
+    from ._momentum import quasi_static_terms as _qs_terms
+except ImportError:                    # not built: the numpy path (the reference)
+    _qs_terms = None
+if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+    _qs_terms = None
 
 PerJoint = list[float] | float
 
@@ -328,6 +340,11 @@ class QuasiStaticEstimator(Estimator):
         self.Sigma_F = np.zeros((2, 3, 3))   # Γ_r⁺ Σ_⋆ Γ_r⁺ᵀ, ⋆ = stat, dyn (9)
         self._absdq = np.zeros(7)
         self._q_fd = np.zeros(7)
+        self.compiled = _qs_terms is not None
+        self._Sigma_F_rows = self.Sigma_F.reshape(2, 9)          # (a view, for the kernel)
+        self._qs_head = pinned((self._stacked, self.p_ext))
+        self._qs_tail = pinned((self._dm_k, self._sqrt_eps_cols, float(self.detector.force_level), self._tc,
+                                self.tau_ext, self.Gamma_pinv, self.force, self.S, self._Sigma_F_rows))
         self.reset()
 
     # -- construction ------------------------------------------------------------------------------
@@ -500,38 +517,18 @@ class QuasiStaticEstimator(Estimator):
         self.input_error = None
         self._update_motion(t, dq_src if self._use_dq else None)
         model, data, q = self.model, self.data, self.q
-
-        np.dot(self._stacked, self.p_ext, out=self._tc)         # τ_act = A p + b; δ_fric(p)/3
-        np.maximum(self._dfric_k, 0.0, out=self._dfric_k)
         g = pin.computeGeneralizedGravity(model, data, q)      # N(q)
-        np.subtract(g, self.tau_act, out=self.tau_ext)          # τ̂_ext = N(q) − τ_act      (2)
-
         J = pin.computeFrameJacobian(model, data, q, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
-        self.Gamma_T[:] = J[:3]                                 # Γᵀ = J_LWA,trans         (3)
-        np.dot(self._Jaug, self._Jaug.T, out=self.G)           # ΓᵀΓ + εI
-        _, X, info = _dposv(self.G, self.Gamma_T)               # Γ_r⁺ = (ΓᵀΓ + εI)⁻¹Γᵀ    (4)
-        if info != 0:
+        projections = self._terms_compiled(g, J) if self.compiled else self._terms(g, J)
+        if projections is None:                                 # singular, or F̂ not finite
             return self._held(t)
-        self.Gamma_pinv = X
-        F = self.force
-        np.dot(X, self.tau_ext, out=F)                          # F̂ = Γ_r⁺ τ̂_ext          (4)
-
-        S = self.S
-        np.add(self._dfric_k, self._dm_k, out=S)                # (δ_fric + δ_model,⋆)/3
-        np.square(S, out=S)                                     # diag Σ_⋆               (8)
-        np.multiply(X, S[:, None, :], out=self._XW)
-        np.matmul(self._XW, X.T, out=self.Sigma_F)              # Γ_r⁺ Σ_⋆ Γ_r⁺ᵀ         (9)
-
         mode = self.force_mode
         if mode < 0:
             mode = 1 if self.moving else 0
         self.mode = mode
-        f0, f1, f2 = F.tolist()
-        if not math.isfinite(f0 + f1 + f2):
-            return self._held(t)
         self.have_estimate = True
-        sig = self.Sigma_F.tolist()                             # plain floats for estimators.contact
-        S_pub, S_other = sig[mode], sig[1 - mode]
+        F, S_pub = self.force, self.Sigma_F[mode]
+        est, other = projections[mode], projections[1 - mode]  # along the estimated direction
 
         d_ctrl = None
         if self._d_ctrl is not None:
@@ -542,15 +539,12 @@ class QuasiStaticEstimator(Estimator):
                 d_ctrl = self._d_base
             if self.publish_ctrl:
                 self.detector.direction = d_ctrl
-        contact = self.detector.update(F, S_pub, True)          # published P_C with hysteresis
-        pub = self.detector.last
-        if self.publish_ctrl:
-            ctrl = pub
-            est = p_contact_estimated(F, S_pub)                 # (10)–(14)
+        if self.publish_ctrl:                                   # published P_C with hysteresis
+            contact = self.detector.update(F, S_pub, True)      # (16)–(18)
+            ctrl = self.detector.last
         else:
-            est = pub
+            contact = self.detector.decide(est)                 # (10)–(14)
             ctrl = None if d_ctrl is None else p_contact_known(F, S_pub, d_ctrl)     # (16)–(18)
-        other = p_contact_estimated(F, S_other)                                        # (10)–(14)
         stat, dyn = (est, other) if mode == 0 else (other, est)
         if ctrl is None:
             extra = {"p_c": {"stat": stat.p, "dyn": dyn.p, "ctrl": None},
@@ -565,6 +559,41 @@ class QuasiStaticEstimator(Estimator):
         self._last_wrench = wrench
         return EstimatorOutput(wrench, contact, extra)
 
+    def _terms(self, g: np.ndarray, J: np.ndarray) -> tuple[Projection, Projection] | None:
+        """Eqs. (2)–(14) after N(q) and J_LWA: τ̂_ext, Γ_r⁺, F̂, both Σ_F,⋆ into the workspace, and
+        P_C along the estimated direction under Σ_F,stat and Σ_F,dyn; None when ΓᵀΓ + εI is
+        singular or F̂ is not finite. The numpy reference of :meth:`_terms_compiled`."""
+        np.dot(self._stacked, self.p_ext, out=self._tc)         # τ_act = A p + b; δ_fric(p)/3
+        np.maximum(self._dfric_k, 0.0, out=self._dfric_k)
+        np.subtract(g, self.tau_act, out=self.tau_ext)          # τ̂_ext = N(q) − τ_act      (2)
+        self.Gamma_T[:] = J[:3]                                 # Γᵀ = J_LWA,trans         (3)
+        np.dot(self._Jaug, self._Jaug.T, out=self.G)           # ΓᵀΓ + εI
+        _, X, info = _dposv(self.G, self.Gamma_T)               # Γ_r⁺ = (ΓᵀΓ + εI)⁻¹Γᵀ    (4)
+        if info != 0:
+            return None
+        self.Gamma_pinv[:] = X
+        F = self.force
+        np.dot(X, self.tau_ext, out=F)                          # F̂ = Γ_r⁺ τ̂_ext          (4)
+        S = self.S
+        np.add(self._dfric_k, self._dm_k, out=S)                # (δ_fric + δ_model,⋆)/3
+        np.square(S, out=S)                                     # diag Σ_⋆               (8)
+        np.multiply(X, S[:, None, :], out=self._XW)
+        np.matmul(self._XW, X.T, out=self.Sigma_F)              # Γ_r⁺ Σ_⋆ Γ_r⁺ᵀ         (9)
+        if not math.isfinite(float(F[0] + F[1] + F[2])):
+            return None
+        level = self.detector.force_level
+        return (p_contact_estimated(F, self.Sigma_F[0], level),                         # (10)–(14)
+                p_contact_estimated(F, self.Sigma_F[1], level))
+
+    def _terms_compiled(self, g: np.ndarray, J: np.ndarray) -> tuple[Projection, Projection] | None:
+        """:meth:`_terms` in one call (``_momentum.quasi_static_terms``)."""
+        r = _qs_terms(*self._qs_head, g, J, *self._qs_tail)
+        if not r:                                               # None (singular) or False (not finite)
+            return None
+        a, b = r
+        return (_new_projection(Projection, (a[0], a[1], a[2], None if len(a) == 3 else np.array(a[3:]))),
+                _new_projection(Projection, (b[0], b[1], b[2], None if len(b) == 3 else np.array(b[3:]))))
+
     def _held(self, t: float) -> EstimatorOutput:
         """Invalid input (stale, NaN, singular): the last valid estimate, marked invalid."""
         self.n_invalid += 1
@@ -578,16 +607,19 @@ class QuasiStaticEstimator(Estimator):
 # Micro-benchmark
 # ------------------------------------------------------------------------------------------------
 def measure_step_time(n_steps: int = 20000, batch: int = 500, seed: int = 0,
-                      clock: Any = None, **params: Any) -> np.ndarray:
+                      clock: Any = None, compiled: bool | None = None, **params: Any) -> np.ndarray:
     """Per-step times (µs, one mean per batch) of the default estimator on varying inputs.
 
     ``clock`` defaults to ``time.perf_counter`` (wall); ``time.thread_time`` gives CPU time,
-    which on a shared machine leaves out the time the thread was preempted. ``params`` go to
+    which on a shared machine leaves out the time the thread was preempted. ``compiled``: False
+    times the numpy path (None: the default, compiled where built). ``params`` go to
     ``QuasiStaticParams`` (e.g. ``ctrl_direction=[0, 0, -1]``).
     """
     import time
 
     est = QuasiStaticEstimator.default(**params)
+    if compiled is not None:
+        est.compiled = bool(compiled) and _qs_terms is not None
     rng = np.random.default_rng(seed)
     qs = rng.uniform(0.1, 0.8, (n_steps, 7))
     dqs = rng.normal(0.0, 0.02, (n_steps, 7))
@@ -611,7 +643,9 @@ def measure_step_time(n_steps: int = 20000, batch: int = 500, seed: int = 0,
 
 if __name__ == "__main__":  # pragma: no cover
     import time as _time
+    _paths = (("compiled", True), ("numpy", False)) if _qs_terms is not None else (("numpy", False),)
     for _label, _clock in (("wall", _time.perf_counter), ("cpu", _time.thread_time)):
-        us = measure_step_time(clock=_clock)
-        print(f"QuasiStaticEstimator step ({_label} time): median {np.median(us):.1f} µs, "
-              f"best batch {us.min():.1f} µs (target ≤ 25 µs)")
+        for _path, _compiled in _paths:
+            us = measure_step_time(clock=_clock, compiled=_compiled)
+            print(f"QuasiStaticEstimator step, {_path} ({_label} time): median {np.median(us):.1f} µs, "
+                  f"best batch {us.min():.1f} µs (target ≤ 25 µs)")

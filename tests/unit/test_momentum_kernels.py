@@ -685,6 +685,49 @@ def test_fbg_estimators_equal_their_numpy_paths(model):
 
 
 @needs_kernels
+@pytest.mark.parametrize("params", [{}, {"ctrl_direction": [0, 0, -1]},
+                                    {"ctrl_direction": [0, 0, -1], "publish": "ctrl"},
+                                    {"covariance": "dyn", "ctrl_frame": "base", "ctrl_direction": [1, 0, 0]}],
+                         ids=["motion", "ctrl", "publish_ctrl", "dyn_base"])
+def test_quasi_static_terms_equal_the_numpy_path(params):
+    """QuasiStaticEstimator with quasi_static_terms against the same estimator on numpy
+    (dposv, batched products), step by step over poses at rest and moving, pressures that make
+    δ_fric negative before the clamp, a pose where Γ is singular (eq. 4's ε keeps it solvable)
+    and NaN input: force, both Σ_F, Γ_r⁺, τ̂_ext, the three P_C and the decision agree."""
+    from gatewayd.estimators.quasi_static import QuasiStaticEstimator
+    a, b = QuasiStaticEstimator.default(**params), QuasiStaticEstimator.default(**params)
+    assert a.compiled
+    b.compiled = False
+    rng = np.random.default_rng(21)
+    n = a.n_chambers
+    for k in range(300):
+        q = rng.uniform(-0.8, 0.8, 7) if k % 50 != 7 else np.zeros(7)
+        dq = rng.normal(0.0, 0.05 if (k // 40) % 2 else 1e-4, 7)
+        p = rng.uniform(-50e3, 400e3, n)
+        if k == 123:
+            p[0] = np.nan                                        # NaN pressure: held, invalid
+        inputs = {"joints": {"q": q, "dq": dq}, "pressures": {"p": p}}
+        oa, ob = a.step(k * 5e-3, inputs, True), b.step(k * 5e-3, inputs, True)
+        assert oa.wrench.valid == ob.wrench.valid and a.mode == b.mode
+        for x, y in ((oa.wrench.force, ob.wrench.force), (oa.wrench.cov, ob.wrench.cov),
+                     (a.Sigma_F, b.Sigma_F), (a.Gamma_pinv, b.Gamma_pinv), (a.tau_ext, b.tau_ext),
+                     (a.S, b.S), (a._tc, b._tc)):
+            assert np.allclose(x, y, rtol=1e-10, atol=1e-13 * max(1.0, float(np.abs(np.nan_to_num(y)).max())),
+                               equal_nan=True), (k, x, y)
+        for key in ("stat", "dyn", "ctrl"):
+            pa, pb = oa.extra["p_c"][key], ob.extra["p_c"][key]
+            assert (pa is None and pb is None) or pa == pytest.approx(pb, rel=1e-9, abs=1e-12), (k, key)
+        assert oa.contact.contact == ob.contact.contact and oa.contact.valid == ob.contact.valid
+        assert oa.contact.p_contact == pytest.approx(ob.contact.p_contact, abs=1e-12)
+    assert a.n_invalid == b.n_invalid >= 1
+    with pytest.raises(TypeError, match="13 arguments"):
+        _momentum.quasi_static_terms(a.p_ext)
+    with pytest.raises(ValueError, match="stacked"):
+        _momentum.quasi_static_terms(np.zeros((14, 3)), a.p_ext, np.zeros(7), np.zeros((6, 7)), a._dm_k,
+                                     1e-4, 0.0, a._tc, a.tau_ext, a.Gamma_pinv, a.force, a.S, a._Sigma_F_rows)
+
+
+@needs_kernels
 def test_pinned_arguments_are_read_as_the_arrays_themselves():
     """_momentum.pin: a kernel reads a Pinned as its array (same results as the plain array),
     writes through it, refuses a read-only one where it writes, and keeps the array alive."""
