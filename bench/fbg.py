@@ -53,6 +53,11 @@ on every tendon plus up to T_max − 1.5 N on none / one / two neighbouring tend
   the robot's, conservative). The 95 ± 3 % verdict is on x and y; z is printed beside: for
   lateral loads (F_z = 0) Σ_zz is the axial prior's σ_ax² (Σ says "not measured"), so ≈ 100 %.
 
+The rigid link's ``model_rel_std`` default (σ_m, Σ += σ_m² ‖F̂‖² I) is calibrated, not tuned
+here: ``--calibrate-model-error`` runs case B's self-calibration on robots 1–4 of seed family
+900, which the bench does not evaluate, and prints the σ_m at which the x/y errors of their
+lateral loads have a mean normalised square of 1 (``fbg_calibration.model_error_std``).
+
 Seeds: ``--seed-offset N`` moves every seed (calibration, held-out, free motion, radii draws),
 ``--plant-seed S …`` picks the robots (default 1 2 3). Benchmarks print; they never assert.
 Full run ≈ 5–8 min on the 2-core machine, --quick ≈ 1–2 min.
@@ -76,7 +81,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from bench.report import TargetTable  # noqa: E402
-from gatewayd.estimators.fbg_calibration import calibrate_free, calibrate_stiffness  # noqa: E402
+from gatewayd.estimators.fbg_calibration import calibrate_free, calibrate_stiffness, model_error_std  # noqa: E402
 from gatewayd.estimators.fbg_force import (EI_DEFAULT, CosseratForceEstimator,  # noqa: E402
                                            RigidLinkForceEstimator, measure_step_time)
 from gatewayd.estimators.fbg_shape import TABLE_I_STD_UM  # noqa: E402
@@ -97,6 +102,7 @@ TARGET_B_VEC = 0.05
 SEED_R_CAL, SEED_R, SEED_R_AX, SEED_FREE = 2000, 3000, 4000, 5000
 DT_R, EVERY_R = 0.004, 4    # random scenario: 4 ms plant steps, estimators every 16 ms
 SPREAD_N = 4.0              # the paper bench's tension spread
+MODEL_ERR_OFFSET = 900      # --calibrate-model-error: a seed family the bench does not evaluate
 ROD_EI_SPREAD = 0.03        # robots' EI: linear profile, N(0, 3 %) at both ends
 CONFIG = ROOT / "config" / "fbg_tendon.yaml"
 _SIM = FbgTendonSimParams()
@@ -240,6 +246,41 @@ def calibrated_config(p_cal: FbgTendonPlant, radii: dict | None = None) -> dict:
     return {m: {**base, **cfg[m]} for m in ("rigid", "cosserat")}
 
 
+def self_calibrated(ps: int, off: int, t_range, err, n_cal: int = N_CAL_TRIALS + 1):
+    """The user's procedure on robot ``ps`` (true radii off by ``err``): self-calibration from
+    free tendon motion (scenario ``free``), then the paper's stiffness calibration on known loads.
+    Returns (config, the free-motion plant, the radii calibration)."""
+    p_free = random_plant(SEED_FREE, ps, off, t_range, err, scenario="free")
+    lam_f, T_f = free_data(p_free)
+    rcal = calibrate_free(lam_f, T_f)
+    cfg = calibrated_config(random_plant(SEED_R_CAL, ps, off, t_range, err, n_random=n_cal), rcal.to_config())
+    return cfg, p_free, rcal
+
+
+def calibrate_model_error(off: int, pseeds, t_range, n_random: int) -> float:
+    """``--calibrate-model-error``: the rigid link's σ_m (``model_rel_std``) from the lateral
+    (x, y) errors of lateral loads after the self-calibration, on robots of seed family ``off``
+    (one the bench does not evaluate), by ``fbg_calibration.model_error_std``."""
+    errs, sigs, fhs = [], [], []
+    for ps in pseeds:
+        err = draw_radii_error_um(100 + ps + off)
+        cfg, _, _ = self_calibrated(ps, off, t_range, err)
+        ests = {"rigid": RigidLinkForceEstimator.default(**{**cfg["rigid"], "model_rel_std": 0.0}),
+                "cosserat": CosseratForceEstimator.default(**cfg["cosserat"])}
+        r = simulate(random_plant(SEED_R, ps, off, t_range, err, n_random=n_random), ests, EVERY_R)
+        sel = np.linalg.norm(r["f"], axis=1) > 0
+        e, sg, fh = (r["rigid_f"] - r["f"])[sel, :2], r["rigid_sig"][sel, :2], r["rigid_f"][sel]
+        nees = float((e * e / (sg * sg)).mean())
+        print(f"  robot {ps}: {int(sel.sum())} loaded samples, x/y NEES per axis without σ_m {nees:.2f}")
+        errs.append(e), sigs.append(sg), fhs.append(fh)
+    e, sg, fh = np.concatenate(errs), np.concatenate(sigs), np.concatenate(fhs)
+    sm = model_error_std(e, sg, fh)
+    s = np.sqrt(sg * sg + sm * sm * (fh * fh).sum(1)[:, None])
+    print(f"model_rel_std (σ_m) = {sm:.5f} (seed family {off}, robots {list(pseeds)}): x/y 2σ coverage "
+          f"{100 * float((np.abs(e) <= 2 * s).mean()):.1f} % with it, {100 * float((np.abs(e) <= 2 * sg).mean()):.1f} % without")
+    return sm
+
+
 def metrics_random(r: dict, models=("rigid", "cosserat")) -> dict:
     f = r["f"]
     fn = np.linalg.norm(f, axis=1)
@@ -309,7 +350,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plant-seed", "--robot-seed", type=int, nargs="+", dest="plant_seeds",
                     help="robots: rod EI profile and true-radii draw (default 1 2 3, quick 1)")
     ap.add_argument("--skip-paper", action="store_true", help="only the off-bench (random) part")
+    ap.add_argument("--calibrate-model-error", action="store_true",
+                    help=f"only print the rigid link's calibrated model_rel_std (seed family "
+                         f"{MODEL_ERR_OFFSET} unless --seed-offset, robots 1-4 unless --plant-seed)")
     args = ap.parse_args(argv)
+    if args.calibrate_model_error:
+        off = args.seed_offset or MODEL_ERR_OFFSET
+        calibrate_model_error(off, args.plant_seeds or [1, 2, 3, 4], config_tension_range(), 40)
+        return 0
     runs = args.runs or (1 if args.quick else 2)
     reps = 4 if args.quick else 10
     off = args.seed_offset
@@ -380,13 +428,9 @@ def random_part(args, pseeds, off: int, n_random: int, t_range, table: TargetTab
         nominal = {"tendons": {"tension_std_N": TENSION_STD}, "stiffness_rel_std": ROD_EI_SPREAD}
         B0 = run_random(test_plant(err), {"rigid": nominal, "cosserat": nominal})
         Bs = run_random(test_plant(err), calibrated_config(cal_plant(err)))
-        p_free = random_plant(SEED_FREE, ps, off, t_range, err, scenario="free")
-        lam_f, T_f = free_data(p_free)
-        rcal = calibrate_free(lam_f, T_f)
-        radii_cfg = rcal.to_config()
+        cfgB1, p_free, rcal = self_calibrated(ps, off, t_range, err, n_cal)
         # what the self-calibration can know: r / (EI/ρ), i.e. the true radii × EI_nominal / EI_true
         r_true = p_free.radii * 1e6 * (EI_DEFAULT / p_free.EI_sites)[None, :]
-        cfgB1 = calibrated_config(cal_plant(err), radii_cfg)
         B1 = run_random(test_plant(err), cfgB1)
         per_seed[ps] = {"A": A, "AX": AX, "B0": B0, "Bs": Bs, "B1": B1,
                         "radii_err_um": float(np.abs(np.array(err)).mean()),

@@ -37,6 +37,14 @@ does not). Standard errors from the residual variance; they become ``radii_std_u
 Model limits: tendon friction and the O(ρκ) path terms (neglected by the plant and the models)
 would bias it on hardware; record with the tip free and the tendons moving slowly.
 
+**Model error** (``model_error_std``; the rigid link's ``model_rel_std``). What the noise model
+of Σ leaves out (the eight-joint discretisation, no twist, what the calibrations leave) is
+modelled as isotropic, proportional to the force: Σ += σ_m² ‖F̂‖² I. Given held-out load
+errors e = F̂ − F on known loads with the published per-axis σ without that term, σ_m is the
+value at which the mean per-axis normalised error squared, e_i² / (σ_i² + σ_m² ‖F̂‖²), is 1
+(0 when the noise model alone already covers the errors). ``bench/fbg.py
+--calibrate-model-error`` runs it on a seed family the bench does not evaluate.
+
 ``calibrate_radii(...)`` → :class:`RadiiCalibration` (slots or, ``calibrate_free``, free motion),
 ``calibrate_stiffness(...)`` → :class:`StiffnessCalibration`; both have ``to_config()`` (the
 estimator params to merge into the config) and ``report()`` (a text table).
@@ -51,7 +59,7 @@ import numpy as np
 from .fbg_shape import P_E, ShapeParams, default_nominal_nm, strain_from_wavelength
 
 __all__ = ["RadiiCalibration", "calibrate_radii", "calibrate_free", "StiffnessCalibration",
-           "calibrate_stiffness"]
+           "calibrate_stiffness", "model_error_std"]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -335,3 +343,37 @@ def calibrate_stiffness(wavelengths_nm: np.ndarray, tensions_N: np.ndarray | Non
         out.rms[model] = fit.rms
         out.status[model] = fit.status
     return out
+
+
+# ------------------------------------------------------------------------------------------------
+# Model error
+# ------------------------------------------------------------------------------------------------
+def model_error_std(errors: np.ndarray, sigmas: np.ndarray, forces: np.ndarray) -> float:
+    """σ_m of Σ += σ_m² ‖F̂‖² I from held-out errors (see the module docstring).
+
+    ``errors`` (N, k): F̂ − F on the axes to calibrate on (e.g. x, y of lateral loads);
+    ``sigmas`` (N, k): the published σ on those axes without the model term; ``forces`` (N, 3)
+    or (N,): F̂ (or ‖F̂‖). Returns the σ_m ≥ 0 at which mean(e² / (σ² + σ_m² ‖F̂‖²)) = 1.
+    """
+    from scipy.optimize import brentq
+    e = np.asarray(errors, float)
+    s2 = np.asarray(sigmas, float) ** 2
+    f = np.asarray(forces, float)
+    f2 = (f * f).sum(1) if f.ndim == 2 else f * f
+    if e.ndim != 2 or e.shape != s2.shape or f2.shape != (e.shape[0],) or e.shape[0] == 0:
+        raise ValueError("errors and sigmas: (N, k) each; forces: (N, 3) or (N,)")
+    if not (np.all(np.isfinite(e)) and np.all(np.isfinite(s2)) and np.all(s2 > 0) and np.all(np.isfinite(f2))):
+        raise ValueError("errors, sigmas and forces must be finite, sigmas > 0")
+    f2 = f2[:, None]
+
+    def excess(sm: float) -> float:
+        return float((e * e / (s2 + sm * sm * f2)).mean()) - 1.0
+
+    if excess(0.0) <= 0.0:
+        return 0.0
+    hi = 1e-4
+    while excess(hi) > 0.0:
+        hi *= 2.0
+        if hi > 1e3:
+            raise ValueError("the errors are not proportional to the force: no σ_m covers them")
+    return float(brentq(excess, 0.0, hi, xtol=1e-9))

@@ -87,8 +87,10 @@ first-order derivative of b − A F through the shape: a curvature change at s r
 distal of s, which moves the lever arms and rotates the frames the rows are resolved in; with
 ``covariance: direct`` (rigid-link default, to stay within 100 µs) only ∂b/∂ε is kept — the
 geometric part is O(F L²/EI) of it (< 0.5 % of σ in the fbg_tendon regime). ``model_rel_std``
-σ_m adds the model error σ_m² ‖F̂‖² I (rigid link: 0.004, its measured noise-free vector error
-on rod solutions — eight joints, no twist; Cosserat: 0).
+σ_m adds the model error σ_m² ‖F̂‖² I (rigid link: 0.0013, calibrated by
+``fbg_calibration.model_error_std`` on held-out robots after the self-calibration — what eight
+joints without twist and the calibrations leave, ``bench/fbg.py --calibrate-model-error``;
+Cosserat: 0).
 
 Output: a force-only :class:`GaussianWrench` in frame ``tip`` (origin at the tip, base axes,
 ``on_robot``), a :class:`ContactEstimate` from :mod:`.contact` (P_C along the estimated
@@ -199,7 +201,7 @@ class FbgForceParams(ShapeParams):
 
 class RigidLinkParams(FbgForceParams):
     n_links: int = Field(8, ge=2, le=64)                    # joints at the centres of n cells
-    model_rel_std: float = Field(0.004, ge=0.0)             # discretisation + no twist (measured)
+    model_rel_std: float = Field(0.0013, ge=0.0)            # model + calibration residual (calibrated)
     K_theta: list[float] | None = None                      # N·m/rad per joint; None: EI/ℓ_i
     covariance: Literal["full", "direct"] = "direct"
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from gatewayd.estimators.fbg_calibration import calibrate_free
+from gatewayd.estimators.fbg_calibration import calibrate_free, model_error_std
 from gatewayd.estimators.fbg_force import (EI_DEFAULT, CosseratForceEstimator, RigidLinkForceEstimator,
                                            TendonParams, tendon_moment_matrix)
 from gatewayd.estimators.fbg_shape import TABLE_I_RADII_UM, FbgShape, wavelength_from_strain
@@ -162,11 +162,34 @@ def test_self_calibration_from_free_motion_recovers_radii_and_moment_scale():
 def test_model_error_term_of_the_rigid_link_covariance():
     F = np.array([0.1, -0.05, 0.0])
     sol = _solve(F, T_BENT)
-    a = _step(RigidLinkForceEstimator.default(), sol, T_BENT).wrench
+    est = RigidLinkForceEstimator.default()
+    sm = est.params.model_rel_std
+    assert sm == 0.0013                                   # the calibrated default (docs/estimators.md)
+    a = _step(est, sol, T_BENT).wrench
     b = _step(RigidLinkForceEstimator.default(model_rel_std=0.0), sol, T_BENT).wrench
     np.testing.assert_allclose(a.force, b.force)
-    np.testing.assert_allclose(a.cov - b.cov, 0.004 ** 2 * float(a.force @ a.force) * np.eye(3), atol=1e-15)
+    np.testing.assert_allclose(a.cov - b.cov, sm ** 2 * float(a.force @ a.force) * np.eye(3), atol=1e-15)
     assert CosseratForceEstimator.default().params.model_rel_std == 0.0
+
+
+def test_model_error_std_recovers_the_proportional_error_it_is_given():
+    """model_error_std on errors drawn with a known σ_m (noise σ 0.2 mN, forces 20–400 mN): the
+    σ_m back within sampling error; 0 when the noise alone covers the errors; bad input refused."""
+    rng = np.random.default_rng(4)
+    n = 20000
+    F = rng.normal(size=(n, 3)) * np.exp(rng.uniform(np.log(0.02), np.log(0.4), n))[:, None] / np.sqrt(3)
+    sig = np.full((n, 2), 2e-4)
+    for sm in (0.002, 0.01):
+        e = rng.normal(size=(n, 2)) * np.sqrt(sig ** 2 + sm ** 2 * (F * F).sum(1)[:, None])
+        assert model_error_std(e, sig, F) == pytest.approx(sm, rel=0.05)
+        assert model_error_std(e, sig, np.linalg.norm(F, axis=1)) == pytest.approx(model_error_std(e, sig, F))
+    assert model_error_std(0.5 * rng.normal(size=(n, 2)) * 2e-4, sig, F) == 0.0
+    with pytest.raises(ValueError, match="finite"):
+        model_error_std(np.full((3, 2), np.nan), np.ones((3, 2)), np.ones((3, 3)))
+    with pytest.raises(ValueError, match="N, k"):
+        model_error_std(np.ones((3, 2)), np.ones((3, 1)), np.ones((3, 3)))
+    with pytest.raises(ValueError, match="proportional"):
+        model_error_std(np.ones((3, 2)), np.full((3, 2), 1e-3), np.zeros((3, 3)))
 
 
 def test_the_sim_registry_names_every_fbg_tendon_scenario():
