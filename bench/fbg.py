@@ -52,6 +52,9 @@ on every tendon plus up to T_max − 1.5 N on none / one / two neighbouring tend
   Coverage: the estimators' tension σ is the simulated drives' (0.01 N; the config's 0.02 N is
   the robot's, conservative). The 95 ± 3 % verdict is on x and y; z is printed beside: for
   lateral loads (F_z = 0) Σ_zz is the axial prior's σ_ax² (Σ says "not measured"), so ≈ 100 %.
+  Before calibration a robot's error is mostly one draw (its EI profile, its radii), so its own
+  coverage scatters around what Σ claims for the population of robots: ``--before-pool N`` runs
+  "before" on robots 1..N and gives the pooled coverage the verdict (95 ± 3).
 
 The rigid link's ``model_rel_std`` default (σ_m, Σ += σ_m² ‖F̂‖² I) is calibrated, not tuned
 here: ``--calibrate-model-error`` runs case B's self-calibration on robots 1–4 of seed family
@@ -350,6 +353,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plant-seed", "--robot-seed", type=int, nargs="+", dest="plant_seeds",
                     help="robots: rod EI profile and true-radii draw (default 1 2 3, quick 1)")
     ap.add_argument("--skip-paper", action="store_true", help="only the off-bench (random) part")
+    ap.add_argument("--before-pool", type=int, default=0, metavar="N",
+                    help="also case B 'before' on robots 1..N, coverage pooled over them (20: ≈ 6 min)")
     ap.add_argument("--calibrate-model-error", action="store_true",
                     help=f"only print the rigid link's calibrated model_rel_std (seed family "
                          f"{MODEL_ERR_OFFSET} unless --seed-offset, robots 1-4 unless --plant-seed)")
@@ -373,6 +378,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_paper:
         m, rob, cfg = paper_part(args, runs, reps, off, table)
     rnd = random_part(args, pseeds, off, n_random, t_range, table, names)
+    pool = before_pool(off, args.before_pool, t_range, table, names) if args.before_pool else {}
     try:
         load = os.getloadavg()[0]
     except OSError:
@@ -399,9 +405,40 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         summary = table.summary()
         Path(args.json).write_text(json.dumps({"summary": summary, "metrics": m, "robustness": rob,
-                                               "calibration": cfg, "random": rnd["per_seed"]},
+                                               "calibration": cfg, "random": rnd["per_seed"],
+                                               "before_pool": pool},
                                               indent=1, default=float))
     return 0
+
+
+def before_pool(off: int, n_robots: int, t_range, table: TargetTable, names: dict) -> dict:
+    """``--before-pool N``: case B "before" (Table I radii, nominal stiffness; Σ with Table I σ_r
+    and the robots' 3 % EI spread) on robots 1..N, 20 lateral loads each. Before calibration the
+    error is mostly one draw per robot (its EI profile and radii), so a robot's own coverage
+    scatters whatever Σ is; Σ's claim is about the population of robots: the pooled coverage."""
+    nominal = {"tendons": {"tension_std_N": TENSION_STD}, "stiffness_rel_std": ROD_EI_SPREAD}
+    per: dict[str, list] = {"rigid": [], "cosserat": []}
+    hits: dict[str, list] = {"rigid": [], "cosserat": []}
+    t0 = time.monotonic()
+    for ps in range(1, n_robots + 1):
+        err = draw_radii_error_um(100 + ps + off)
+        ests = {"rigid": RigidLinkForceEstimator.default(**nominal),
+                "cosserat": CosseratForceEstimator.default(**nominal)}
+        r = simulate(random_plant(SEED_R, ps, off, t_range, err, n_random=20), ests, EVERY_R)
+        sel = np.linalg.norm(r["f"], axis=1) > 0
+        for m in per:
+            h = (np.abs(r[f"{m}_f"] - r["f"]) <= 2 * r[f"{m}_sig"])[sel, :2]
+            per[m].append(float(h.mean()))
+            hits[m].append(h)
+    print(f"(B before over {n_robots} robots: {time.monotonic() - t0:.0f} s)")
+    out = {}
+    for m, n in names.items():
+        pooled = float(np.concatenate(hits[m]).mean())
+        out[m] = {"per_robot": per[m], "pooled": pooled}
+        table.row(f"{n}: B before, pooled over robots 1–{n_robots}: 2σ coverage x, y (per robot min / median / max)",
+                  f"{100 * pooled:.1f} ({100 * min(per[m]):.1f} / {100 * float(np.median(per[m])):.1f} / "
+                  f"{100 * max(per[m]):.1f})", "%", "95 ± 3 (pooled)", 0.92 <= pooled <= 0.98, "{}")
+    return out
 
 
 def random_part(args, pseeds, off: int, n_random: int, t_range, table: TargetTable, names: dict) -> dict:
@@ -482,10 +519,13 @@ def random_part(args, pseeds, off: int, n_random: int, t_range, table: TargetTab
                 (vec_w <= TARGET_B_VEC) if case == "B1" else None, "{}")
             cov = [per_seed[ps][case][f"{mod}_cov_{ax}"] for ps in pseeds for ax in "xy"]
             covz = [per_seed[ps][case][f"{mod}_cov_z"] for ps in pseeds]
+            # "before": a robot's coverage is one draw (see --before-pool, whose pooled figure
+            # carries the verdict when it is run)
+            judged = case == "B1" or (case == "B0" and not args.before_pool)
             row(f"{n}: B {lab}: 2σ coverage x, y (min / max over seeds) | z (min)",
                 f"{100 * min(cov):.1f} / {100 * max(cov):.1f} | {100 * min(covz):.1f}", "%",
-                "95 ± 3 (x, y)" if case != "Bs" else "",
-                (0.92 <= min(cov) and max(cov) <= 0.98) if case != "Bs" else None, "{}")
+                "95 ± 3 (x, y)" if judged else "per robot" if case == "B0" else "",
+                (0.92 <= min(cov) and max(cov) <= 0.98) if judged else None, "{}")
     print(f"(figures over {tag}, seed offset {off})")
     cfg_step = calibrated_config(random_plant(SEED_R_CAL, pseeds[0], off, t_range, n_random=n_cal))
     return {"per_seed": per_seed, "step_cfg": cfg_step}
