@@ -12,7 +12,7 @@ import time
 import can
 import pytest
 
-from conftest import CONFIG, wait_health
+from conftest import CONFIG, wait_health, wait_until
 from gatewayd import codec
 from gatewayd.runtime import Runtime
 from gatewayd.settings import load_settings
@@ -147,9 +147,13 @@ def test_daemon_as_sync_producer_with_following_drives():
     try:
         h = wait_health(rt.health, lambda h: h["state"] == "ok", 10, "ok", show=lambda h: h["sources"]["drives"])
         assert h["state"] == "ok", h["sources"]["drives"]
-        time.sleep(0.5)
-        assert rt.trigger.sync_count > 200          # our own SYNCs open the cycles
-        assert sim.emulators[0].cycles > 200        # the emulated drives answered them
+        # our own SYNCs open the cycles, and the emulated drives answer them (polled: on a
+        # slow machine the follower's plant steps lag the SYNCs by a few periods)
+        wait_until(lambda: rt.trigger.sync_count > 200, "200 SYNCs of the daemon", 10,
+                   info=lambda: rt.trigger.sync_count)
+        wait_until(lambda: sim.emulators[0].cycles > 200, "200 cycles of the following drives", 10,
+                   info=lambda: (sim.emulators[0].cycles, rt.trigger.sync_count))
+        assert rt.health()["state"] == "ok", rt.health()["sources"]["drives"]
     finally:
         sim.stop()
         rt.stop()
