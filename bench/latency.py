@@ -205,12 +205,12 @@ def self_cpu_seconds() -> float:
 # --------------------------------------------------------------------------------------------
 
 def derive_config(src: Path, tmp: Path, zport: int, *, realtime_priority: int | None = None,
-                  cpu_affinity: list[int] | None = None,
-                  add_estimators: list[str] | None = None) -> tuple[Path, list[str], dict]:
+                  cpu_affinity: list[int] | None = None, add_estimators: list[str] | None = None,
+                  ros2: bool | None = None) -> tuple[Path, list[str], dict]:
     """Temp copy of ``src``: every bus on its own udp_multicast group/port, Zenoh on ``zport``
-    (and optionally the daemon's ``runtime`` scheduling keys and extra estimators given as
-    ``TYPE[:NAME]``, default parameters). Returns the path, the matching ``--bus`` overrides,
-    and the raw config data."""
+    (and optionally the daemon's ``runtime`` scheduling keys, extra estimators given as
+    ``TYPE[:NAME]`` with default parameters, and ``publish.ros2.enabled``). Returns the path, the
+    matching ``--bus`` overrides, and the raw config data."""
     import yaml
     data = yaml.safe_load(src.read_text())
     for spec in add_estimators or []:
@@ -226,6 +226,10 @@ def derive_config(src: Path, tmp: Path, zport: int, *, realtime_priority: int | 
         data.setdefault("runtime", {})["realtime_priority"] = realtime_priority
     if cpu_affinity is not None:
         data.setdefault("runtime", {})["cpu_affinity"] = cpu_affinity
+    if ros2 is not None:
+        pub = data.get("publish") or {}
+        pub["ros2"] = {**(pub.get("ros2") or {}), "enabled": bool(ros2)}
+        data["publish"] = pub
     overrides = []
     for name, bus in (data.get("buses") or {}).items():
         group = f"239.74.{random.randint(1, 254)}.{random.randint(1, 254)}"
@@ -329,6 +333,9 @@ def main(argv: list[str] | None = None) -> int:
                          "load on a shared machine")
     ap.add_argument("--cpu-affinity", default=None, metavar="CPUS",
                     help="set runtime.cpu_affinity for the daemon, e.g. 1 or 0,1")
+    ap.add_argument("--ros2", choices=("on", "off"), default=None,
+                    help="set publish.ros2.enabled in the temp config (the rmw_zenoh mirror: "
+                         "WrenchStamped and JointState samples beside the native ones)")
     ap.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     ap.add_argument("--keep", action="store_true", help="keep the temp directory (config, logs)")
     args = ap.parse_args(argv)
@@ -349,7 +356,8 @@ def main(argv: list[str] | None = None) -> int:
         args.realtime_priority = args.rt_all
     affinity = ([int(c) for c in args.cpu_affinity.split(",")] if args.cpu_affinity else None)
     cfg, bus_overrides, _ = derive_config(src_cfg, tmp, zport, realtime_priority=args.realtime_priority,
-                                          cpu_affinity=affinity, add_estimators=args.add_estimator)
+                                          cpu_affinity=affinity, add_estimators=args.add_estimator,
+                                          ros2=None if args.ros2 is None else args.ros2 == "on")
     try:
         base = load_settings(cfg)                        # what the daemon will run
     except ConfigError as e:
@@ -472,7 +480,8 @@ def main(argv: list[str] | None = None) -> int:
             if part is None:
                 return 100.0 * (sum(b) - sum(a)) / window
             return 100.0 * (b[part] - a[part]) / window
-        result = {"config": str(src_cfg), "added_estimators": args.add_estimator, "window_s": window,
+        result = {"config": str(src_cfg), "added_estimators": args.add_estimator, "ros2": args.ros2,
+                  "window_s": window,
                   "nominal_rate_hz": base.cycle.rate_hz, "interrupted": interrupted,
                   "daemon_sched": _sched_of(daemon.pid), "sim_sched": _sched_of(sim.pid),
                   "bench_sched": _sched_of(os.getpid()), "daemon_log_warnings": _warnings(daemon),
@@ -623,6 +632,8 @@ def _health_delta(buf: list, i0: int, i1: int) -> dict | None:
 
 def _report(r: dict, prefix: str) -> None:
     added = f" + estimators {', '.join(r['added_estimators'])}" if r.get("added_estimators") else ""
+    if r.get("ros2"):
+        added += f", publish.ros2 {r['ros2']}"
     print(f"end-to-end latency — {Path(r['config']).name}{added}, window {r['window_s']:.1f} s"
           f"{' (interrupted)' if r['interrupted'] else ''}, {r['cpus']} CPUs; "
           f"latency = subscriber rx − sample t")
