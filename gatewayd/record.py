@@ -8,7 +8,8 @@ key, topic ``/<key>``, created at the key's first sample:
   ``geometry_msgs/msg/WrenchStamped``, joints (``<prefix>/joints``, ``<prefix>/sim/truth/joints``)
   → ``sensor_msgs/msg/JointState`` (position q, velocity dq, effort τ): ROS 2 CDR with a
   ``ros2msg`` schema, so Foxglove and ``ros2 bag`` read them. Names and frames that binary
-  samples do not carry come from ``<prefix>/meta`` (asked once per prefix; a joints key whose
+  samples do not carry come from ``<prefix>/meta`` (asked when the prefix is first seen and,
+  until it answers, every ``META_RETRY_S``; a joints key whose
   names are unknown is kept in its own encoding). What ROS has no field for (validity,
   covariance, P_C, currents) is in the stream's own encoding: ``--native`` keeps every stream
   so;
@@ -37,6 +38,7 @@ from typing import Any
 from . import codec
 
 WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
+META_RETRY_S = 5.0          # a prefix whose meta did not answer is asked again this often
 JOINT_STATE = "sensor_msgs/msg/JointState"
 _SEP = "=" * 80 + "\n"
 _HEADER_DEPS = (_SEP + "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
@@ -116,6 +118,8 @@ class StreamRecorder:
         self._schemas: dict[tuple[str, str], int] = {}
         self._channels: dict[tuple[str, str], _Channel] = {}     # (key, encoding) → channel
         self._meta: dict[str, dict | None] = {}                  # prefix → its meta reply
+        self._meta_asked: dict[str, float] = {}                  # prefix → last ask (monotonic)
+        self._meta_missing: set[str] = set()                     # prefixes asked, no reply yet
         self.samples = 0
         self.bytes = 0
         self.undecodable = 0
@@ -150,23 +154,35 @@ class StreamRecorder:
         return sid
 
     def _prefix_meta(self, key: str) -> dict | None:
+        """The ``meta`` reply of the key's prefix: asked when the prefix is first seen (three
+        tries of 2 s), and while it has not come, again every ``META_RETRY_S`` (one try) — a
+        loaded daemon may answer late; samples queue meanwhile. Stored once, when it comes."""
         prefix = "/".join(key.split("/")[:2])
-        if prefix not in self._meta:
-            meta = None
-            for _ in range(3):           # a loaded daemon may answer late (samples queue meanwhile)
-                try:
-                    for reply in self.session.get(f"{prefix}/meta", timeout=2.0):
-                        if reply.ok is not None:
-                            meta = codec.decode(reply.ok.encoding, reply.ok.payload.to_bytes())
-                            break
-                except Exception:
-                    meta = None
-                if meta is not None:
-                    break
-            self._meta[prefix] = meta
+        meta = self._meta.get(prefix)
+        if meta is not None:
+            return meta
+        first = prefix not in self._meta
+        now = time.monotonic()
+        if not first and now - self._meta_asked.get(prefix, -math.inf) < META_RETRY_S:
+            return None
+        self._meta_asked[prefix] = now
+        for _ in range(3 if first else 1):
+            try:
+                for reply in self.session.get(f"{prefix}/meta", timeout=2.0):
+                    if reply.ok is not None:
+                        meta = codec.decode(reply.ok.encoding, reply.ok.payload.to_bytes())
+                        break
+            except Exception:
+                meta = None
             if meta is not None:
-                self._w.add_metadata(f"{prefix}/meta", {"json": codec.encode_json(meta).decode()})
-        return self._meta[prefix]
+                break
+        self._meta[prefix] = meta
+        if meta is None:
+            self._meta_missing.add(prefix)
+        else:
+            self._meta_missing.discard(prefix)
+            self._w.add_metadata(f"{prefix}/meta", {"json": codec.encode_json(meta).decode()})
+        return meta
 
     def _ros_channel(self, key: str, encoding: str, kind: str, body: dict) -> _Channel | None:
         """The ROS 2 channel of a wrench / joints key, or None when it cannot be one."""
@@ -227,6 +243,8 @@ class StreamRecorder:
         if ch is None:
             self._prefix_meta(key)                # once per prefix: kept as metadata, names, frames
             ch = self._channels[(key, encoding)] = self._channel(key, encoding, body)
+        elif self._meta_missing:
+            self._prefix_meta(key)                # not answered yet: asked again now and then
         data = payload
         if ch.encode is not None:
             if body is None:

@@ -208,3 +208,50 @@ def test_run_record_mcap_replays_to_the_live_streams(tmp_path, mcast, zport, pro
             assert rj[j["t"]][f] == j[f], (f, j["t"])
     # the estimators ran on the replayed input over the whole recording
     assert len(replayed["wrench/fbg_rigid"]) > 0.8 * len(col.of("/wrench/fbg_rigid"))
+
+
+def test_record_asks_a_late_meta_again_until_it_answers(tmp_path, monkeypatch):
+    """A daemon too loaded to answer ``meta`` at first (a real queryable on a real Zenoh session
+    that stays silent for its first four queries): the recorder keeps asking every META_RETRY_S
+    while samples come, and the MCAP gets the reply as metadata once it comes — never twice."""
+    import zenoh
+
+    from conftest import zenoh_session
+    from gatewayd import codec, record
+    monkeypatch.setattr(record, "META_RETRY_S", 0.2)
+    port = free_port()
+    daemon = zenoh_session("peer", listen=[f"tcp/127.0.0.1:{port}"])
+    client = zenoh_session("peer", connect=[f"tcp/127.0.0.1:{port}"])
+    asked: list[float] = []
+
+    def on_query(query):
+        asked.append(time.monotonic())
+        if len(asked) > 4:
+            query.reply("late/arm/meta", codec.encode_json({"robot": "late"}),
+                        encoding=zenoh.Encoding("application/json"))
+
+    qbl = daemon.declare_queryable("late/arm/meta", on_query)
+    out = tmp_path / "late.mcap"
+    try:
+        time.sleep(0.3)                                           # the two peers connect
+        rec = record.StreamRecorder(client, str(out), ["late/arm/**"])
+        pub = daemon.declare_publisher("late/arm/health")
+        deadline, answered = time.monotonic() + 20, None
+        while time.monotonic() < deadline and (answered is None or time.monotonic() < answered + 1.0):
+            pub.put(codec.encode_json({"t": time.time(), "state": "ok"}),
+                    encoding=zenoh.Encoding("application/json"))
+            rec.drain(0.05)
+            if answered is None and len(asked) >= 5:
+                answered = time.monotonic()                       # then 1 s more of samples
+        rec.close()
+    finally:
+        qbl.undeclare()
+        client.close()
+        daemon.close()
+    # three tries when the prefix is first seen, then one every 0.2 s until the fifth answers;
+    # none after it
+    assert len(asked) == 5, f"asked {len(asked)} times"
+    assert asked[3] - asked[2] >= 0.19 and asked[4] - asked[3] >= 0.19
+    summary, msgs, meta = _messages(out)
+    assert json.loads(meta["late/arm/meta"]["json"]) == {"robot": "late"}
+    assert len(meta) == 1 and len(msgs) > 0
