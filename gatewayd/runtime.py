@@ -32,6 +32,21 @@ from .wiring import build_sources, located
 
 log = logging.getLogger("gatewayd.runtime")
 
+
+class _SlowStep:
+    """Logs a step of the shutdown that took longer than ``limit_s`` (``check(name)`` after each
+    step): systemd's stop timeout or a supervisor's SIGKILL then comes with the reason."""
+
+    def __init__(self, limit_s: float = 0.5):
+        self.limit_s = limit_s
+        self.t = time.monotonic()
+
+    def check(self, name: str) -> None:
+        now = time.monotonic()
+        if now - self.t > self.limit_s:
+            log.warning("stop: %s took %.1f s", name, now - self.t)
+        self.t = now
+
 BusFactory = Callable[[str, BusConfig], can.BusABC]
 
 
@@ -196,6 +211,7 @@ class Runtime:
 
     def stop(self) -> None:
         self._stop.set()
+        slow = _SlowStep()                     # a step of the shutdown that takes long is logged
         if self._sync_task is not None:
             try:
                 self._sync_task.stop()
@@ -208,12 +224,16 @@ class Runtime:
                 d.stop()
             except Exception as e:
                 log.warning("driver %s stop: %s", d.name, e)
+            slow.check(f"driver {d.name}")
         if self.receiver is not None:
             self.receiver.stop()
+            slow.check("receive loop")
         for b in self.buses.values():
             b.stop()
+            slow.check(f"bus {b.name}")
         for t in self._threads:
             t.join(timeout=1.0)
+            slow.check(f"thread {t.name}")
         if self.meta_server is not None:
             self.meta_server.close()
         for tok in self.tokens:
@@ -221,7 +241,9 @@ class Runtime:
                 tok.undeclare()
             except Exception:
                 pass
+        slow.check("meta and liveliness tokens")
         self.publisher.close()
+        slow.check("publisher")
 
     # -- receive-side hooks --------------------------------------------------------------------
     def _on_sync(self, msg: can.Message) -> None:

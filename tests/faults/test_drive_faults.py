@@ -157,3 +157,27 @@ def test_daemon_as_sync_producer_with_following_drives():
     finally:
         sim.stop()
         rt.stop()
+
+
+def test_a_slow_shutdown_step_is_named_in_the_log(caplog):
+    """Runtime.stop logs each shutdown step that takes over 0.5 s (a driver whose stop hangs in
+    a join here), so a supervisor's SIGKILL after its stop timeout comes with the reason."""
+    s = load_settings(CONFIG / "arm7.yaml")
+    s.estimators = []
+    channel = f"slowstop-{time.time_ns()}"
+    rt = Runtime(s, session=None, bus_factory=lambda name, cfg: can.Bus(interface="virtual", channel=channel))
+    rt.start()
+    d = rt.drivers[0]
+    real_stop = d.stop
+
+    def slow_stop():
+        time.sleep(0.7)
+        real_stop()
+
+    d.stop = slow_stop
+    with caplog.at_level("WARNING", logger="gatewayd"):
+        rt.stop()
+    slow = [r.getMessage() for r in caplog.records if r.getMessage().startswith("stop: ")]
+    named = [m for m in slow if m.startswith(f"stop: driver {d.name} took ")]
+    assert len(named) == 1, slow
+    assert float(named[0].split(" took ")[1].split()[0]) >= 0.7, named
