@@ -52,11 +52,12 @@ P_C ≥ ``threshold`` (and μ_C ≥ ``min_force``) and leaves when P_C < ``relea
 from __future__ import annotations
 
 import math
-import os
 from typing import NamedTuple
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from gatewayd.compiled import PURE_PYTHON
 
 from .base import ContactEstimate, GaussianWrench
 
@@ -103,7 +104,7 @@ try:                                  # the compiled projection (estimators/_mom
     from ._momentum import contact_projection as _contact_projection
 except ImportError:                   # not built: the Python code of p_contact_estimated
     _contact_projection = None
-if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+if PURE_PYTHON:
     _contact_projection = None
 _sqrt, _isfinite, _erfc = math.sqrt, math.isfinite, math.erfc
 

@@ -35,7 +35,6 @@ error, which is what a filter that averages over ≫ τ sees; None keeps τ = T�
 from __future__ import annotations
 
 import json
-import os
 
 from abc import abstractmethod
 from collections.abc import Mapping
@@ -45,6 +44,8 @@ import numpy as np
 import pinocchio as pin
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PositiveFloat
 from scipy.linalg.lapack import dposv as _dposv
+
+from gatewayd.compiled import PURE_PYTHON
 
 from .base import ON_ROBOT, ContactEstimate, Estimator, EstimatorOutput, GaussianWrench, SetupContext
 from .contact import ContactDetector, ContactParams, Projection, _new_projection
@@ -70,8 +71,8 @@ try:                                   # compiled terms and step helpers (estima
         speed_variance as _speed_variance, wrench_output as _wrench_output
 except ImportError:                    # not built: pinocchio and numpy (the reference code)
     _copy_pairs = _pin = _rigid_terms = _speed_variance = _wrench_output = None
-if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
-    _copy_pairs = _pin = _rigid_terms = _speed_variance = _wrench_output = None   # (as kalman.PURE_PYTHON)
+if PURE_PYTHON:
+    _copy_pairs = _pin = _rigid_terms = _speed_variance = _wrench_output = None
 
 
 def pinned(args: tuple) -> tuple:

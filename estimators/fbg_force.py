@@ -103,12 +103,12 @@ in ``extra`` are workspace views, valid until the next ``step``.
 from __future__ import annotations
 
 import math
-import os
 from typing import Any, ClassVar, Literal, Mapping, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from gatewayd.compiled import PURE_PYTHON
 from gatewayd.streams import StreamSpec
 
 from .base import ON_ROBOT, Estimator, EstimatorOutput, GaussianWrench, SetupContext
@@ -119,7 +119,7 @@ try:                                   # the compiled chain geometry (estimators
     from ._momentum import rigid_chain as _rigid_chain
 except ImportError:                    # not built: the numpy code
     _rigid_chain = None
-if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+if PURE_PYTHON:
     _rigid_chain = None
 
 __all__ = ["EI_DEFAULT", "TendonParams", "FbgForceParams", "RigidLinkParams", "CosseratParams",

@@ -53,18 +53,19 @@ b_* the bending strain per unit radius (state-dependent, cheap). σ_r from Table
 """
 from __future__ import annotations
 
-import os
 from typing import Any, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from gatewayd.compiled import PURE_PYTHON
 
 try:                                   # the compiled kernels (estimators/_momentum.c)
     from ._momentum import prefix_product3 as _prefix3
     from ._momentum import shape_integrate as _integrate3
 except ImportError:                    # not built: the numpy code
     _prefix3 = _integrate3 = None
-if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+if PURE_PYTHON:
     _prefix3 = _integrate3 = None
 _F64 = np.dtype(np.float64)
 

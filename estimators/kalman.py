@@ -41,7 +41,6 @@ for the SPEC §6 figures (step times on simulated arm7 data, closed form vs expm
 from __future__ import annotations
 
 import math
-import os
 from abc import abstractmethod
 from typing import Annotated, Any, ClassVar, Union
 
@@ -51,6 +50,8 @@ import scipy.linalg
 from pydantic import Field, PositiveFloat
 from scipy.linalg.lapack import dposv as _dposv
 
+from gatewayd.compiled import PURE_PYTHON
+
 from .dynamics import MomentumEstimator, MomentumParams, MomentumTerms, per_ext, pinned, spd_solve  # noqa: F401 (re-export)
 from .friction import NonNegPerJoint, PosPerJoint, per_joint
 
@@ -59,9 +60,9 @@ try:                                                   # the compiled kernels (e
 except ImportError:                                    # not built (no compiler): the numpy path only
     _momentum = None
 
-# GATEWAYD_PURE_PYTHON=1 forces the numpy path. DEFAULT_KERNEL is the module-level switch: the
-# kernel ("c" or "numpy") that estimators start with (``est.kernel`` changes one estimator).
-PURE_PYTHON = os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0")
+# GATEWAYD_PURE_PYTHON=1 forces the numpy path (gatewayd.compiled.PURE_PYTHON). DEFAULT_KERNEL
+# is the module-level switch: the kernel ("c" or "numpy") that estimators start with
+# (``est.kernel`` changes one estimator).
 DEFAULT_KERNEL = "numpy" if _momentum is None or PURE_PYTHON else "c"
 _kalman_advance = _momentum.kalman_advance if _momentum is not None else None
 _gmo_advance = _momentum.gmo_advance if _momentum is not None else None

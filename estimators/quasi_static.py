@@ -87,7 +87,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 from typing import Any, ClassVar, Literal, Mapping, Sequence
 
 import numpy as np
@@ -95,10 +94,12 @@ import pinocchio as pin
 import scipy.linalg
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from gatewayd.compiled import PURE_PYTHON
+
 from .base import ON_ROBOT, Estimator, EstimatorOutput, GaussianWrench, SetupContext
-from .dynamics import pinned
 from .contact import (ContactDetector, ContactParams, Projection, _new_projection, p_contact_estimated,
                       p_contact_known)
+from .dynamics import pinned
 from .model import frame_id, load_model
 from .soft_arm_actuation import PAPER_JOINTS, Actuation, ActuationParams
 
@@ -113,7 +114,7 @@ try:                                   # the compiled terms (estimators/_momentu
     from ._momentum import quasi_static_terms as _qs_terms
 except ImportError:                    # not built: the numpy path (the reference)
     _qs_terms = None
-if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+if PURE_PYTHON:
     _qs_terms = None
 
 PerJoint = list[float] | float

@@ -37,11 +37,13 @@ from typing import Any, Iterable
 import can
 import msgpack
 
+from .compiled import PURE_PYTHON
+
 try:                                     # the compiled drain (gatewayd/_canio.c)
     from . import _canio
 except ImportError:                      # no C compiler at install: the Python reference below
     _canio = None
-if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+if PURE_PYTHON:
     _canio = None                        # (the reference code everywhere, as the estimators)
 
 #: CiA 301 SYNC: the cycle clock that the core produces (``cycle.sync_producer``) and listens to

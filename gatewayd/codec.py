@@ -46,6 +46,8 @@ try:                   # compiled encoders of the cycle-rate streams (gatewayd/_
     from ._codec import contact_v1 as _contact_v1, joints_v1 as _joints_v1, wrench_v1 as _wrench_v1
 except ImportError:    # not built: the Python encoders below (the reference) do all the work
     _contact_v1 = _joints_v1 = _wrench_v1 = None
+# gatewayd.compiled.PURE_PYTHON, read here itself: codec.py must also load as a file of its own,
+# outside the package (a consumer's decoder; test_decoder_needs_no_numpy)
 if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
     _contact_v1 = _joints_v1 = _wrench_v1 = None
 

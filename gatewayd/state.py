@@ -9,18 +9,19 @@ source time is younger than its max age at the time of the cycle.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from .compiled import PURE_PYTHON
+
 try:                                     # the compiled group summary (gatewayd/_state.c)
     from ._state import summary as _summary
 except ImportError:                      # not built: SignalGroup.summary_reference
     _summary = None
-if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+if PURE_PYTHON:
     _summary = None
 
 _WEIGHTS = np.array([1 << i for i in range(64)], dtype=np.uint64)

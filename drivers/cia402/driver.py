@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import threading
 from typing import Any, Sequence
 
 import can
 import numpy as np
 
+from gatewayd.compiled import PURE_PYTHON
 from gatewayd.errors import LocatedError
 from gatewayd.resources import urdf_velocity_limits
 from gatewayd.state import is_fresh, sample_age
@@ -40,7 +40,7 @@ try:                                     # the compiled cycle update (drivers/ci
     from . import _update
 except ImportError:                      # not built: the reference below
     _update = None
-if os.environ.get("GATEWAYD_PURE_PYTHON", "").strip() not in ("", "0"):
+if PURE_PYTHON:
     _update = None
 
 log = logging.getLogger("gatewayd.cia402")

@@ -21,7 +21,7 @@ PACKAGES = {"gatewayd": ROOT / "gatewayd", "gatewayd.drivers": ROOT / "drivers",
 #: the supervision loops (reconnect backoff, fixed-rate ticker), and the state store's block types
 #: and validity rule
 PLUGIN_API = {"gatewayd.errors", "gatewayd.streams", "gatewayd.units", "gatewayd.canio", "gatewayd.rawio",
-              "gatewayd.resources", "gatewayd.supervision", "gatewayd.state"}
+              "gatewayd.resources", "gatewayd.supervision", "gatewayd.state", "gatewayd.compiled"}
 
 
 def _modules() -> dict[str, Path]:
