@@ -111,6 +111,9 @@ CONFIG = ROOT / "config" / "fbg_tendon.yaml"
 _SIM = FbgTendonSimParams()
 TENSION_STD = _SIM.tau_noise_Nm / _SIM.pulley_radius_m   # the simulated drives' tension noise (0.01 N)
 PAPER = {"rigid": (11.2, 6.9), "cosserat": (15.9, 8.3)}
+#: case B "before": what a robot ships with — Table I radii (their σ in Σ), nominal stiffness
+#: known to the robots' EI spread
+NOMINAL = {"tendons": {"tension_std_N": TENSION_STD}, "stiffness_rel_std": ROD_EI_SPREAD}
 
 
 def plant(seed: int, reps: int, **kw) -> FbgTendonPlant:
@@ -416,14 +419,13 @@ def before_pool(off: int, n_robots: int, t_range, table: TargetTable, names: dic
     and the robots' 3 % EI spread) on robots 1..N, 20 lateral loads each. Before calibration the
     error is mostly one draw per robot (its EI profile and radii), so a robot's own coverage
     scatters whatever Σ is; Σ's claim is about the population of robots: the pooled coverage."""
-    nominal = {"tendons": {"tension_std_N": TENSION_STD}, "stiffness_rel_std": ROD_EI_SPREAD}
     per: dict[str, list] = {"rigid": [], "cosserat": []}
     hits: dict[str, list] = {"rigid": [], "cosserat": []}
     t0 = time.monotonic()
     for ps in range(1, n_robots + 1):
         err = draw_radii_error_um(100 + ps + off)
-        ests = {"rigid": RigidLinkForceEstimator.default(**nominal),
-                "cosserat": CosseratForceEstimator.default(**nominal)}
+        ests = {"rigid": RigidLinkForceEstimator.default(**NOMINAL),
+                "cosserat": CosseratForceEstimator.default(**NOMINAL)}
         r = simulate(random_plant(SEED_R, ps, off, t_range, err, n_random=20), ests, EVERY_R)
         sel = np.linalg.norm(r["f"], axis=1) > 0
         for m in per:
@@ -462,8 +464,7 @@ def random_part(args, pseeds, off: int, n_random: int, t_range, table: TargetTab
         err = draw_radii_error_um(100 + ps + off)
         # before: what the robot ships with — Table I radii (σ in Σ), nominal stiffness known to
         # the robots' spread (stiffness_rel_std 3 %); then the paper's stiffness calibration alone
-        nominal = {"tendons": {"tension_std_N": TENSION_STD}, "stiffness_rel_std": ROD_EI_SPREAD}
-        B0 = run_random(test_plant(err), {"rigid": nominal, "cosserat": nominal})
+        B0 = run_random(test_plant(err), {"rigid": NOMINAL, "cosserat": NOMINAL})
         Bs = run_random(test_plant(err), calibrated_config(cal_plant(err)))
         cfgB1, p_free, rcal = self_calibrated(ps, off, t_range, err, n_cal)
         # what the self-calibration can know: r / (EI/ρ), i.e. the true radii × EI_nominal / EI_true

@@ -9,7 +9,7 @@ key, topic ``/<key>``, created at the key's first sample:
   → ``sensor_msgs/msg/JointState`` (position q, velocity dq, effort τ): ROS 2 CDR with a
   ``ros2msg`` schema, so Foxglove and ``ros2 bag`` read them. Names and frames that binary
   samples do not carry come from ``<prefix>/meta`` (asked when the prefix is first seen and,
-  until it answers, every ``META_RETRY_S``; a joints key whose
+  until it answers, again with a backoff from ``META_RETRY_S``; a joints key whose
   names are unknown is kept in its own encoding). What ROS has no field for (validity,
   covariance, P_C, currents) is in the stream's own encoding: ``--native`` keeps every stream
   so;
@@ -36,10 +36,13 @@ import time
 from typing import Any
 
 from . import codec
+from .supervision import Backoff
 
 WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
-META_RETRY_S = 5.0          # a prefix whose meta did not answer is asked again this often
 JOINT_STATE = "sensor_msgs/msg/JointState"
+#: a prefix whose meta did not answer is asked again after this, then after twice as long each
+#: time up to META_RETRY_MAX_S (each unanswered ask holds the writer for its 2 s timeout)
+META_RETRY_S, META_RETRY_MAX_S = 5.0, 60.0
 _SEP = "=" * 80 + "\n"
 _HEADER_DEPS = (_SEP + "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
                 + _SEP + "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n")
@@ -118,7 +121,7 @@ class StreamRecorder:
         self._schemas: dict[tuple[str, str], int] = {}
         self._channels: dict[tuple[str, str], _Channel] = {}     # (key, encoding) → channel
         self._meta: dict[str, dict | None] = {}                  # prefix → its meta reply
-        self._meta_asked: dict[str, float] = {}                  # prefix → last ask (monotonic)
+        self._meta_retry: dict[str, tuple[float, Backoff]] = {}  # prefix → (next ask, backoff)
         self._meta_missing: set[str] = set()                     # prefixes asked, no reply yet
         self.samples = 0
         self.bytes = 0
@@ -155,17 +158,17 @@ class StreamRecorder:
 
     def _prefix_meta(self, key: str) -> dict | None:
         """The ``meta`` reply of the key's prefix: asked when the prefix is first seen (three
-        tries of 2 s), and while it has not come, again every ``META_RETRY_S`` (one try) — a
-        loaded daemon may answer late; samples queue meanwhile. Stored once, when it comes."""
+        tries of 2 s), and while it has not come, again after ``META_RETRY_S``, doubling up to
+        ``META_RETRY_MAX_S`` (one try each) — a loaded daemon may answer late; samples queue
+        meanwhile. Stored once, when it comes."""
         prefix = "/".join(key.split("/")[:2])
         meta = self._meta.get(prefix)
         if meta is not None:
             return meta
         first = prefix not in self._meta
         now = time.monotonic()
-        if not first and now - self._meta_asked.get(prefix, -math.inf) < META_RETRY_S:
+        if not first and now < self._meta_retry[prefix][0]:
             return None
-        self._meta_asked[prefix] = now
         for _ in range(3 if first else 1):
             try:
                 for reply in self.session.get(f"{prefix}/meta", timeout=2.0):
@@ -179,8 +182,11 @@ class StreamRecorder:
         self._meta[prefix] = meta
         if meta is None:
             self._meta_missing.add(prefix)
+            backoff = self._meta_retry[prefix][1] if not first else Backoff(META_RETRY_S, META_RETRY_MAX_S)
+            self._meta_retry[prefix] = (time.monotonic() + backoff.failed(), backoff)
         else:
             self._meta_missing.discard(prefix)
+            self._meta_retry.pop(prefix, None)
             self._w.add_metadata(f"{prefix}/meta", {"json": codec.encode_json(meta).decode()})
         return meta
 

@@ -47,6 +47,7 @@ class _SlowStep:
             log.warning("stop: %s took %.1f s", name, now - self.t)
         self.t = now
 
+
 BusFactory = Callable[[str, BusConfig], can.BusABC]
 
 

@@ -212,8 +212,9 @@ def test_run_record_mcap_replays_to_the_live_streams(tmp_path, mcast, zport, pro
 
 def test_record_asks_a_late_meta_again_until_it_answers(tmp_path, monkeypatch):
     """A daemon too loaded to answer ``meta`` at first (a real queryable on a real Zenoh session
-    that stays silent for its first four queries): the recorder keeps asking every META_RETRY_S
-    while samples come, and the MCAP gets the reply as metadata once it comes — never twice."""
+    that stays silent for its first four queries): the recorder keeps asking while samples come,
+    after META_RETRY_S and then twice as long each time, and the MCAP gets the reply as metadata
+    once it comes — never twice."""
     import zenoh
 
     from conftest import zenoh_session
@@ -248,10 +249,11 @@ def test_record_asks_a_late_meta_again_until_it_answers(tmp_path, monkeypatch):
         qbl.undeclare()
         client.close()
         daemon.close()
-    # three tries when the prefix is first seen, then one every 0.2 s until the fifth answers;
-    # none after it
+    # three tries when the prefix is first seen, then one after 0.2 s and one after 0.4 s (the
+    # backoff) until the fifth answers; none after it
     assert len(asked) == 5, f"asked {len(asked)} times"
     assert asked[3] - asked[2] >= 0.19 and asked[4] - asked[3] >= 0.19
+    assert asked[4] - asked[3] >= 0.39, asked
     summary, msgs, meta = _messages(out)
     assert json.loads(meta["late/arm/meta"]["json"]) == {"robot": "late"}
     assert len(meta) == 1 and len(msgs) > 0
