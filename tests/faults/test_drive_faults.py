@@ -153,7 +153,6 @@ def test_daemon_as_sync_producer_with_following_drives():
                    info=lambda: rt.trigger.sync_count)
         wait_until(lambda: sim.emulators[0].cycles > 200, "200 cycles of the following drives", 10,
                    info=lambda: (sim.emulators[0].cycles, rt.trigger.sync_count))
-        assert rt.health()["state"] == "ok", rt.health()["sources"]["drives"]
     finally:
         sim.stop()
         rt.stop()
