@@ -470,9 +470,16 @@ def breakdown_masks(data: dict, beta: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def breakdown_sums(data: dict, res: dict, beta: np.ndarray) -> dict[str, np.ndarray]:
-    """Per class: [samples, Σ‖e_F‖², Σ‖e_T‖²] of one run (summed over runs by the caller)."""
+    """Per class: [samples, Σ‖e_F‖², Σ‖e_T‖², Σ NEES] of one run (summed over runs by the caller).
+
+    The class NEES (of the reported κ·Σ) says whether the covariance follows what the moving
+    joints can observe: with joint 2, 4 or 6 still a wrench direction is seen by no moving joint,
+    and a covariance that knows it stays ≈ 6 there as well as where all three move."""
     e = res["W"] - data["f_true"]
-    return {k: np.array([m.sum(), np.sum(e[m, :3] ** 2), np.sum(e[m, 3:] ** 2)])
+    keep = _keep(data)
+    ne = np.zeros(e.shape[0])
+    ne[keep] = nees(data, res)
+    return {k: np.array([m.sum(), np.sum(e[m, :3] ** 2), np.sum(e[m, 3:] ** 2), np.sum(ne[m])])
             for k, m in breakdown_masks(data, beta).items()}
 
 
@@ -787,7 +794,7 @@ def main(argv: list[str] | None = None) -> int:
     beta = np.asarray(base["beta"], float)
     for name, (kind, _) in ESTIMATORS.items():
         results = []
-        parts[name] = {k: np.zeros(3) for k in BREAKDOWN}
+        parts[name] = {k: np.zeros(4) for k in BREAKDOWN}
         for d in eval_runs:
             est = make_estimator(name, kind, tuned[name], setup)
             res = run_estimator(est, d, timing=(name == "kf"))
@@ -865,20 +872,21 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r[0]:34s} {r[1]:>16s} {r[2]:>16s} {r[3]:>16s}")
     print()
     print("where the errors are (held-out; classes overlap): share of time, RMS per class, kf's improvement "
-          "over gmo,\nand each class's share of the summed squared torque error")
+          "over gmo,\neach class's share of the summed squared torque error, and the mean NEES of κ·Σ in the class (6: "
+          "consistent there)")
     hdr = (f"{'class':26s} {'time':>5s} | {'kf F':>6s} {'gmo F':>6s} {'kf T':>6s} {'gmo T':>6s} | "
-           f"{'F imp':>6s} {'T imp':>6s} | {'kf ΣeT²':>7s} {'gmo ΣeT²':>8s}")
+           f"{'F imp':>6s} {'T imp':>6s} | {'kf ΣeT²':>7s} {'gmo ΣeT²':>8s} | {'kf NEES':>7s} {'gmo NEES':>8s}")
     print(hdr)
     print("-" * len(hdr))
     for k in BREAKDOWN:
-        (n, kF, kT), (_, gF, gT) = parts["kf"][k], parts["gmo"][k]
+        (n, kF, kT, kN), (_, gF, gT, gN) = parts["kf"][k], parts["gmo"][k]
         if n == 0:
             print(f"{k:26s} {0:5.2f} | (no samples)")
             continue
         print(f"{k:26s} {n / n_all:5.2f} | {math.sqrt(kF / n):6.3f} {math.sqrt(gF / n):6.3f} "
               f"{math.sqrt(kT / n):6.3f} {math.sqrt(gT / n):6.3f} | {1 - math.sqrt(kF / gF):6.0%} "
               f"{1 - math.sqrt(kT / gT):6.0%} | {kT / (kf['rms_T'] ** 2 * n_all):7.0%} "
-              f"{gT / (gmo['rms_T'] ** 2 * n_all):8.0%}")
+              f"{gT / (gmo['rms_T'] ** 2 * n_all):8.0%} | {kN / n:7.3g} {gN / n:8.3g}")
     print()
     print("the paper's protocol (Wahrburg et al. Sec. III-C: the arm moving, free ~3 s, then one contact along one "
           "base axis;\nRMS error of that component, and of all three force / torque components), held-out runs, "
@@ -972,7 +980,8 @@ def main(argv: list[str] | None = None) -> int:
         details = {n: {k: v for k, v in m.items()} for n, m in metrics.items()}
         for n in ("kf", "gmo", "gmo_weighted"):
             details[n]["breakdown"] = {k: {"samples": int(v[0]), "rms_F": math.sqrt(v[1] / v[0]) if v[0] else None,
-                                           "rms_T": math.sqrt(v[2] / v[0]) if v[0] else None}
+                                           "rms_T": math.sqrt(v[2] / v[0]) if v[0] else None,
+                                           "nees": v[3] / v[0] if v[0] else None}
                                        for k, v in parts[n].items()}
         Path(args.json).write_text(json.dumps({
             "summary": summary, "flags": FLAGS, "metrics": details, "plan": plan, "sim": SIM_KW, "trajectory": TRAJ_KW,

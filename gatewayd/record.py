@@ -9,8 +9,8 @@ key, topic ``/<key>``, created at the key's first sample:
   → ``sensor_msgs/msg/JointState`` (position q, velocity dq, effort τ): ROS 2 CDR with a
   ``ros2msg`` schema, so Foxglove and ``ros2 bag`` read them. Names and frames that binary
   samples do not carry come from ``<prefix>/meta`` (asked when the prefix is first seen and,
-  until it answers, again with a backoff from ``META_RETRY_S``; a joints key whose
-  names are unknown is kept in its own encoding). What ROS has no field for (validity,
+  until it answers, again with a backoff from ``META_RETRY_S``, and once more when the recording
+  ends; a joints key whose names are unknown is kept in its own encoding). What ROS has no field for (validity,
   covariance, P_C, currents) is in the stream's own encoding: ``--native`` keeps every stream
   so;
 * every other stream in the daemon's own encoding: JSON samples as MCAP ``json`` with a
@@ -41,8 +41,10 @@ from .supervision import Backoff
 WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
 JOINT_STATE = "sensor_msgs/msg/JointState"
 #: a prefix whose meta did not answer is asked again after this, then after twice as long each
-#: time up to META_RETRY_MAX_S (each unanswered ask holds the writer for its 2 s timeout)
-META_RETRY_S, META_RETRY_MAX_S = 5.0, 60.0
+#: time up to META_RETRY_MAX_S (an ask no queryable matches returns at once; one that a daemon
+#: leaves unanswered holds the writer for META_TIMEOUT_S, the samples queue meanwhile)
+META_RETRY_S, META_RETRY_MAX_S = 0.5, 60.0
+META_TIMEOUT_S = 2.0
 _SEP = "=" * 80 + "\n"
 _HEADER_DEPS = (_SEP + "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
                 + _SEP + "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n")
@@ -157,38 +159,42 @@ class StreamRecorder:
         return sid
 
     def _prefix_meta(self, key: str) -> dict | None:
-        """The ``meta`` reply of the key's prefix: asked when the prefix is first seen (three
-        tries of 2 s), and while it has not come, again after ``META_RETRY_S``, doubling up to
-        ``META_RETRY_MAX_S`` (one try each) — a loaded daemon may answer late; samples queue
-        meanwhile. Stored once, when it comes."""
+        """The ``meta`` reply of the key's prefix: asked when the prefix is first seen, and
+        while it has not come, again after ``META_RETRY_S``, doubling up to ``META_RETRY_MAX_S``
+        (one ask of ``META_TIMEOUT_S`` each) — a daemon whose queryable is not routed yet, or a
+        loaded one, may answer late; samples queue meanwhile. Stored once, when it comes."""
         prefix = "/".join(key.split("/")[:2])
         meta = self._meta.get(prefix)
         if meta is not None:
             return meta
         first = prefix not in self._meta
-        now = time.monotonic()
-        if not first and now < self._meta_retry[prefix][0]:
+        if not first and time.monotonic() < self._meta_retry[prefix][0]:
             return None
-        for _ in range(3 if first else 1):
-            try:
-                for reply in self.session.get(f"{prefix}/meta", timeout=2.0):
-                    if reply.ok is not None:
-                        meta = codec.decode(reply.ok.encoding, reply.ok.payload.to_bytes())
-                        break
-            except Exception:
-                meta = None
-            if meta is not None:
-                break
+        meta = self._ask_meta(prefix)
         self._meta[prefix] = meta
         if meta is None:
             self._meta_missing.add(prefix)
-            backoff = self._meta_retry[prefix][1] if not first else Backoff(META_RETRY_S, META_RETRY_MAX_S)
+            backoff = self._meta_retry[prefix][1] if not first else Backoff(META_RETRY_S, max(META_RETRY_S, META_RETRY_MAX_S))
             self._meta_retry[prefix] = (time.monotonic() + backoff.failed(), backoff)
         else:
-            self._meta_missing.discard(prefix)
-            self._meta_retry.pop(prefix, None)
-            self._w.add_metadata(f"{prefix}/meta", {"json": codec.encode_json(meta).decode()})
+            self._store_meta(prefix, meta)
         return meta
+
+    def _store_meta(self, prefix: str, meta: dict) -> None:
+        self._meta[prefix] = meta
+        self._meta_missing.discard(prefix)
+        self._meta_retry.pop(prefix, None)
+        self._w.add_metadata(f"{prefix}/meta", {"json": codec.encode_json(meta).decode()})
+
+    def _ask_meta(self, prefix: str) -> dict | None:
+        """One ``<prefix>/meta`` query: the first reply that decodes, or None."""
+        try:
+            for reply in self.session.get(f"{prefix}/meta", timeout=META_TIMEOUT_S):
+                if reply.ok is not None:
+                    return codec.decode(reply.ok.encoding, reply.ok.payload.to_bytes())
+        except Exception:
+            pass
+        return None
 
     def _ros_channel(self, key: str, encoding: str, kind: str, body: dict) -> _Channel | None:
         """The ROS 2 channel of a wrench / joints key, or None when it cannot be one."""
@@ -289,6 +295,10 @@ class StreamRecorder:
                 pass
         self._subs = []
         self.drain(0)
+        for prefix in sorted(self._meta_missing):    # a short recording's last chance at meta
+            meta = self._ask_meta(prefix)
+            if meta is not None:
+                self._store_meta(prefix, meta)
         self._w.finish()
         self._fh.close()
 

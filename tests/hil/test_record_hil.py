@@ -210,16 +210,13 @@ def test_run_record_mcap_replays_to_the_live_streams(tmp_path, mcast, zport, pro
     assert len(replayed["wrench/fbg_rigid"]) > 0.8 * len(col.of("/wrench/fbg_rigid"))
 
 
-def test_record_asks_a_late_meta_again_until_it_answers(tmp_path, monkeypatch):
-    """A daemon too loaded to answer ``meta`` at first (a real queryable on a real Zenoh session
-    that stays silent for its first four queries): the recorder keeps asking while samples come,
-    after META_RETRY_S and then twice as long each time, and the MCAP gets the reply as metadata
-    once it comes — never twice."""
+def _late_meta_daemon(silent: int):
+    """Two real Zenoh peers: a "daemon" whose ``late/arm/meta`` queryable drops its first
+    ``silent`` queries unanswered, and a client."""
     import zenoh
 
     from conftest import zenoh_session
-    from gatewayd import codec, record
-    monkeypatch.setattr(record, "META_RETRY_S", 0.2)
+    from gatewayd import codec
     port = free_port()
     daemon = zenoh_session("peer", listen=[f"tcp/127.0.0.1:{port}"])
     client = zenoh_session("peer", connect=[f"tcp/127.0.0.1:{port}"])
@@ -227,33 +224,78 @@ def test_record_asks_a_late_meta_again_until_it_answers(tmp_path, monkeypatch):
 
     def on_query(query):
         asked.append(time.monotonic())
-        if len(asked) > 4:
+        if len(asked) > silent:
             query.reply("late/arm/meta", codec.encode_json({"robot": "late"}),
                         encoding=zenoh.Encoding("application/json"))
 
     qbl = daemon.declare_queryable("late/arm/meta", on_query)
+    time.sleep(0.3)                                               # the two peers connect
+    return daemon, client, qbl, asked
+
+
+def _health(pub):
+    import zenoh
+
+    from gatewayd import codec
+    pub.put(codec.encode_json({"t": time.time(), "state": "ok"}), encoding=zenoh.Encoding("application/json"))
+
+
+def test_record_asks_a_late_meta_again_until_it_answers(tmp_path, monkeypatch):
+    """A daemon that does not answer ``meta`` at first (a real queryable on a real Zenoh session
+    that drops its first two queries): the recorder keeps asking while samples come, after
+    META_RETRY_S and then twice as long each time, and the MCAP gets the reply as metadata once
+    it comes — never twice."""
+    from gatewayd import record
+    monkeypatch.setattr(record, "META_RETRY_S", 0.2)
+    monkeypatch.setattr(record, "META_TIMEOUT_S", 0.5)
+    daemon, client, qbl, asked = _late_meta_daemon(silent=2)
     out = tmp_path / "late.mcap"
     try:
-        time.sleep(0.3)                                           # the two peers connect
         rec = record.StreamRecorder(client, str(out), ["late/arm/**"])
         pub = daemon.declare_publisher("late/arm/health")
         deadline, answered = time.monotonic() + 20, None
         while time.monotonic() < deadline and (answered is None or time.monotonic() < answered + 1.0):
-            pub.put(codec.encode_json({"t": time.time(), "state": "ok"}),
-                    encoding=zenoh.Encoding("application/json"))
+            _health(pub)
             rec.drain(0.05)
-            if answered is None and len(asked) >= 5:
+            if answered is None and len(asked) >= 3:
                 answered = time.monotonic()                       # then 1 s more of samples
         rec.close()
     finally:
         qbl.undeclare()
         client.close()
         daemon.close()
-    # three tries when the prefix is first seen, then one after 0.2 s and one after 0.4 s (the
-    # backoff) until the fifth answers; none after it
-    assert len(asked) == 5, f"asked {len(asked)} times"
-    assert asked[3] - asked[2] >= 0.19 and asked[4] - asked[3] >= 0.19
-    assert asked[4] - asked[3] >= 0.39, asked
+    # one ask when the prefix is first seen, then one 0.2 s and one 0.4 s after the previous
+    # ask ended (the backoff; a query dropped unanswered ends the ask at once), the third
+    # answers; none after it, none at close
+    assert len(asked) == 3, f"asked {len(asked)} times"
+    assert asked[1] - asked[0] >= 0.19 and asked[2] - asked[1] >= 0.39, asked
+    summary, msgs, meta = _messages(out)
+    assert json.loads(meta["late/arm/meta"]["json"]) == {"robot": "late"}
+    assert len(meta) == 1 and len(msgs) > 0
+
+
+def test_record_asks_a_missing_meta_once_more_when_it_ends(tmp_path, monkeypatch):
+    """A recording that ends before the next ask is due (a short one, or a daemon that was slow
+    at first) still asks for ``meta`` once more before it finalises the file."""
+    from gatewayd import record
+    monkeypatch.setattr(record, "META_RETRY_S", 600.0)
+    monkeypatch.setattr(record, "META_TIMEOUT_S", 0.5)
+    daemon, client, qbl, asked = _late_meta_daemon(silent=1)
+    out = tmp_path / "short.mcap"
+    try:
+        rec = record.StreamRecorder(client, str(out), ["late/arm/**"])
+        pub = daemon.declare_publisher("late/arm/health")
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and (not asked or time.monotonic() < asked[0] + 1.0):
+            _health(pub)
+            rec.drain(0.05)
+        assert len(asked) == 1                                    # the first ask, unanswered
+        rec.close()
+    finally:
+        qbl.undeclare()
+        client.close()
+        daemon.close()
+    assert len(asked) == 2
     summary, msgs, meta = _messages(out)
     assert json.loads(meta["late/arm/meta"]["json"]) == {"robot": "late"}
     assert len(meta) == 1 and len(msgs) > 0

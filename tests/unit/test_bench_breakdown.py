@@ -46,9 +46,14 @@ def test_sums_are_per_class_squared_errors():
     W = d["f_true"].copy()
     W[:, 1] += 2.0                                   # 2 N force error everywhere
     W[:, 3] += 0.1                                   # 0.1 N m torque error everywhere
-    s = B.breakdown_sums(d, {"W": W}, np.full(7, 0.01))
-    for k, (n, sF, sT) in s.items():
+    C = np.broadcast_to(np.eye(6), (W.shape[0], 6, 6)).copy()
+    C[d["dq"][:, 3] == 0.0] *= 4.0                   # σ twice as large while joint 4 is still
+    s = B.breakdown_sums(d, {"W": W, "C": C}, np.full(7, 0.01))
+    for k, (n, sF, sT, sN) in s.items():
         assert sF == pytest.approx(4.0 * n) and sT == pytest.approx(0.01 * n)
+    # class NEES: e = (0, 2, 0, 0.1, 0, 0) gives 4.01 with Σ = I, a quarter of it with Σ = 4 I
+    assert s["joint4 still"][3] / s["joint4 still"][0] == pytest.approx(4.01 / 4.0)
+    assert s["joints 2, 4, 6 moving"][3] / s["joints 2, 4, 6 moving"][0] == pytest.approx(4.01)
     assert s["free, settled"][0] + s["contact, settled"][0] + s[B.BREAKDOWN[2]][0] == np.sum(d["t"] > B.WARMUP_S)
 
 
