@@ -210,13 +210,14 @@ def test_run_record_mcap_replays_to_the_live_streams(tmp_path, mcast, zport, pro
     assert len(replayed["wrench/fbg_rigid"]) > 0.8 * len(col.of("/wrench/fbg_rigid"))
 
 
-def _late_meta_daemon(silent: int):
-    """Two real Zenoh peers: a "daemon" whose ``late/arm/meta`` queryable drops its first
-    ``silent`` queries unanswered, and a client."""
+def _record_late_meta(tmp_path, silent: int, done):
+    """Record ``late/arm/**`` from a "daemon" (a real Zenoh peer) whose ``late/arm/meta``
+    queryable drops its first ``silent`` queries unanswered, publishing health samples until
+    ``done(asked)``; returns (the query times, how many came before close, the MCAP's contents)."""
     import zenoh
 
     from conftest import zenoh_session
-    from gatewayd import codec
+    from gatewayd import codec, record
     port = free_port()
     daemon = zenoh_session("peer", listen=[f"tcp/127.0.0.1:{port}"])
     client = zenoh_session("peer", connect=[f"tcp/127.0.0.1:{port}"])
@@ -229,15 +230,23 @@ def _late_meta_daemon(silent: int):
                         encoding=zenoh.Encoding("application/json"))
 
     qbl = daemon.declare_queryable("late/arm/meta", on_query)
-    time.sleep(0.3)                                               # the two peers connect
-    return daemon, client, qbl, asked
-
-
-def _health(pub):
-    import zenoh
-
-    from gatewayd import codec
-    pub.put(codec.encode_json({"t": time.time(), "state": "ok"}), encoding=zenoh.Encoding("application/json"))
+    out = tmp_path / "late.mcap"
+    try:
+        time.sleep(0.3)                                           # the two peers connect
+        rec = record.StreamRecorder(client, str(out), ["late/arm/**"])
+        pub = daemon.declare_publisher("late/arm/health")
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not done(asked):
+            pub.put(codec.encode_json({"t": time.time(), "state": "ok"}),
+                    encoding=zenoh.Encoding("application/json"))
+            rec.drain(0.05)
+        before_close = len(asked)
+        rec.close()
+    finally:
+        qbl.undeclare()
+        client.close()
+        daemon.close()
+    return asked, before_close, _messages(out)
 
 
 def test_record_asks_a_late_meta_again_until_it_answers(tmp_path, monkeypatch):
@@ -247,29 +256,13 @@ def test_record_asks_a_late_meta_again_until_it_answers(tmp_path, monkeypatch):
     it comes — never twice."""
     from gatewayd import record
     monkeypatch.setattr(record, "META_RETRY_S", 0.2)
-    monkeypatch.setattr(record, "META_TIMEOUT_S", 0.5)
-    daemon, client, qbl, asked = _late_meta_daemon(silent=2)
-    out = tmp_path / "late.mcap"
-    try:
-        rec = record.StreamRecorder(client, str(out), ["late/arm/**"])
-        pub = daemon.declare_publisher("late/arm/health")
-        deadline, answered = time.monotonic() + 20, None
-        while time.monotonic() < deadline and (answered is None or time.monotonic() < answered + 1.0):
-            _health(pub)
-            rec.drain(0.05)
-            if answered is None and len(asked) >= 3:
-                answered = time.monotonic()                       # then 1 s more of samples
-        rec.close()
-    finally:
-        qbl.undeclare()
-        client.close()
-        daemon.close()
+    asked, _, (summary, msgs, meta) = _record_late_meta(
+        tmp_path, 2, lambda a: len(a) >= 3 and time.monotonic() > a[2] + 1.0)   # then 1 s more
     # one ask when the prefix is first seen, then one 0.2 s and one 0.4 s after the previous
     # ask ended (the backoff; a query dropped unanswered ends the ask at once), the third
     # answers; none after it, none at close
     assert len(asked) == 3, f"asked {len(asked)} times"
     assert asked[1] - asked[0] >= 0.19 and asked[2] - asked[1] >= 0.39, asked
-    summary, msgs, meta = _messages(out)
     assert json.loads(meta["late/arm/meta"]["json"]) == {"robot": "late"}
     assert len(meta) == 1 and len(msgs) > 0
 
@@ -279,23 +272,8 @@ def test_record_asks_a_missing_meta_once_more_when_it_ends(tmp_path, monkeypatch
     at first) still asks for ``meta`` once more before it finalises the file."""
     from gatewayd import record
     monkeypatch.setattr(record, "META_RETRY_S", 600.0)
-    monkeypatch.setattr(record, "META_TIMEOUT_S", 0.5)
-    daemon, client, qbl, asked = _late_meta_daemon(silent=1)
-    out = tmp_path / "short.mcap"
-    try:
-        rec = record.StreamRecorder(client, str(out), ["late/arm/**"])
-        pub = daemon.declare_publisher("late/arm/health")
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and (not asked or time.monotonic() < asked[0] + 1.0):
-            _health(pub)
-            rec.drain(0.05)
-        assert len(asked) == 1                                    # the first ask, unanswered
-        rec.close()
-    finally:
-        qbl.undeclare()
-        client.close()
-        daemon.close()
-    assert len(asked) == 2
-    summary, msgs, meta = _messages(out)
+    asked, before_close, (summary, msgs, meta) = _record_late_meta(
+        tmp_path, 1, lambda a: bool(a) and time.monotonic() > a[0] + 1.0)
+    assert before_close == 1 and len(asked) == 2                  # the first ask, then the one at close
     assert json.loads(meta["late/arm/meta"]["json"]) == {"robot": "late"}
     assert len(meta) == 1 and len(msgs) > 0
