@@ -541,9 +541,8 @@ def tune_kalman(base: dict, runs: list[dict], setup: SetupContext, quick: bool, 
     """Q_f = [a, a, a, b, b, b] and the wrench model. Random walk (eq. 6): a decade grid over a
     (b = 1), then a half-decade pattern search over (log a, log b). Gauss–Markov wrench: a
     pattern search over (log a, log b, log τ_f) from the random walk's (a, b)·√10 and τ_f = 0.32 s.
-    The one with the lower J is kept and refined by a quarter-decade pattern search; J gets a
-    penalty where the median held force step is below HELD_MIN (the Gauss–Markov model's
-    shrinkage)."""
+    The one with the lower J is kept; J gets a penalty where the median held force step is below
+    HELD_MIN (the Gauss–Markov model's shrinkage)."""
     cache: dict[tuple, dict] = {}
 
     def J(x: list[float]) -> float:
@@ -568,16 +567,10 @@ def tune_kalman(base: dict, runs: list[dict], setup: SetupContext, quick: bool, 
     x = pattern_search(J, [la, 0.0], [(-1.0, 7.0), (-5.0, 4.0)], step=0.5, max_evals=10 if quick else 24)
     y = pattern_search(J, [x[0] + 0.5, x[1] + 0.5, -0.5], [(-1.0, 7.0), (-5.0, 4.0), (-2.0, 0.5)],
                        step=0.5, max_evals=12 if quick else 30)
-    # then quarter-decade steps from the better model's optimum (J is flat there: half a decade
-    # in the torque level moves it by ~1 %, so the half-decade grid alone stops short)
     if J(y) < J(x):
-        bounds = [(-1.0, 7.0), (-5.0, 4.0), (-2.0, 0.5)]
-        y = pattern_search(J, y, bounds, step=0.25, max_evals=8 if quick else 16)
-        edge(y, bounds, ("Q_f force", "Q_f torque", "τ_f"), "kf")
+        edge(y, [(-1.0, 7.0), (-5.0, 4.0), (-2.0, 0.5)], ("Q_f force", "Q_f torque", "τ_f"), "kf")
         return ([10.0 ** y[0]] * 3 + [10.0 ** y[1]] * 3, 10.0 ** y[2]), cache
-    bounds = [(-1.0, 7.0), (-5.0, 4.0)]
-    x = pattern_search(J, x, bounds, step=0.25, max_evals=8 if quick else 16)
-    edge(x, bounds, ("Q_f force", "Q_f torque"), "kf")
+    edge(x, [(-1.0, 7.0), (-5.0, 4.0)], ("Q_f force", "Q_f torque"), "kf")
     return ([10.0 ** x[0]] * 3 + [10.0 ** x[1]] * 3, None), cache
 
 
