@@ -94,12 +94,12 @@ class JointBiasKalman(KalmanWrenchEstimator):
     model (16), measurement covariance (13) and the closed-form [p; f] discretization (11), and
     embeds them in the 2N + n state."""
 
-    def __init__(self, *args, sigma_b: float, tau_b: float, standstill: bool = False, **kw):
+    def __init__(self, *args, sigma_b: float | np.ndarray, tau_b: float, standstill: bool = False, **kw):
         super().__init__(*args, **kw)
         N, n = self.N, self.n_ext
         D2 = 2 * N + n
         self.standstill = standstill
-        self.sb2 = np.full(N, float(sigma_b) ** 2)
+        self.sb2 = np.broadcast_to(np.asarray(sigma_b, float), (N,)) ** 2
         self.ab = 1.0 / float(tau_b)
         self.Qc_b = 2.0 * self.ab * self.sb2                    # stationary variance Q_c,b/(2 a_b) = σ_b²
         self.x2, self.P2 = np.zeros(D2), np.zeros((D2, D2))
@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     def kf(d):
         return B.run_estimator(B.make_estimator("kf", "kalman", kfp, setup), d)
 
-    def biased(sigma_b: float, tau_b: float):
+    def biased(sigma_b, tau_b: float):
         params = KalmanParams.model_validate(kfp)
         return lambda d: B.run_estimator(_bias_estimator(params, setup, sigma_b, tau_b, args.standstill), d)
 
@@ -240,7 +240,11 @@ def main(argv: list[str] | None = None) -> int:
     _, sb, tb = best
     log(f"bias states tuned: σ_b {sb:g} N·m, τ_b {tb:g} s")
 
-    filters = (("kf", kf), ("kf + bias", biased(sb, tb)))
+    filters = [("kf", kf), ("tuned", biased(sb, tb))]
+    if args.standstill:             # σ_b of joint j = its calibrated standstill σ (the stiction's spread)
+        sigma_still = np.sqrt(np.asarray(base["Q_p_standstill"], float))
+        filters.append(("σ_still", biased(sigma_still, 1.0)))
+        log("σ_still (calibration): " + np.array2string(sigma_still, precision=3) + " N·m")
     # κ of each filter on the main bench's κ runs (mean NEES of its own Σ over 6), so that the
     # class NEES below compare covariances scaled alike
     seeds, dur = plan["kappa"]
@@ -262,21 +266,24 @@ def main(argv: list[str] | None = None) -> int:
             ne.append(B.nees(d, res))
             for k, v in B.breakdown_sums(d, res, beta).items():
                 parts[k] += v
-        out[label] = (B.rms_from_sums(sums), parts, float(np.concatenate(ne).mean()))
+        m = B.rms_from_sums(sums)
+        n_all = sum(s["n"] for s in sums)
+        out[label] = [(1.0, m["rms_F"], m["rms_T"], float(np.concatenate(ne).mean()))] + [
+            (v[0] / n_all, math.sqrt(v[1] / v[0]), math.sqrt(v[2] / v[0]), v[3] / v[0]) if v[0] else None
+            for v in parts.values()]
     print()
-    print(f"held-out mixed scenarios ({len(ev)} × {dur:g} s): RMS force / torque error and the mean NEES of "
-          "κ·Σ, per class")
-    print(f"{'class':26s} {'time':>5s} | {'kf F':>6s} {'+bias F':>7s} {'kf T':>6s} {'+bias T':>7s} | "
-          f"{'kf NEES':>7s} {'+bias NEES':>10s}")
-    n_all = sum(int(B._keep(d).sum()) for d in ev)
-    (m0, p0, n0), (m1, p1, n1) = out["kf"], out["kf + bias"]
-    print(f"{'all':26s} {1:5.2f} | {m0['rms_F']:6.3f} {m1['rms_F']:7.3f} {m0['rms_T']:6.3f} {m1['rms_T']:7.3f} | "
-          f"{n0:7.3g} {n1:10.3g}")
-    for k in B.BREAKDOWN:
-        (n, aF, aT, aN), (_, bF, bT, bN) = p0[k], p1[k]
-        if n:
-            print(f"{k:26s} {n / n_all:5.2f} | {math.sqrt(aF / n):6.3f} {math.sqrt(bF / n):7.3f} "
-                  f"{math.sqrt(aT / n):6.3f} {math.sqrt(bT / n):7.3f} | {aN / n:7.3g} {bN / n:10.3g}")
+    print(f"held-out mixed scenarios ({len(ev)} × {dur:g} s): RMS force / torque error (N, N·m) and the mean NEES "
+          "of κ·Σ, per class;\nfilters: " + ", ".join(
+              f"{label} (κ {kappa[label]:.3g})" for label, _ in filters))
+    labels = [label for label, _ in filters]
+    print(f"{'class':26s} {'time':>5s} | " + " ".join(f"{'F ' + lb:>10s}" for lb in labels) + " | "
+          + " ".join(f"{'T ' + lb:>10s}" for lb in labels) + " | " + " ".join(f"{'NEES ' + lb:>12s}" for lb in labels))
+    for i, k in enumerate(("all",) + B.BREAKDOWN):
+        rows = [out[lb][i] for lb in labels]
+        if rows[0] is None:
+            continue
+        print(f"{k:26s} {rows[0][0]:5.2f} | " + " ".join(f"{r[1]:10.3f}" for r in rows) + " | "
+              + " ".join(f"{r[2]:10.3f}" for r in rows) + " | " + " ".join(f"{r[3]:12.3g}" for r in rows))
     del ev
     print()
     print("held-out paper protocol: RMS error of the experiment's component (all forces / torques)")
@@ -285,12 +292,12 @@ def main(argv: list[str] | None = None) -> int:
         runs = [B.simulate(s, dur, scenario, drives) for s in seeds]
         for label, fn in filters:
             e = np.sum([B.protocol_errors(d, fn(d), axis) for d in runs], axis=0)
-            print(f"  {exp:12s} {label:10s} {comp} {math.sqrt(e[1] / e[0]):.4f}  "
+            print(f"  {exp:12s} {label:8s} {comp} {math.sqrt(e[1] / e[0]):.4f}  "
                   f"(‖F‖ {math.sqrt(e[2] / e[0]):.3f} N, ‖T‖ {math.sqrt(e[3] / e[0]):.4f} N·m)")
     return 0
 
 
-def _bias_estimator(params: KalmanParams, setup: SetupContext, sigma_b: float, tau_b: float,
+def _bias_estimator(params: KalmanParams, setup: SetupContext, sigma_b, tau_b: float,
                     standstill: bool) -> JointBiasKalman:
     from gatewayd.estimators.dynamics import input_index_for, robot_model
     model = robot_model(params, setup.config_dir)
