@@ -407,6 +407,19 @@ def protocol_errors(data: dict, res: dict, axis: int) -> np.ndarray:
     return np.array([keep.sum(), np.sum(e[:, axis] ** 2), np.sum(e[:, :3] ** 2), np.sum(e[:, 3:] ** 2)])
 
 
+def bootstrap_improvement(kf_runs: list[np.ndarray], gmo_runs: list[np.ndarray], col: int = 1,
+                          n: int = 2000, level: float = 0.90, seed: int = 0) -> tuple[float, float]:
+    """The ``level`` interval of the pooled improvement 1 − RMS_kf/RMS_gmo over the runs,
+    resampled with replacement (runs, not samples: the errors within a run are correlated).
+    ``*_runs`` are ``protocol_errors`` rows; ``col`` the summed square to compare."""
+    k = np.array([r[col] for r in kf_runs])
+    g = np.array([r[col] for r in gmo_runs])
+    idx = np.random.default_rng(seed).integers(0, k.size, size=(n, k.size))
+    imp = 1.0 - np.sqrt(k[idx].sum(axis=1) / g[idx].sum(axis=1))
+    lo, hi = np.quantile(imp, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+    return float(lo), float(hi)
+
+
 def evaluate(data_runs: list[dict], results: list[dict]) -> dict[str, Any]:
     sums = [error_sums(d, r) for d, r in zip(data_runs, results)]
     m = rms_from_sums(sums)
@@ -897,6 +910,7 @@ def main(argv: list[str] | None = None) -> int:
     print("-" * len(hdr))
     prot_imp: dict[str, float] = {}
     prot_spread: dict[str, list[float]] = {}
+    prot_ci: dict[str, tuple[float, float]] = {}
     for exp, (_, axis, label) in PROTOCOL.items():
         seeds, dur = plan[exp]
         r = {n: proto[exp][n] for n in ESTIMATORS}
@@ -912,8 +926,10 @@ def main(argv: list[str] | None = None) -> int:
                   + " ".join(f"{vals[n]:16.4f}" for n in ESTIMATORS) + f" {imp:9.0%}")
         sp = prot_spread[exp]
         goal = TARGET_FORCE_IMPROVEMENT if axis < 3 else TARGET_TORQUE_IMPROVEMENT
+        prot_ci[exp] = bootstrap_improvement(proto_runs[exp]["kf"], proto_runs[exp]["gmo"])
         print(f"  {label}, kf lower per run: min {min(sp):.0%}, median {float(np.median(sp)):.0%}, max {max(sp):.0%}; "
-              f"{sum(v >= goal for v in sp)} of {len(sp)} runs ≥ {goal:.0%}")
+              f"{sum(v >= goal for v in sp)} of {len(sp)} runs ≥ {goal:.0%}; pooled, 90 % bootstrap interval "
+              f"over the runs {prot_ci[exp][0]:.1%}–{prot_ci[exp][1]:.1%}")
     print()
     print("flags (calibration and tuning outcomes that make no sense): "
           + ("none" if not FLAGS else "\n" + "\n".join(f"  FLAG  {f}" for f in FLAGS)))
@@ -990,7 +1006,8 @@ def main(argv: list[str] | None = None) -> int:
             "paper_protocol": {exp: {**{n: {"samples": int(v[0]), "rms_axis": math.sqrt(v[1] / v[0]),
                                             "rms_F": math.sqrt(v[2] / v[0]), "rms_T": math.sqrt(v[3] / v[0])}
                                         for n, v in proto[exp].items()},
-                                     "kf_lower_per_run": prot_spread[exp]} for exp in PROTOCOL},
+                                     "kf_lower_per_run": prot_spread[exp],
+                                     "kf_lower_bootstrap_90": prot_ci[exp]} for exp in PROTOCOL},
             "kf_step_us": {"mean": float(kt.mean()), "median": float(np.median(kt)),
                            "p10": float(np.percentile(kt, 10))},
             "discretization": disc}, indent=2, default=float))

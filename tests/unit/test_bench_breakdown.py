@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 from pathlib import Path
 
 import numpy as np
@@ -80,3 +81,17 @@ def test_protocol_errors_sum_one_axis_and_all_axes():
     assert n == np.sum(d["t"] > B.WARMUP_S)
     assert s_axis == pytest.approx(4.0 * n) and sF == pytest.approx(5.0 * n) and sT == pytest.approx(0.09 * n)
     assert B.protocol_errors(d, {"W": W}, 5)[1] == pytest.approx(0.09 * n)
+
+
+def test_bootstrap_interval_of_the_pooled_improvement():
+    """Runs resampled: identical runs give a point, spread runs an interval around the pooled
+    figure; the pooled improvement of the full set lies inside it."""
+    same_k, same_g = [np.array([100, 4.0, 0, 0])] * 8, [np.array([100, 16.0, 0, 0])] * 8
+    lo, hi = B.bootstrap_improvement(same_k, same_g)
+    assert lo == pytest.approx(0.5) and hi == pytest.approx(0.5)
+    rng = np.random.default_rng(1)
+    k = [np.array([100, v, 0, 0]) for v in rng.uniform(1.0, 9.0, 8)]
+    g = [np.array([100, 16.0, 0, 0]) for _ in range(8)]
+    lo, hi = B.bootstrap_improvement(k, g)
+    pooled = 1.0 - math.sqrt(sum(r[1] for r in k) / sum(r[1] for r in g))
+    assert lo < pooled < hi and hi - lo > 0.05
