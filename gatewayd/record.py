@@ -41,8 +41,8 @@ from .supervision import Backoff
 WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
 JOINT_STATE = "sensor_msgs/msg/JointState"
 #: a prefix whose meta did not answer is asked again after this, then after twice as long each
-#: time up to META_RETRY_MAX_S (an ask no queryable matches returns at once; one that a daemon
-#: leaves unanswered holds the writer for META_TIMEOUT_S, the samples queue meanwhile)
+#: time up to META_RETRY_MAX_S (an ask whose query is dropped unanswered returns at once; one
+#: that a daemon leaves pending holds the writer up to META_TIMEOUT_S, the samples queue meanwhile)
 META_RETRY_S, META_RETRY_MAX_S = 0.5, 60.0
 META_TIMEOUT_S = 2.0
 _SEP = "=" * 80 + "\n"
