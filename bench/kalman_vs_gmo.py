@@ -39,10 +39,7 @@ unobservable from the currents).
    moving, after ~3 s a force in −y base for 2–3 s) and ``paper_torque_scenario`` (second
    experiment: a torque about base z), 8 × 8 s each; the RMS error of that one component (the
    figure the paper reports: 39.5 % and 64 % lower than the momentum observer) and, beside it,
-   of all three force and torque components. ``--protocol-tuning``: for this part only, Q_f /
-   τ_f and K_O tuned again, with the same search and objective, on paper-protocol runs of their
-   own (``protocol_tuning`` seeds: a force and a torque run each) — the knobs a user tuning for
-   this task would pick; the mixed evaluation, κ and the written config keep the mixed tuning.
+   of all three force and torque components.
 
 Metric definitions (the first ``WARMUP_S`` of every run are left out):
 
@@ -126,15 +123,13 @@ FULL = {"calibration": (list(range(1001, 1005)), 30.0),
         "kappa": (list(range(6001, 6007)), 25.0),
         "evaluation": (list(range(3001, 3007)), 40.0),
         "paper_force": (list(range(4001, 4009)), 8.0),
-        "paper_torque": (list(range(5001, 5009)), 8.0),
-        "protocol_tuning": (list(range(7001, 7005)), 8.0)}
+        "paper_torque": (list(range(5001, 5009)), 8.0)}
 QUICK = {"calibration": (list(range(1001, 1003)), 15.0),
          "tuning": ([2001], 15.0),
          "kappa": ([6001, 6002], 15.0),
          "evaluation": (list(range(3001, 3003)), 15.0),
          "paper_force": ([4001, 4002], 8.0),
-         "paper_torque": ([5001, 5002], 8.0),
-         "protocol_tuning": ([7001, 7002], 8.0)}
+         "paper_torque": ([5001, 5002], 8.0)}
 #: the paper's two experiments (Sec. III-C): scenario and the wrench component (index into
 #: [fx, fy, fz, mx, my, mz]) whose RMS error the experiment reports
 PROTOCOL = {"paper_force": (paper_force_scenario, 1, "f_y"),
@@ -711,10 +706,6 @@ def main(argv: list[str] | None = None) -> int:
                       help="friction_gain_error, friction_quad_error of the truth (simulator default 0.05 0.2)")
     diag.add_argument("--synchronous-standstill", action="store_true",
                       help="old trajectory: all joints stop together (TrajectorySpec stagger=False)")
-    ap.add_argument("--protocol-tuning", action="store_true",
-                    help="for the paper-protocol evaluation only, tune Q_f / τ_f and K_O again on paper-protocol "
-                         "runs of their own (protocol_tuning seeds, each seed one force and one torque run) "
-                         "instead of the mixed tuning runs; the mixed evaluation and the config are unchanged")
     ap.add_argument("--continuous-protocol", action="store_true",
                     help="paper-protocol runs on a trajectory without standstill stretches (pure multi-sine) "
                          "instead of the bench's trajectory; calibration, tuning and the config are unchanged")
@@ -835,18 +826,6 @@ def main(argv: list[str] | None = None) -> int:
     proto: dict[str, dict[str, np.ndarray]] = {}
     proto_runs: dict[str, dict[str, list[np.ndarray]]] = {}     # per run, for the spread
     proto_traj = dict(TRAJ_KW, standstill_s=0.0, transition_s=0.0) if args.continuous_protocol else None
-    proto_tuned = tuned
-    if args.protocol_tuning:        # the knobs a user tuning for this task would pick, on runs of their own
-        seeds, dur = plan["protocol_tuning"]
-        ptune = [simulate(s, dur, scenario, drives, proto_traj) for s in seeds for scenario, _, _ in PROTOCOL.values()]
-        log(f"protocol tuning on {len(ptune)} paper-protocol run(s), {sum(r['t'].size for r in ptune) * DT:g} s")
-        pq, _ = tune_kalman(base, ptune, setup, args.quick, log)
-        proto_tuned = {"kf": estimator_params("kalman", base, pq)}
-        for name in ("gmo", "gmo_weighted"):
-            proto_tuned[name] = estimator_params(name, base, tune_gmo(name, base, ptune, setup, args.quick, log)[0])
-        log(f"protocol-tuned: kf Q_f = {proto_tuned['kf']['Q_f']}, τ_f = {proto_tuned['kf'].get('wrench_time_constant_s')}, "
-            f"gmo K_O = {proto_tuned['gmo']['K_O']}, gmo_weighted K_O = {proto_tuned['gmo_weighted']['K_O']}")
-        del ptune
     for exp, (scenario, axis, _) in PROTOCOL.items():
         seeds, dur = plan[exp]
         runs = [simulate(s, dur, scenario, drives, proto_traj) for s in seeds]
@@ -854,7 +833,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, (kind, _) in ESTIMATORS.items():
             for d in runs:
                 proto_runs[exp][name].append(
-                    protocol_errors(d, run_estimator(make_estimator(name, kind, proto_tuned[name], setup), d), axis))
+                    protocol_errors(d, run_estimator(make_estimator(name, kind, tuned[name], setup), d), axis))
         proto[exp] = {n: np.sum(v, axis=0) for n, v in proto_runs[exp].items()}
         log(f"  {exp}: {len(runs)} held-out run(s) × {dur:g} s done")
         del runs
@@ -926,10 +905,6 @@ def main(argv: list[str] | None = None) -> int:
           "base axis;\nRMS error of that component, and of all three force / torque components), held-out runs, "
           + ("trajectory without standstills (--continuous-protocol)" if args.continuous_protocol
              else "the bench's trajectory"))
-    if args.protocol_tuning:
-        print(f"  estimators tuned on paper-protocol runs of their own (--protocol-tuning): kf Q_f "
-              f"{proto_tuned['kf']['Q_f']}, τ_f {proto_tuned['kf'].get('wrench_time_constant_s')}, gmo K_O "
-              f"{proto_tuned['gmo']['K_O']}, gmo_weighted K_O {proto_tuned['gmo_weighted']['K_O']}")
     hdr = f"{'experiment':34s} {'kf':>16s} {'gmo (Jᵀ⁺)':>16s} {'gmo_weighted':>16s} {'kf lower':>9s}"
     print(hdr)
     print("-" * len(hdr))
