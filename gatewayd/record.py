@@ -10,7 +10,8 @@ key, topic ``/<key>``, created at the key's first sample:
   ``ros2msg`` schema, so Foxglove and ``ros2 bag`` read them. Names and frames that binary
   samples do not carry come from ``<prefix>/meta`` (asked when the prefix is first seen and,
   until it answers, again with a backoff from ``META_RETRY_S``, and once more when the recording
-  ends; a joints key whose names are unknown is kept in its own encoding). What ROS has no field for (validity,
+  ends; meanwhile the prefix's wrench and joints samples are held back, up to ``META_HOLD_S``;
+  a joints key whose names are still unknown then is kept in its own encoding). What ROS has no field for (validity,
   covariance, P_C, currents) is in the stream's own encoding: ``--native`` keeps every stream
   so;
 * every other stream in the daemon's own encoding: JSON samples as MCAP ``json`` with a
@@ -45,6 +46,9 @@ JOINT_STATE = "sensor_msgs/msg/JointState"
 #: that a daemon leaves pending holds the writer up to META_TIMEOUT_S, the samples queue meanwhile)
 META_RETRY_S, META_RETRY_MAX_S = 0.5, 60.0
 META_TIMEOUT_S = 2.0
+#: the samples of a ROS 2 stream (wrench, joints) whose prefix's meta has not come are held back
+#: up to this long (its frame or joint names may only be in meta), then written without it
+META_HOLD_S = 10.0
 _SEP = "=" * 80 + "\n"
 _HEADER_DEPS = (_SEP + "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
                 + _SEP + "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n")
@@ -125,6 +129,8 @@ class StreamRecorder:
         self._meta: dict[str, dict | None] = {}                  # prefix → its meta reply
         self._meta_retry: dict[str, tuple[float, Backoff]] = {}  # prefix → (next ask, backoff)
         self._meta_missing: set[str] = set()                     # prefixes asked, no reply yet
+        self._held: dict[str, list[tuple]] = {}                  # prefix → samples waiting for meta
+        self._held_since: dict[str, float] = {}
         self.samples = 0
         self.bytes = 0
         self.undecodable = 0
@@ -185,6 +191,24 @@ class StreamRecorder:
         self._meta_missing.discard(prefix)
         self._meta_retry.pop(prefix, None)
         self._w.add_metadata(f"{prefix}/meta", {"json": codec.encode_json(meta).decode()})
+        self._release(prefix)
+
+    def _release(self, prefix: str) -> None:
+        """Write the samples held back for ``prefix`` (its meta came, or the wait is over)."""
+        for item in self._held.pop(prefix, ()):
+            self._write(*item)
+
+    def _hold(self, prefix: str, item: tuple) -> bool:
+        """Hold a ROS 2 stream's sample back while its prefix's meta is missing (True), for at
+        most META_HOLD_S from the first one held; after that they are all written without it."""
+        since = self._held_since.setdefault(prefix, time.monotonic())
+        if time.monotonic() - since <= META_HOLD_S:
+            self._held.setdefault(prefix, []).append(item)
+            return True
+        if since != -math.inf:
+            self._held_since[prefix] = -math.inf          # waited long enough: never again
+            self._release(prefix)
+        return False
 
     def _ask_meta(self, prefix: str) -> dict | None:
         """One ``<prefix>/meta`` query: the first reply that decodes, or None."""
@@ -253,8 +277,13 @@ class StreamRecorder:
             except codec.DecodeError:
                 self.undecodable += 1
         if ch is None:
-            self._prefix_meta(key)                # once per prefix: kept as metadata, names, frames
-            ch = self._channels[(key, encoding)] = self._channel(key, encoding, body)
+            meta = self._prefix_meta(key)         # once per prefix: kept as metadata, names, frames
+            if (meta is None and not self.native and stream_kind(key, encoding) is not None
+                    and self._hold("/".join(key.split("/")[:2]), (rx_ns, key, encoding, payload))):
+                return                            # (written once meta comes)
+            ch = self._channels.get((key, encoding))      # (samples released just now made it)
+            if ch is None:
+                ch = self._channels[(key, encoding)] = self._channel(key, encoding, body)
         elif self._meta_missing:
             self._prefix_meta(key)                # not answered yet: asked again now and then
         data = payload
@@ -299,6 +328,9 @@ class StreamRecorder:
             meta = self._ask_meta(prefix)
             if meta is not None:
                 self._store_meta(prefix, meta)
+        for prefix in list(self._held):              # never answered: written without it
+            self._held_since[prefix] = -math.inf
+            self._release(prefix)
         self._w.finish()
         self._fh.close()
 

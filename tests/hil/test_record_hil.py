@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from conftest import ROOT, derived_config, free_port, udp_bus
@@ -226,7 +227,7 @@ def _record_late_meta(tmp_path, silent: int, done):
     def on_query(query):
         asked.append(time.monotonic())
         if len(asked) > silent:
-            query.reply("late/arm/meta", codec.encode_json({"robot": "late"}),
+            query.reply("late/arm/meta", codec.encode_json(LATE_META),
                         encoding=zenoh.Encoding("application/json"))
 
     qbl = daemon.declare_queryable("late/arm/meta", on_query)
@@ -235,10 +236,15 @@ def _record_late_meta(tmp_path, silent: int, done):
         time.sleep(0.3)                                           # the two peers connect
         rec = record.StreamRecorder(client, str(out), ["late/arm/**"])
         pub = daemon.declare_publisher("late/arm/health")
-        deadline = time.monotonic() + 20
+        wpub = daemon.declare_publisher("late/arm/wrench/kf")
+        wc = codec.WrenchCodec("kf")                              # binary: no frame in the sample
+        deadline, seq = time.monotonic() + 20, 0
         while time.monotonic() < deadline and not done(asked):
             pub.put(codec.encode_json({"t": time.time(), "state": "ok"}),
                     encoding=zenoh.Encoding("application/json"))
+            seq += 1
+            wpub.put(wc.binary(seq=seq, t=time.time(), force=[1.0, 2.0, 3.0], torque=[0.1, 0.2, 0.3],
+                               cov=np.eye(6)), encoding=zenoh.Encoding(wc.encoding))
             rec.drain(0.05)
         before_close = len(asked)
         rec.close()
@@ -247,6 +253,17 @@ def _record_late_meta(tmp_path, silent: int, done):
         client.close()
         daemon.close()
     return asked, before_close, _messages(out)
+
+
+LATE_META = {"robot": "late", "estimators": [{"name": "kf", "frame": "tip"}]}
+
+
+def _frames(msgs) -> list[str]:
+    """The header frames of the recorded ``late/arm/wrench/kf`` messages (rosbags' CDR reader)."""
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    return [ts.deserialize_cdr(m.data, "geometry_msgs/msg/WrenchStamped").header.frame_id
+            for _, ch, m in msgs if ch.topic == "/late/arm/wrench/kf"]
 
 
 def test_record_asks_a_late_meta_again_until_it_answers(tmp_path, monkeypatch):
@@ -263,8 +280,11 @@ def test_record_asks_a_late_meta_again_until_it_answers(tmp_path, monkeypatch):
     # answers; none after it, none at close
     assert len(asked) == 3, f"asked {len(asked)} times"
     assert asked[1] - asked[0] >= 0.19 and asked[2] - asked[1] >= 0.39, asked
-    assert json.loads(meta["late/arm/meta"]["json"]) == {"robot": "late"}
+    assert json.loads(meta["late/arm/meta"]["json"]) == LATE_META
     assert len(meta) == 1 and len(msgs) > 0
+    # the wrench samples that came before the meta were held back, not written without a frame
+    frames = _frames(msgs)
+    assert len(frames) > 10 and set(frames) == {"tip"}
 
 
 def test_record_asks_a_missing_meta_once_more_when_it_ends(tmp_path, monkeypatch):
@@ -275,5 +295,7 @@ def test_record_asks_a_missing_meta_once_more_when_it_ends(tmp_path, monkeypatch
     asked, before_close, (summary, msgs, meta) = _record_late_meta(
         tmp_path, 1, lambda a: bool(a) and time.monotonic() > a[0] + 1.0)
     assert before_close == 1 and len(asked) == 2                  # the first ask, then the one at close
-    assert json.loads(meta["late/arm/meta"]["json"]) == {"robot": "late"}
+    assert json.loads(meta["late/arm/meta"]["json"]) == LATE_META
     assert len(meta) == 1 and len(msgs) > 0
+    frames = _frames(msgs)                                        # held back until the end, then framed
+    assert len(frames) > 10 and set(frames) == {"tip"}
