@@ -567,7 +567,8 @@ class _SourceCheck:
         self.dropped = 0
 
     def daemon_of(self, key: str) -> str | None:
-        prefix = "/".join(key.split("/")[:2])
+        from .discover import prefix_of
+        prefix = prefix_of(key)
         zid, asked = self.zid.get(prefix, (None, -math.inf))
         now = time.monotonic()
         if zid is None and now - asked >= self.RETRY_S:

@@ -46,6 +46,11 @@ def prefixes(session: Any, timeout: float = 1.0, rounds: int = 1) -> list[str]:
     return sorted(out)
 
 
+def prefix_of(key: str) -> str:
+    """The daemon prefix of a ``gatewayd/<robot>/…`` key (its first two levels)."""
+    return "/".join(key.split("/")[:2])
+
+
 def fetch_meta(session: Any, prefix: str, timeout: float = 1.0) -> dict[str, Any] | None:
     for reply in session.get(f"{prefix}/meta", timeout=timeout):
         if reply.ok is not None:

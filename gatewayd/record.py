@@ -37,6 +37,7 @@ import time
 from typing import Any
 
 from . import codec
+from .discover import fetch_meta, prefix_of
 from .supervision import Backoff
 
 WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
@@ -169,7 +170,7 @@ class StreamRecorder:
         while it has not come, again after ``META_RETRY_S``, doubling up to ``META_RETRY_MAX_S``
         (one ask of ``META_TIMEOUT_S`` each) — a daemon whose queryable is not routed yet, or a
         loaded one, may answer late; samples queue meanwhile. Stored once, when it comes."""
-        prefix = "/".join(key.split("/")[:2])
+        prefix = prefix_of(key)
         meta = self._meta.get(prefix)
         if meta is not None:
             return meta
@@ -211,14 +212,11 @@ class StreamRecorder:
         return False
 
     def _ask_meta(self, prefix: str) -> dict | None:
-        """One ``<prefix>/meta`` query: the first reply that decodes, or None."""
+        """One ``<prefix>/meta`` query (``discover.fetch_meta``); None also when the session fails."""
         try:
-            for reply in self.session.get(f"{prefix}/meta", timeout=META_TIMEOUT_S):
-                if reply.ok is not None:
-                    return codec.decode(reply.ok.encoding, reply.ok.payload.to_bytes())
+            return fetch_meta(self.session, prefix, META_TIMEOUT_S)
         except Exception:
-            pass
-        return None
+            return None
 
     def _ros_channel(self, key: str, encoding: str, kind: str, body: dict) -> _Channel | None:
         """The ROS 2 channel of a wrench / joints key, or None when it cannot be one."""
@@ -279,7 +277,7 @@ class StreamRecorder:
         if ch is None:
             meta = self._prefix_meta(key)         # once per prefix: kept as metadata, names, frames
             if (meta is None and not self.native and stream_kind(key, encoding) is not None
-                    and self._hold("/".join(key.split("/")[:2]), (rx_ns, key, encoding, payload))):
+                    and self._hold(prefix_of(key), (rx_ns, key, encoding, payload))):
                 return                            # (written once meta comes)
             ch = self._channels.get((key, encoding))      # (samples released just now made it)
             if ch is None:
