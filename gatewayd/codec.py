@@ -954,11 +954,13 @@ PROVENANCE_MAGIC = b"gwd1"
 
 
 def provenance_attachment(zid: bytes) -> bytes:
-    """The attachment of the daemon with Zenoh id ``zid`` (16 bytes)."""
+    """The attachment of the daemon with Zenoh id ``zid``: ``bytes(session.zid())``, the id's
+    little-endian bytes with its high zero bytes left off (1 to 16 of them: a random id is
+    15 bytes long once in 256, a configured ``id: "12ab"`` is 2), padded back to 16."""
     zid = bytes(zid)
-    if len(zid) != 16:
-        raise ValueError(f"a Zenoh id is 16 bytes, got {len(zid)}")
-    return PROVENANCE_MAGIC + zid
+    if not 1 <= len(zid) <= 16:
+        raise ValueError(f"a Zenoh id is 1 to 16 bytes, got {len(zid)}")
+    return PROVENANCE_MAGIC + zid.ljust(16, b"\0")
 
 
 def provenance_of(attachment) -> str | None:

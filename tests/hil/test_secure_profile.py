@@ -299,3 +299,25 @@ def test_echo_verify_asks_meta_again_until_the_daemon_answers(tmp_path, zport):
     assert printed, f"nothing printed after meta answered; stderr: {err}"
     assert {x["source"] for x in printed} == {codec.zid_hex(zid)}
     assert "no meta from gatewayd/fake yet" in err and printed[0]["k"] > 20    # the early ones dropped
+
+
+def test_daemon_with_a_short_configured_zenoh_id_starts_and_is_verified(tmp_path, mcast, zport, procs):
+    """A Zenoh config may set ``id`` (here "12ab", 2 bytes; a random id is 15 bytes once in 256):
+    the daemon starts, attributes its samples to that id, and ``echo --verify`` accepts them."""
+    daemon_json5 = tmp_path / "daemon.json5"
+    daemon_json5.write_text(json.dumps({"id": "12ab", "mode": "peer",
+                                        "listen": {"endpoints": [f"tcp/127.0.0.1:{zport}"]},
+                                        "scouting": {"multicast": {"enabled": False}}}))
+
+    def patch(d):
+        d["estimators"] = []
+        d["zenoh"] = {"config_file": str(daemon_json5)}
+    cfg = derived_config(tmp_path, bus=udp_bus(mcast), zenoh_port=zport, patch=patch)
+    run = procs("run", "-c", str(cfg))
+    wait_until(lambda: _listening(zport), "the daemon's listener", 30.0, info=lambda: run.output)
+    r = subprocess.run([sys.executable, "-m", "gatewayd.cli", "echo", "gatewayd/arm7/health", "--verify",
+                        "--count", "2", "--timeout", "30", "--connect", f"tcp/127.0.0.1:{zport}"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=90)
+    assert r.returncode == 0, r.stdout + r.stderr + run.output
+    rows = [json.loads(line) for line in r.stdout.splitlines()]
+    assert len(rows) == 2 and {x["source"] for x in rows} == {"12ab"}, rows

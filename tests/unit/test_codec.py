@@ -589,4 +589,25 @@ def test_provenance_attachment_round_trip():
     assert provenance_of(None) is None and provenance_of(b"gwd1" + bytes(15)) is None
     assert provenance_of(b"xxxx" + bytes(16)) is None
     with pytest.raises(ValueError):
-        provenance_attachment(b"short")
+        provenance_attachment(b"")
+    with pytest.raises(ValueError):
+        provenance_attachment(bytes(17))
+
+
+@pytest.mark.parametrize("zid_config", ["12ab", "1" + "0" * 29, "f" * 32])
+def test_provenance_attachment_of_ids_shorter_than_16_bytes(zid_config):
+    """``bytes(session.zid())`` leaves the id's high zero bytes off: a random id is 15 bytes once
+    in 256 (a daemon failed to start on one), a configured ``id`` may be 2. The attachment is
+    still 20 bytes and names the id as ``str(session.zid())`` does."""
+    import zenoh
+    from gatewayd.codec import provenance_attachment, provenance_of
+    c = zenoh.Config()
+    c.insert_json5("id", json.dumps(zid_config))
+    s = zenoh.open(c)
+    try:
+        zid = s.zid()
+        assert len(bytes(zid)) == (len(zid_config) + 1) // 2
+        att = provenance_attachment(bytes(zid))
+        assert len(att) == 20 and provenance_of(att) == str(zid) == zid_config
+    finally:
+        s.close()
