@@ -212,6 +212,10 @@ class _StopOn:
         signal.signal(signal.SIGINT, lambda *_: self.event.set())
         signal.signal(signal.SIGTERM, lambda *_: self.event.set())
 
+    def done(self) -> bool:
+        """Stopped already (no wait): for loops that may never find their input empty."""
+        return self.event.is_set() or (self.deadline is not None and time.monotonic() >= self.deadline)
+
     def wait(self, timeout: float) -> bool:
         if self.deadline is not None:
             timeout = min(timeout, max(0.0, self.deadline - time.monotonic()))
@@ -417,8 +421,8 @@ def cmd_echo(args) -> int:
     t0 = time.monotonic()
     told = False
     try:
-        while args.count is None or n < args.count:
-            sample = sub.try_recv()
+        while (args.count is None or n < args.count) and not stop.done():
+            sample = sub.try_recv()     # a 1 kHz stream may never leave it empty: stop is checked above
             if sample is None:
                 if stop.wait(0.002):
                     break
