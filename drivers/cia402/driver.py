@@ -207,6 +207,7 @@ class Cia402Driver(Driver):
             from .setup import Cia402Setup
             p = self.params
             self.setup = Cia402Setup(bus, p.nodes, sdo_timeout_s=p.sdo_timeout_ms * 1e-3,
+                                     sdo_retries=p.sdo_retries,
                                      heartbeat_producer_ms=p.heartbeat_producer_ms,
                                      time_budget_s=p.setup_timeout_s,
                                      on_motor_data=self._apply_motor_data)

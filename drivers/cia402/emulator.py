@@ -197,6 +197,7 @@ class EmulatedDrive:
         self.nmt = HB_OPERATIONAL if preconfigured else HB_PREOPERATIONAL
         self.statusword = STATUSWORD_ENABLED
         self.sdo_enabled = True              # False: the node ignores SDO requests (tests)
+        self.sdo_drop: tuple[int, int] = (0, 0)   # (skip, drop): answer `skip` more, then ignore `drop` (tests)
         self.tpdos: list[tuple[EmulatedTpdo, PdoLayout]] = []
         self._mapping_changed = True
         self._sync_n = 0
@@ -578,6 +579,14 @@ class Cia402Emulator:
         if d is None or not d.sdo_enabled or len(msg.data) != 8:
             return
         self.sdo_requests += 1
+        skip, drop = d.sdo_drop
+        if msg.data[0] == 0x80:          # an abort expects no response: neither answered nor lost
+            pass
+        elif skip > 0:
+            d.sdo_drop = (skip - 1, drop)
+        elif drop > 0:                   # a lost response (a bus or a machine under load)
+            d.sdo_drop = (0, drop - 1)
+            return
         with self._lock:                 # atomic against the cycle (mapping changes, values)
             self.network.notify(msg.arbitration_id, bytes(msg.data), msg.timestamp)
 

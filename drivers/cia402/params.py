@@ -96,6 +96,9 @@ class Cia402Params(BaseModel):
                                               description="configure: 0x1017 written to every node "
                                                           "(null: left as it is)")
     sdo_timeout_ms: float = Field(100.0, gt=0, le=5000, description="configure: per SDO request")
+    sdo_retries: int = Field(2, ge=0, le=10, description="configure: a request without a response "
+                                                         "in sdo_timeout_ms is sent again up to this "
+                                                         "many times (not the probe's)")
     setup_timeout_s: float = Field(5.0, gt=0, le=120, description="configure: whole start-up")
     limits_urdf: str | None = Field(None, description="URDF (package:…, or a path relative to the "
                                     "config) whose joint velocity limits bound a plausible position "

@@ -203,6 +203,7 @@ class NodeSetupReport:
     remapped: list[int] = field(default_factory=list)          # TPDO numbers written
     disabled: list[int] = field(default_factory=list)          # TPDO numbers invalidated
     heartbeat_producer_ms: int | None = None
+    sdo_retried: int = 0                 # requests sent again after a timeout (not the probe's)
     duration_s: float | None = None
 
     @property
@@ -234,6 +235,7 @@ class NodeSetupReport:
                                  "remapped_tpdos": list(self.remapped),
                                  "disabled_tpdos": list(self.disabled),
                                  "heartbeat_producer_ms": self.heartbeat_producer_ms,
+                                 "sdo_retried": self.sdo_retried,
                                  "notes": list(self.notes), "duration_s": self.duration_s}
         return h
 
@@ -250,12 +252,13 @@ class Cia402Setup:
     """Start-up of the nodes of one source: one canopen ``RemoteNode`` (SDO client, NMT) per node
     on a Notifier-less ``canopen.Network`` that sends through ``port``."""
 
-    def __init__(self, port: Any, nodes: list[Any], *, sdo_timeout_s: float = 0.1,
+    def __init__(self, port: Any, nodes: list[Any], *, sdo_timeout_s: float = 0.1, sdo_retries: int = 2,
                  heartbeat_producer_ms: int | None = 100, time_budget_s: float = 5.0,
                  probe_wait_s: float = 1.0,
                  on_motor_data: Callable[[int, MotorData], None] | None = None):
         self.nodes = list(nodes)
         self.sdo_timeout_s = sdo_timeout_s
+        self.sdo_retries = sdo_retries
         self.heartbeat_producer_ms = heartbeat_producer_ms
         self.time_budget_s = time_budget_s
         self.probe_wait_s = probe_wait_s
@@ -266,7 +269,7 @@ class Cia402Setup:
         for p in self.nodes:
             rn = canopen.RemoteNode(p.node_id, ObjectDictionary())
             rn.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
-            rn.sdo.MAX_RETRIES = 1
+            rn.sdo.MAX_RETRIES = 1           # one request per call: the retries are ours (_sdo)
             self.network.add_node(rn)
             self.remotes[p.node_id] = rn
             self.reports[p.node_id] = NodeSetupReport(p.node_id, p.name, config=MotorData.of_config(p),
@@ -319,14 +322,35 @@ class Cia402Setup:
         if time.monotonic() > deadline:
             raise SetupFailed(f"set-up time budget ({self.time_budget_s:g} s) exhausted")
 
-    def _read(self, rn: canopen.RemoteNode, index: int, sub: int, fmt: str, deadline: float) -> int:
-        self._check(deadline)
-        return _decode(rn.sdo.upload(index, sub), fmt)
+    def _sdo(self, rn: canopen.RemoteNode, what: str, transfer: Callable[[], Any], deadline: float,
+             retries: int | None) -> Any:
+        """One SDO transfer; one whose response did not come in ``sdo_timeout_s`` is sent again
+        up to ``retries`` times (canopen has aborted the timed-out one: expedited transfers are
+        idempotent), each try within the time budget. ``None``: ``sdo_retries`` (a node that
+        answered its probe is there, and a response lost under load must not fail its set-up)."""
+        left = self.sdo_retries if retries is None else retries
+        while True:
+            self._check(deadline)
+            try:
+                return transfer()
+            except SdoCommunicationError:
+                if left <= 0:
+                    raise
+                left -= 1
+                self.reports[rn.id].sdo_retried += 1
+                log.warning("node %d: no SDO response to %s in %g ms (aborted), sent again (%d of %d)",
+                            rn.id, what, self.sdo_timeout_s * 1e3, self.sdo_retries - left, self.sdo_retries)
+
+    def _read(self, rn: canopen.RemoteNode, index: int, sub: int, fmt: str, deadline: float,
+              retries: int | None = None) -> int:
+        return _decode(self._sdo(rn, f"upload 0x{index:04X}:{sub:02X}", lambda: rn.sdo.upload(index, sub),
+                                 deadline, retries), fmt)
 
     def _write(self, rn: canopen.RemoteNode, index: int, sub: int, fmt: str, value: int,
                deadline: float) -> None:
-        self._check(deadline)
-        rn.sdo.download(index, sub, struct.pack("<" + fmt, value))
+        data = struct.pack("<" + fmt, value)
+        self._sdo(rn, f"download 0x{index:04X}:{sub:02X}", lambda: rn.sdo.download(index, sub, data),
+                  deadline, None)
 
     def _probe(self, rn: canopen.RemoteNode, deadline: float) -> int:
         """0x1000 device type; waits (bounded) for the bus to open, tries twice for an answer."""
@@ -334,7 +358,7 @@ class Cia402Setup:
         attempts = 0
         while True:
             try:
-                return self._read(rn, 0x1000, 0, "I", deadline)
+                return self._read(rn, 0x1000, 0, "I", deadline, retries=0)
             except can.CanError as e:          # bus not open (yet), send buffer full, …
                 if time.monotonic() >= bus_wait_until:
                     raise BusUnavailable(f"cannot send on the bus: {e}") from None

@@ -235,6 +235,29 @@ def test_motor_data_within_one_percent_is_quiet(rigs):
     assert rep.status == "ok" and not rep.warnings and rep.used.torque_constant == 0.0705
 
 
+def test_lost_sdo_responses_are_sent_again_within_sdo_retries(rigs):
+    """A node that answered its probe and then loses responses (a loaded bus or machine): each
+    timed-out request is sent again, up to ``sdo_retries`` times; one more lost fails that node's
+    set-up at its step, and NMT start is still sent."""
+    def drop(n):
+        def before(r):
+            r.emu.drive(1).sdo_drop = (6, n)      # probe and identity answered, then n lost
+        return before
+    r = rigs([EPOS], before_start=drop(2), sdo_timeout_ms=50)
+    rep = r.wait_setup(5)[1]
+    assert rep.status == "ok" and rep.sdo_retried == 2, (rep.status, rep.notes)
+    assert od_get(r.emu.drive(1).node, 0x1A00, 1) != 0          # remapped all the same
+    assert r.node_health("j1")["setup_detail"]["sdo_retried"] == 2
+    assert until(lambda: r.emu.drive(1).nmt == HB_OPERATIONAL)
+
+    r = rigs([EPOS], before_start=drop(3), sdo_timeout_ms=50, sdo_retries=2)
+    rep = r.wait_setup(5)[1]
+    assert rep.status.startswith("failed: ") and "SDO" in rep.status, rep.status
+    assert not rep.status.startswith("failed: probe"), rep.status
+    assert rep.sdo_retried == 2 and "NMT start sent after the failure" in rep.notes
+    assert until(lambda: r.emu.drive(1).nmt == HB_OPERATIONAL)
+
+
 def test_node_without_sdo_fails_setup_and_keeps_its_data(rigs):
     def before(r):
         r.emu.drive(2).sdo_enabled = False        # answers NMT and sends TPDOs, never SDO
