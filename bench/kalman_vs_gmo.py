@@ -24,7 +24,8 @@ unobservable from the currents).
    Kalman filter (force and torque level) and its wrench model (random walk, eq. 6, or
    Gauss–Markov with a tuned τ_f) and K_O of each momentum observer by a small
    coordinate grid search minimising J = RMS_F / RMS(F_true) + RMS_T / RMS(T_true) on the
-   tuning runs only. Then, per estimator and on runs of their own (``kappa`` seeds), the output covariance scale
+   tuning runs only (``--tuning-set mixed+protocol``: and paper-protocol runs of their own seeds,
+   pooled into the same J). Then, per estimator and on runs of their own (``kappa`` seeds), the output covariance scale
    κ (``covariance_scale``: mean NEES of the estimator's own covariance over 6, so that the
    reported κ·Σ has mean NEES 6 there), and the contact gate (min_force) on κ·Σ.
 3. Evaluation on held-out wrench runs (other seeds): for kf (Kalman), gmo (Jᵀ⁺) and
@@ -83,7 +84,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 # single-threaded BLAS (before numpy loads it): the matrices are 7×7…26×26, and on a shared
 # 2-core machine a second BLAS thread waiting for a busy core stalls a call by milliseconds
@@ -123,13 +124,15 @@ FULL = {"calibration": (list(range(1001, 1005)), 30.0),
         "kappa": (list(range(6001, 6007)), 25.0),
         "evaluation": (list(range(3001, 3007)), 40.0),
         "paper_force": (list(range(4001, 4009)), 8.0),
-        "paper_torque": (list(range(5001, 5009)), 8.0)}
+        "paper_torque": (list(range(5001, 5009)), 8.0),
+        "protocol_tuning": (list(range(7001, 7005)), 8.0)}
 QUICK = {"calibration": (list(range(1001, 1003)), 15.0),
          "tuning": ([2001], 15.0),
          "kappa": ([6001, 6002], 15.0),
          "evaluation": (list(range(3001, 3003)), 15.0),
          "paper_force": ([4001, 4002], 8.0),
-         "paper_torque": ([5001, 5002], 8.0)}
+         "paper_torque": ([5001, 5002], 8.0),
+         "protocol_tuning": ([7001], 8.0)}
 #: the paper's two experiments (Sec. III-C): scenario and the wrench component (index into
 #: [fx, fy, fz, mx, my, mz]) whose RMS error the experiment reports
 PROTOCOL = {"paper_force": (paper_force_scenario, 1, "f_y"),
@@ -496,6 +499,20 @@ def breakdown_sums(data: dict, res: dict, beta: np.ndarray) -> dict[str, np.ndar
             for k, m in breakdown_masks(data, beta).items()}
 
 
+def tuning_runs(plan: dict, tuning_set: str, sim: Callable[[int, float, Any], dict]) -> list[dict]:
+    """The runs Q_f / τ_f and K_O are tuned on (``sim(seed, seconds, scenario)``): the mixed
+    scenarios' ``tuning`` seeds; ``mixed+protocol`` adds a force and a torque run of the paper's
+    protocol per ``protocol_tuning`` seed, pooled into the same J — both uses the bench evaluates."""
+    seeds, dur = plan["tuning"]
+    runs = [sim(s, dur, default_scenario) for s in seeds]
+    if tuning_set == "mixed+protocol":
+        seeds, dur = plan["protocol_tuning"]
+        runs += [sim(s, dur, scenario) for s in seeds for scenario, _, _ in PROTOCOL.values()]
+    elif tuning_set != "mixed":
+        raise ValueError(f"tuning set {tuning_set!r}: mixed or mixed+protocol")
+    return runs
+
+
 def score(kind: str, params: dict, runs: list[dict], setup: SetupContext) -> dict[str, float]:
     """RMS errors and J on ``runs``, and the median held-step ratio of the force steps (ss_F)."""
     sums, held = [], []
@@ -706,6 +723,10 @@ def main(argv: list[str] | None = None) -> int:
                       help="friction_gain_error, friction_quad_error of the truth (simulator default 0.05 0.2)")
     diag.add_argument("--synchronous-standstill", action="store_true",
                       help="old trajectory: all joints stop together (TrajectorySpec stagger=False)")
+    ap.add_argument("--tuning-set", choices=("mixed", "mixed+protocol"), default="mixed",
+                    help="runs Q_f / τ_f and K_O are tuned on: the mixed-scenario tuning runs (default), or "
+                         "those and paper-protocol runs of their own (protocol_tuning seeds, a force and a "
+                         "torque run each), pooled into one J for every estimator")
     ap.add_argument("--continuous-protocol", action="store_true",
                     help="paper-protocol runs on a trajectory without standstill stretches (pure multi-sine) "
                          "instead of the bench's trajectory; calibration, tuning and the config are unchanged")
@@ -714,6 +735,7 @@ def main(argv: list[str] | None = None) -> int:
             for k, (seeds, dur) in (QUICK if args.quick else FULL).items()}
     SIM_KW["robot_seed"] = args.robot_seed
     diagnostic = (args.robot_seed != ROBOT_SEED or args.inertia_mismatch is not None or args.friction_error
+                  or args.tuning_set != "mixed"
                   or args.synchronous_standstill or args.seed_offset or args.no_identify)
     TRAJ_KW["stagger"] = not args.synchronous_standstill
     if args.inertia_mismatch is not None:
@@ -759,9 +781,8 @@ def main(argv: list[str] | None = None) -> int:
     del cal_runs
 
     # 2. tuning ---------------------------------------------------------------------------------
-    seeds, dur = plan["tuning"]
-    tune_runs = [simulate(s, dur, default_scenario, drives) for s in seeds]
-    log(f"tuning on {len(tune_runs)} run(s), {sum(r['t'].size for r in tune_runs) * DT:g} s")
+    tune_runs = tuning_runs(plan, args.tuning_set, lambda s, d, sc: simulate(s, d, sc, drives))
+    log(f"tuning on {len(tune_runs)} run(s) ({args.tuning_set}), {sum(r['t'].size for r in tune_runs) * DT:g} s")
     log("  kf: Q_f")
     Q_f, _ = tune_kalman(base, tune_runs, setup, args.quick, log)
     K_O = {}

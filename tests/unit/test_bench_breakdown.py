@@ -95,3 +95,19 @@ def test_bootstrap_interval_of_the_pooled_improvement():
     lo, hi = B.bootstrap_improvement(k, g)
     pooled = 1.0 - math.sqrt(sum(r[1] for r in k) / sum(r[1] for r in g))
     assert lo < pooled < hi and hi - lo > 0.05
+
+
+def test_tuning_set_adds_protocol_runs_of_their_own_seeds():
+    plan = {k: ([s + 10000 for s in seeds], dur) for k, (seeds, dur) in B.FULL.items()}
+    sim = lambda seed, dur, scenario: (seed, dur, scenario)           # noqa: E731
+    mixed = B.tuning_runs(plan, "mixed", sim)
+    assert mixed == [(s, 25.0, B.default_scenario) for s in (12001, 12002)]
+    both = B.tuning_runs(plan, "mixed+protocol", sim)
+    assert both[:2] == mixed
+    extra = both[2:]
+    assert sorted({s for s, _, _ in extra}) == [17001, 17002, 17003, 17004]
+    assert [sc for _, _, sc in extra] == [B.paper_force_scenario, B.paper_torque_scenario] * 4
+    used = {s for k, (seeds, _) in plan.items() if k != "protocol_tuning" for s in seeds}
+    assert not used & {s for s, _, _ in extra}                        # seeds of their own
+    with pytest.raises(ValueError):
+        B.tuning_runs(plan, "protocol", sim)
