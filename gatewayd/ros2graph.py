@@ -24,9 +24,10 @@ Nothing here imports Zenoh or runs per cycle: tokens are declared once, at open.
 from __future__ import annotations
 
 import re
-import struct
 from dataclasses import dataclass, field
 from typing import Any
+
+import xxhash
 
 ADMIN_SPACE = "@ros2_lv"
 NODE = "NN"
@@ -105,8 +106,7 @@ def entity_keyexpr(domain_id: int, zid: str, nid: str, eid: str, kind: str, encl
 
 def entity_gid(keyexpr: str) -> bytes:
     """An entity's 16-byte GID: XXH3-128 of its token key, low64 then high64, little-endian."""
-    lo, hi = xxh3_128(keyexpr.encode("utf-8"))
-    return struct.pack("<QQ", lo, hi)
+    return xxhash.xxh3_128_intdigest(keyexpr.encode("utf-8")).to_bytes(16, "little")
 
 
 @dataclass
@@ -230,182 +230,3 @@ def node_name_problem(name: str) -> str | None:
     if len(name) > NODE_NAME_MAX_LENGTH:
         return f"is {len(name)} characters long, longer than {NODE_NAME_MAX_LENGTH}"
     return None
-
-
-# --------------------------------------------------------------------------------------------
-# XXH3-128 (seed 0, default secret), as rmw_zenoh's simplified_xxhash3.cpp computes it: the
-# portable scalar path of xxHash (Cyan4973/xxHash 8ffd354c). Run once per token, at open.
-# --------------------------------------------------------------------------------------------
-
-_M64 = (1 << 64) - 1
-_P32_1, _P32_2, _P32_3 = 0x9E3779B1, 0x85EBCA77, 0xC2B2AE3D
-_P64_1, _P64_2, _P64_3 = 0x9E3779B185EBCA87, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9
-_P64_4, _P64_5 = 0x85EBCA77C2B2AE63, 0x27D4EB2F165667C5
-_PRIME_MX1, _PRIME_MX2 = 0x165667919E3779F9, 0x9FB21C651E98DF25
-_SECRET = bytes.fromhex(
-    "b8fe6c3923a44bbe7c01812cf721ad1cded46de9839097db7240a4a4b7b3671f"
-    "cb79e64eccc0e578825ad07dccff7221b8084674f743248ee03590e6813a264c"
-    "3c2852bb91c300cb88d0658b1b532ea371644897a20df94e3819ef46a9deacd8"
-    "a8fa763fe39c343ff9dcbbc7c70b4f1d8a51e04bcdb45931c89f7ec9d9787364"
-    "eac5ac8334d3ebc3c581a0fffa1363eb170ddd51b7f0da49d316552629d4689e"
-    "2b16be587d47a1fc8ff8b8d17ad031ce45cb3a8f95160428afd7fbcabb4b407e")
-assert len(_SECRET) == 192
-_STRIPE, _ACC_NB, _CONSUME = 64, 8, 8
-
-
-def _r64(b: bytes, i: int) -> int:
-    return int.from_bytes(b[i:i + 8], "little")
-
-
-def _r32(b: bytes, i: int) -> int:
-    return int.from_bytes(b[i:i + 4], "little")
-
-
-def _mul128(a: int, b: int) -> tuple[int, int]:
-    p = a * b
-    return p & _M64, p >> 64
-
-
-def _fold64(a: int, b: int) -> int:
-    lo, hi = _mul128(a, b)
-    return lo ^ hi
-
-
-def _avalanche(h: int) -> int:
-    h ^= h >> 37
-    h = (h * _PRIME_MX1) & _M64
-    return h ^ (h >> 32)
-
-
-def _xxh64_avalanche(h: int) -> int:
-    h ^= h >> 33
-    h = (h * _P64_2) & _M64
-    h ^= h >> 29
-    h = (h * _P64_3) & _M64
-    return h ^ (h >> 32)
-
-
-def _swap64(x: int) -> int:
-    return int.from_bytes(x.to_bytes(8, "little"), "big")
-
-
-def _swap32(x: int) -> int:
-    return int.from_bytes(x.to_bytes(4, "little"), "big")
-
-
-def _mix16(b: bytes, i: int, s: int) -> int:
-    return _fold64(_r64(b, i) ^ _r64(_SECRET, s), _r64(b, i + 8) ^ _r64(_SECRET, s + 8))
-
-
-def _mix32(lo: int, hi: int, b: bytes, i1: int, i2: int, s: int) -> tuple[int, int]:
-    lo = (lo + _mix16(b, i1, s)) & _M64
-    lo ^= (_r64(b, i2) + _r64(b, i2 + 8)) & _M64
-    hi = (hi + _mix16(b, i2, s + 16)) & _M64
-    hi ^= (_r64(b, i1) + _r64(b, i1 + 8)) & _M64
-    return lo, hi
-
-
-def _finish_mid(lo: int, hi: int, n: int) -> tuple[int, int]:
-    h_lo = (lo + hi) & _M64
-    h_hi = (lo * _P64_1 + hi * _P64_4 + n * _P64_2) & _M64
-    return _avalanche(h_lo), (-_avalanche(h_hi)) & _M64
-
-
-def _len_0to16(b: bytes, n: int) -> tuple[int, int]:
-    if n > 8:
-        bitflipl = _r64(_SECRET, 32) ^ _r64(_SECRET, 40)
-        bitfliph = _r64(_SECRET, 48) ^ _r64(_SECRET, 56)
-        in_lo, in_hi = _r64(b, 0), _r64(b, n - 8)
-        m_lo, m_hi = _mul128(in_lo ^ in_hi ^ bitflipl, _P64_1)
-        m_lo = (m_lo + ((n - 1) << 54)) & _M64
-        in_hi ^= bitfliph
-        m_hi = (m_hi + in_hi + (in_hi & 0xFFFFFFFF) * (_P32_2 - 1)) & _M64
-        m_lo ^= _swap64(m_hi)
-        h_lo, h_hi = _mul128(m_lo, _P64_2)
-        h_hi = (h_hi + m_hi * _P64_2) & _M64
-        return _avalanche(h_lo), _avalanche(h_hi)
-    if n >= 4:
-        in64 = _r32(b, 0) + (_r32(b, n - 4) << 32)
-        bitflip = _r64(_SECRET, 16) ^ _r64(_SECRET, 24)
-        m_lo, m_hi = _mul128(in64 ^ bitflip, (_P64_1 + (n << 2)) & _M64)
-        m_hi = (m_hi + (m_lo << 1)) & _M64
-        m_lo ^= m_hi >> 3
-        m_lo ^= m_lo >> 35
-        m_lo = (m_lo * _PRIME_MX2) & _M64
-        m_lo ^= m_lo >> 28
-        return m_lo, _avalanche(m_hi)
-    if n:
-        c1, c2, c3 = b[0], b[n >> 1], b[n - 1]
-        combl = (c1 << 16) | (c2 << 24) | c3 | (n << 8)
-        sw = _swap32(combl)
-        combh = ((sw << 13) | (sw >> 19)) & 0xFFFFFFFF
-        kl = combl ^ (_r32(_SECRET, 0) ^ _r32(_SECRET, 4))
-        kh = combh ^ (_r32(_SECRET, 8) ^ _r32(_SECRET, 12))
-        return _xxh64_avalanche(kl), _xxh64_avalanche(kh)
-    return (_xxh64_avalanche(_r64(_SECRET, 64) ^ _r64(_SECRET, 72)),
-            _xxh64_avalanche(_r64(_SECRET, 80) ^ _r64(_SECRET, 88)))
-
-
-def _accumulate_512(acc: list[int], b: bytes, i: int, s: int) -> None:
-    for lane in range(_ACC_NB):
-        v = _r64(b, i + 8 * lane)
-        k = v ^ _r64(_SECRET, s + 8 * lane)
-        acc[lane ^ 1] = (acc[lane ^ 1] + v) & _M64
-        acc[lane] = (acc[lane] + (k & 0xFFFFFFFF) * (k >> 32)) & _M64
-
-
-def _hash_long(b: bytes, n: int) -> tuple[int, int]:
-    acc = [_P32_3, _P64_1, _P64_2, _P64_3, _P64_4, _P32_2, _P64_5, _P32_1]
-    per_block = (len(_SECRET) - _STRIPE) // _CONSUME
-    block_len = _STRIPE * per_block
-    nb_blocks = (n - 1) // block_len
-    for blk in range(nb_blocks):
-        for s in range(per_block):
-            _accumulate_512(acc, b, blk * block_len + s * _STRIPE, s * _CONSUME)
-        key0 = len(_SECRET) - _STRIPE
-        for lane in range(_ACC_NB):
-            a = acc[lane]
-            a ^= a >> 47
-            a ^= _r64(_SECRET, key0 + 8 * lane)
-            acc[lane] = (a * _P32_1) & _M64
-    stripes = ((n - 1) - block_len * nb_blocks) // _STRIPE
-    for s in range(stripes):
-        _accumulate_512(acc, b, nb_blocks * block_len + s * _STRIPE, s * _CONSUME)
-    _accumulate_512(acc, b, n - _STRIPE, len(_SECRET) - _STRIPE - 7)
-
-    def merge(s: int, start: int) -> int:
-        r = start
-        for i in range(4):
-            r = (r + _fold64(acc[2 * i] ^ _r64(_SECRET, s + 16 * i),
-                             acc[2 * i + 1] ^ _r64(_SECRET, s + 16 * i + 8))) & _M64
-        return _avalanche(r)
-    return (merge(11, (n * _P64_1) & _M64),
-            merge(len(_SECRET) - 64 - 11, ~(n * _P64_2) & _M64))
-
-
-def xxh3_128(data: bytes) -> tuple[int, int]:
-    """XXH3_128bits(data) with seed 0: ``(low64, high64)``."""
-    b = bytes(data)
-    n = len(b)
-    if n <= 16:
-        return _len_0to16(b, n)
-    if n <= 128:
-        lo, hi = (n * _P64_1) & _M64, 0
-        if n > 32:
-            if n > 64:
-                if n > 96:
-                    lo, hi = _mix32(lo, hi, b, 48, n - 64, 96)
-                lo, hi = _mix32(lo, hi, b, 32, n - 48, 64)
-            lo, hi = _mix32(lo, hi, b, 16, n - 32, 32)
-        lo, hi = _mix32(lo, hi, b, 0, n - 16, 0)
-        return _finish_mid(lo, hi, n)
-    if n <= 240:
-        lo, hi = (n * _P64_1) & _M64, 0
-        for i in range(32, 160, 32):
-            lo, hi = _mix32(lo, hi, b, i - 32, i - 16, i - 32)
-        lo, hi = _avalanche(lo), _avalanche(hi)
-        for i in range(160, n + 1, 32):
-            lo, hi = _mix32(lo, hi, b, i - 32, i - 16, 3 + i - 160)
-        lo, hi = _mix32(lo, hi, b, n - 16, n - 32, 136 - 17 - 16)
-        return _finish_mid(lo, hi, n)
-    return _hash_long(b, n)

@@ -6,7 +6,6 @@ rmw_zenoh_cpp/src/detail/liveliness_utils.cpp (ros2/rmw_zenoh 3411fdec) and
 tests/hil/test_ros2_graph_hil.py."""
 from __future__ import annotations
 
-import random
 
 import pytest
 
@@ -84,46 +83,16 @@ def graph_cache_entity(keyexpr: str) -> dict:
     return e
 
 
-# -- XXH3-128 ------------------------------------------------------------------------------------
+# -- GID ---------------------------------------------------------------------------------------
 
-# xxhash 4.1.0 (the xxHash library's Python binding): xxh3_128_hexdigest(bytes((i*131+7)%251
-# for i in range(n))), one input per length class of XXH3 (0-16, 17-128, 129-240, long)
-XXH3_VECTORS = [
-    (0, "99aa06d3014798d86001c324468d497f"), (1, "495b62073ef70ca44c5cca45d0f4811f"),
-    (3, "de0de73b78221781d079cb72d5dc8fe3"), (4, "2ec1f0e0927bbd72a7f588a0488a2ce1"),
-    (8, "86352c64c51053a4f169e0e241e43d88"), (9, "2da82c32992eb47cecaf34715ab252db"),
-    (16, "2ea9b26e0de3c1293ad9b09b55ff159d"), (17, "e98962a9feec88ce2aded60943cd42fc"),
-    (32, "8dcf7ed3fd3a8e47991c78c7c6a2557b"), (33, "4c0b7c57bef56fe3f2d97aaed50d43b4"),
-    (64, "fa68cbcaebaaaf6be208ac1527843170"), (65, "5bac047416b9eeebf0d783f4b56e908a"),
-    (96, "d77cad3843de03e8b6f4f95c09890294"), (97, "76be9cf796cc0a11cd4ba5ba9f1ad9e2"),
-    (128, "c2dbaea325ed4288a4623912aab4c938"), (129, "eac1039c6fbf7b8cf316461ff6b978d7"),
-    (160, "5bd6629d71507b190b87b6b2cb3aae70"), (192, "b758e2f8b915aaa1c0355049690128b1"),
-    (240, "4536dcb050ba614460a06c4f31468cc3"), (241, "b4125661642a66f9246c5fe4ed1436a3"),
-    (1024, "4b8b4d51d1b23ed30b662daec235d4ca"), (1025, "1c489c9ad8646bff13d178f3e2b48e9e"),
-    (1500, "22ddffc464ef2cd3fb3900f4409846aa"),
-]
-
-
-@pytest.mark.parametrize("n, hexdigest", XXH3_VECTORS)
-def test_xxh3_128_matches_the_reference(n, hexdigest):
-    lo, hi = ros2graph.xxh3_128(bytes((i * 131 + 7) % 251 for i in range(n)))
-    assert f"{hi:016x}{lo:016x}" == hexdigest
-
-
-def test_xxh3_128_against_the_xxhash_package_when_installed():
-    xxhash = pytest.importorskip("xxhash")
-    rng = random.Random(7)
-    for n in list(range(0, 300)) + [511, 512, 1023, 1024, 1025, 3000]:
-        data = bytes(rng.getrandbits(8) for _ in range(n))
-        lo, hi = ros2graph.xxh3_128(data)
-        assert (hi << 64) | lo == xxhash.xxh3_128_intdigest(data), n
-
-
-def test_gid_is_the_xxh3_of_the_token_low_half_first():
+def test_gid_is_the_xxh3_128_of_the_token_low_half_first():
+    # rmw_zenoh copies XXH128_hash_t {low64, high64} into the 16-byte GID (liveliness_utils.cpp);
+    # pinned: XXH3_128 of this key is 0x90e65d1871f88006_71ef690dffa0ce01 (xxhash 4.1.0, which
+    # also agreed with the scalar port of xxHash this project carried before)
     key = "@ros2_lv/0/1f2e3d/0/1/MP/%/%arm7/gatewayd/%arm7%wrench%kf/x/y/::,10:,:,:,,"
-    lo, hi = ros2graph.xxh3_128(key.encode())
     gid = ros2graph.entity_gid(key)
-    assert gid == lo.to_bytes(8, "little") + hi.to_bytes(8, "little") and len(gid) == 16
+    assert gid.hex() == "01cea0ff0d69ef710680f871185de690"
+    assert gid[:8] == (0x71EF690DFFA0CE01).to_bytes(8, "little")
 
 
 # -- tokens --------------------------------------------------------------------------------------
