@@ -83,6 +83,19 @@ def wait_health(health, pred, timeout: float, what: str, *, show=lambda h: h, po
     return wait_until(ok, what, timeout, info=lambda: show(health()), poll=poll)[0]
 
 
+def published_after(samples: list, n: int, settle_s: float = 0.1, *, select=lambda s: s) -> list:
+    """What a runtime published in the ``settle_s`` after the test read ``n = len(samples)`` on
+    seeing a fault in health, from its first invalid sample on (``select`` picks a sample's dict
+    out of an entry, or None to leave the entry out). The cycle in flight when health saw the
+    fault read its clock before, so its one sample may still be valid; more than one is a failure,
+    and so is none invalid."""
+    time.sleep(settle_s)
+    later = [b for b in map(select, samples[n:]) if b is not None]
+    first = next((i for i, b in enumerate(later) if not b["valid"]), None)
+    assert first is not None and first <= 1, [b["valid"] for b in later[:5]]
+    return later[first:]
+
+
 def bound(drv, first_bit: int = 0):
     """A driver wired as the runtime wires it (gatewayd/wiring.py), without the runtime: its state
     blocks in a frozen StateStore, and its inputs bound to a cycle that records the (bit, time)

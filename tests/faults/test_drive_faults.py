@@ -12,7 +12,7 @@ import time
 import can
 import pytest
 
-from conftest import CONFIG, wait_health, wait_until
+from conftest import CONFIG, published_after, wait_health, wait_until
 from gatewayd import codec
 from gatewayd.runtime import Runtime
 from gatewayd.settings import load_settings
@@ -70,8 +70,7 @@ def test_heartbeat_loss_is_reported_and_invalidates(rig):
     assert _node(h, "joint1")["state"] == "error"
     assert time.time() - t0 < 2.0
     n = len(rig.samples)
-    time.sleep(0.1)
-    assert rig.samples[n:] and not any(s["valid"] for s in rig.samples[n:])
+    assert not any(s["valid"] for s in published_after(rig.samples, n))
     # the health thread sees the missing heartbeat; the cycle thread counts the loss on its next
     # cycle (drivers.cia402 _hb_ok), so the count may trail the first "heartbeat missing" record
     rig.wait(lambda h: h["sources"]["drives"]["counters"]["heartbeat_lost"] >= 1, 1.0, "the loss counted")
@@ -86,9 +85,8 @@ def test_nmt_stop_of_one_drive_and_restart(rig):
     assert _node(h, "joint3")["nmt"] == "stopped" or "stale" in _node(h, "joint3")["problems"]
     assert _node(h, "joint2")["state"] == "ok", _node(h, "joint2")
     n = len(rig.samples)
-    time.sleep(0.1)
-    late = rig.samples[n:]
-    assert late and not any(s["valid"] for s in late)
+    late = published_after(rig.samples, n)
+    assert not any(s["valid"] for s in late)
     assert all(not (s["valid_mask"] >> 2) & 1 for s in late)       # joint3's bit is cleared
     assert any(s["valid_mask"] & 1 for s in late)                  # the others stay fresh
     rig.tool.send(can.Message(arbitration_id=0x000, data=[0x01, 3], is_extended_id=False))

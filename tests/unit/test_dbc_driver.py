@@ -26,7 +26,7 @@ from gatewayd.drivers.sensor_units import PRESSURE_UNITS, pressure_factor
 from gatewayd.runtime import Runtime
 from gatewayd.settings import load_settings
 from gatewayd.yamlconf import ConfigError
-from conftest import FakePort, bound, wait_health
+from conftest import FakePort, bound, published_after, wait_health
 
 DBC = "package:soft_arm.dbc"
 _chan = itertools.count()
@@ -433,7 +433,7 @@ def test_node_timeout_makes_its_signals_stale_and_recovers(rig):
     assert not any(v for k, v in fresh.items() if k.startswith("seg2_"))
     assert all(v for k, v in fresh.items() if not k.startswith("seg2_"))
     n = len(rig.samples)
-    time.sleep(0.1)
-    assert not any(b["valid"] for k, b in rig.samples[n:] if k == "pressures")
+    late = published_after(rig.samples, n, select=lambda kb: kb[1] if kb[0] == "pressures" else None)
+    assert not any(b["valid"] for b in late)
     rig.emu.muted.clear()
     rig.wait(lambda h: h["state"] == "ok", 2, "recovery")
