@@ -52,10 +52,12 @@ from typing import Any, Sequence
 
 import numpy as np
 import pinocchio as pin
-from scipy.optimize import least_squares
-from scipy.signal import savgol_coeffs, savgol_filter
 
 from .friction import FrictionModel, FrictionParams, friction_torque
+
+# scipy.signal and scipy.optimize are imported in the functions that use them: the daemon loads
+# this module (dynamics → identification → sample_period) but never calibrates, and the two cost
+# ≈ 1 s of every `gatewayd run` start (python -X importtime).
 
 
 def sample_period(t: np.ndarray, max_jitter: float = 0.25) -> float:
@@ -78,6 +80,7 @@ def _window(window_s: float, T0: float, polyorder: int) -> int:
 def smooth_derivatives(t: np.ndarray, dq: np.ndarray, *, window_s: float = 0.05,
                        polyorder: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Zero-phase Savitzky–Golay smoothed q̇ and q̈ (the symmetric window is lag-free)."""
+    from scipy.signal import savgol_filter
     T0 = sample_period(t)
     w = _window(window_s, T0, polyorder)
     dq_f = savgol_filter(dq, w, polyorder, axis=0, mode="interp")
@@ -97,6 +100,7 @@ def qdot_noise_variance(
     mask: np.ndarray | None = None,
 ) -> np.ndarray:
     """Per-joint sample variance of the q̇ noise, (rad/s)² (see module docstring)."""
+    from scipy.signal import savgol_coeffs, savgol_filter
     dq = np.asarray(dq, dtype=np.float64)
     T0 = sample_period(t)
     w = _window(window_s, T0, polyorder)
@@ -228,6 +232,7 @@ def correlation_time(err: np.ndarray, mask: np.ndarray, T0: float, variance: flo
 def refit_friction(dq: np.ndarray, tau_fric: np.ndarray, friction: FrictionModel, *,
                    min_speed: float = 0.005, f_scale: float | None = None) -> FrictionModel:
     """Least-squares refit of eq. (15) per joint to measured friction τ̃_fric (|q̇| ≥ min_speed)."""
+    from scipy.optimize import least_squares
     dq = np.asarray(dq, dtype=np.float64)
     N = dq.shape[1]
     coeffs = np.column_stack([friction.c_C, friction.c_S, friction.v_S, friction.c_V])
@@ -331,6 +336,7 @@ def calibrate(
     corr_block_s: float = 0.1,
 ) -> NoiseCalibration:
     """Q_q̇, σ²_standstill, σ²_moving, β (and optionally the friction model) from free motion."""
+    from scipy.signal import savgol_coeffs
     t = np.asarray(t, dtype=np.float64)
     q, dq, tau = (np.asarray(a, dtype=np.float64) for a in (q, dq, tau))
     K, N = dq.shape

@@ -50,7 +50,6 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pinocchio as pin
-from scipy.optimize import least_squares, lsq_linear
 
 from .calibration import sample_period, smooth_derivatives
 from .friction import FrictionModel, FrictionParams
@@ -267,6 +266,7 @@ class _Problem:
         return Jac
 
     def solve(self, fit_inertia: bool = True) -> np.ndarray:
+        from scipy.optimize import least_squares, lsq_linear   # here: the daemon never solves (calibration.py)
         x0 = np.concatenate([self.theta0, self.a0, self.phi0])
         k = N_PI * self.n
         if not fit_inertia:            # friction only: linear, bounded (θ and a stay at the prior)

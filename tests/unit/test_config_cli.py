@@ -206,3 +206,17 @@ def test_an_unphysical_identified_link_is_refused_at_its_line(tmp_path):
     rc, out = check(p)
     assert rc == 2, out
     assert re.search(rf"{re.escape(str(p))}:{i + 3}: .*inertial.joint2: .*not a physical rigid body", out), out
+
+
+@pytest.mark.parametrize("setup", ["arm7", "soft_arm"])
+def test_what_run_builds_loads_no_calibration_only_scipy(setup):
+    """check-config builds what `run` builds; the daemon never calibrates, so scipy.signal,
+    scipy.optimize and scipy.stats (≈ 1–2 s of every start on a 2-core machine) stay unloaded.
+    (fbg_tendon's shape interpolation needs scipy.interpolate, which loads scipy.optimize.)"""
+    code = ("import sys; from gatewayd.cli import main; rc = main(['check-config', sys.argv[1]]); "
+            "print(sorted(m for m in ('scipy.signal', 'scipy.optimize', 'scipy.stats') if m in sys.modules)); "
+            "sys.exit(rc)")
+    r = subprocess.run([sys.executable, "-c", code, str(CONFIG / f"{setup}.yaml")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "[]", r.stdout
