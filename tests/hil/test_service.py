@@ -78,8 +78,12 @@ def test_notify_reload_and_stop(tmp_path, mcast, zport, procs, collector):
     time.sleep(0.5)
     assert any("reload refused" in m for t, m in sd.messages if t >= t_hup), [m for t, m in sd.messages if t >= t_hup][:6]
     assert "reload refused" in run.output and "unknown key 'not_a_key'" in run.output
-    fresh = [j for j in col.of("/joints", since=time.time() - 0.3) if j["valid"]]
-    assert fresh and "names" not in fresh[-1]          # still the binary encoding
+    # valid joints keep coming (polled: a loaded 2-core machine may leave a window of a few
+    # 100 ms without one, as it did once in a fresh-clone CI run; a daemon that stopped fails)
+    t_seen = time.time()
+    fresh = col.wait_for(lambda: [j for j in col.of("/joints", since=t_seen) if j["valid"]], 5,
+                         "valid joints after the refused reload")
+    assert "names" not in fresh[-1]                    # still the binary encoding
 
     # SIGHUP with a good new config: applied atomically (joints switch to JSON)
     data = yaml.safe_load(good)
