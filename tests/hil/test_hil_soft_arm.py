@@ -16,7 +16,7 @@ import can
 import numpy as np
 import pytest
 
-from conftest import CONFIG, derived_config, udp_bus
+from conftest import CONFIG, derived_config, published_after, udp_bus
 from gatewayd import codec
 from gatewayd.runtime import Runtime
 from gatewayd.settings import load_settings
@@ -80,8 +80,7 @@ def test_one_silent_sensor_node_invalidates_the_estimate():
         src = h["sources"]["sensors"]
         assert src["state"] == "error" and "SEG3_PRESSURES" in str(src), src
         n = len(out)
-        time.sleep(0.3)
-        assert out[n:] and not any(w["valid"] for w in out[n:])
+        assert not any(w["valid"] for w in published_after(out, n, 0.3))
         sim.emulators[0].muted.clear()
         deadline = time.time() + 5
         while time.time() < deadline and rt.health()["state"] != "ok":
