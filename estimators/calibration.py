@@ -57,7 +57,7 @@ from .friction import FrictionModel, FrictionParams, friction_torque
 
 # scipy.signal and scipy.optimize are imported in the functions that use them: the daemon loads
 # this module (dynamics → identification → sample_period) but never calibrates, and the two cost
-# ≈ 1 s of every `gatewayd run` start (python -X importtime).
+# 2 s of every `gatewayd run` start on a slow 2-core machine (python -X importtime: 1.4 + 0.6 s).
 
 
 def sample_period(t: np.ndarray, max_jitter: float = 0.25) -> float:
