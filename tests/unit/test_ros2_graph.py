@@ -8,6 +8,7 @@ from __future__ import annotations
 
 
 import pytest
+import xxhash
 
 from conftest import derived_config
 from gatewayd import ros2graph
@@ -84,6 +85,32 @@ def graph_cache_entity(keyexpr: str) -> dict:
 
 
 # -- GID ---------------------------------------------------------------------------------------
+
+# xxhash 4.1.0 (the xxHash library's Python binding): xxh3_128_hexdigest(bytes((i*131+7)%251
+# for i in range(n))), one input per length class of XXH3 (0-16, 17-128, 129-240, long)
+XXH3_VECTORS = [
+    (0, "99aa06d3014798d86001c324468d497f"), (1, "495b62073ef70ca44c5cca45d0f4811f"),
+    (3, "de0de73b78221781d079cb72d5dc8fe3"), (4, "2ec1f0e0927bbd72a7f588a0488a2ce1"),
+    (8, "86352c64c51053a4f169e0e241e43d88"), (9, "2da82c32992eb47cecaf34715ab252db"),
+    (16, "2ea9b26e0de3c1293ad9b09b55ff159d"), (17, "e98962a9feec88ce2aded60943cd42fc"),
+    (32, "8dcf7ed3fd3a8e47991c78c7c6a2557b"), (33, "4c0b7c57bef56fe3f2d97aaed50d43b4"),
+    (64, "fa68cbcaebaaaf6be208ac1527843170"), (65, "5bac047416b9eeebf0d783f4b56e908a"),
+    (96, "d77cad3843de03e8b6f4f95c09890294"), (97, "76be9cf796cc0a11cd4ba5ba9f1ad9e2"),
+    (128, "c2dbaea325ed4288a4623912aab4c938"), (129, "eac1039c6fbf7b8cf316461ff6b978d7"),
+    (160, "5bd6629d71507b190b87b6b2cb3aae70"), (192, "b758e2f8b915aaa1c0355049690128b1"),
+    (240, "4536dcb050ba614460a06c4f31468cc3"), (241, "b4125661642a66f9246c5fe4ed1436a3"),
+    (1024, "4b8b4d51d1b23ed30b662daec235d4ca"), (1025, "1c489c9ad8646bff13d178f3e2b48e9e"),
+    (1500, "22ddffc464ef2cd3fb3900f4409846aa"),
+]
+
+
+@pytest.mark.parametrize("n, hexdigest", XXH3_VECTORS)
+def test_the_installed_xxhash_computes_stable_xxh3_128(n, hexdigest):
+    """XXH3's output is fixed from xxHash 0.8.0 on (it changed before): rmw_zenoh's GIDs need
+    that stable XXH3-128, in every length class a token key can fall in."""
+    data = bytes((i * 131 + 7) % 251 for i in range(n))
+    assert f"{xxhash.xxh3_128_intdigest(data):032x}" == hexdigest
+
 
 def test_gid_is_the_xxh3_128_of_the_token_low_half_first():
     # rmw_zenoh copies XXH128_hash_t {low64, high64} into the 16-byte GID (liveliness_utils.cpp);
