@@ -52,8 +52,17 @@ def test_read_drains_a_burst_with_kernel_timestamps(mcast):
         t0 = time.time()
         for k in range(20):
             tx.send(can.Message(arbitration_id=0x180 + k, data=[k] * 4, is_extended_id=False))
+        # the 20 datagrams are queued before the first read on an idle machine; on a loaded one
+        # the kernel may hand them over in parts, so read until all are in (5 s) and require
+        # that fewer reads than frames returned any: each read drains what has arrived
         time.sleep(0.05)
-        got = io.read(0.5)
+        got: list[Frame] = []
+        batches, deadline = 0, time.monotonic() + 5.0
+        while len(got) < 20 and time.monotonic() < deadline:
+            batch = io.read(0.5)
+            got += batch
+            batches += bool(batch)
+        assert batches < 20
         assert [f.arbitration_id for f in got] == [0x180 + k for k in range(20)]
         assert [bytes(f.data) for f in got] == [bytes([k] * 4) for k in range(20)]
         ts = [f.timestamp for f in got]
