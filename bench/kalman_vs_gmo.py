@@ -25,7 +25,9 @@ unobservable from the currents).
    Gauss–Markov with a tuned τ_f) and K_O of each momentum observer by a small
    coordinate grid search minimising J = RMS_F / RMS(F_true) + RMS_T / RMS(T_true) on the
    tuning runs only (``--tuning-set mixed+protocol``: and paper-protocol runs of their own seeds,
-   pooled into the same J). Then, per estimator and on runs of their own (``kappa`` seeds), the output covariance scale
+   pooled into the same J); a Kalman candidate whose held forces (the median over the tuning
+   runs' steps and trapezoid plateaus, the protocol's contacts among them) fall below HELD_MIN
+   is penalised. Then, per estimator and on runs of their own (``kappa`` seeds), the output covariance scale
    κ (``covariance_scale``: mean NEES of the estimator's own covariance over 6, so that the
    reported κ·Σ has mean NEES 6 there), and the contact gate (min_force) on κ·Σ.
 3. Evaluation on held-out wrench runs (other seeds): for kf (Kalman), gmo (Jᵀ⁺) and
@@ -311,6 +313,37 @@ def rise_times(data: dict, res: dict) -> dict[str, list[float]]:
     return out
 
 
+HOLD_MIN_S = 0.5       # a trapezoid's plateau at least this long counts as a held wrench (tuning)
+
+
+def held_forces(data: dict, res: dict) -> list[float]:
+    """Estimate / true of every held force of at least 5 N: the last 30 % of each step and of
+    each trapezoid's plateau (a "ramp" segment's hold between its rise and fall, when it lasts
+    HOLD_MIN_S or longer: the paper protocol's contacts, the mixed scenarios' slow ramps), the
+    estimate projected on the true force's direction. The tuning's held penalty reads these, so
+    that a candidate is judged on every sustained force of its runs, not only on the steps."""
+    W = res["W"]
+    out: list[float] = []
+    for sg in data["segments"]:
+        if sg.kind == "step":
+            h0, h1 = sg.t0, sg.t1
+        elif sg.kind == "ramp":
+            r = sg.ramp_s if sg.ramp_s is not None else 0.5 * (sg.t1 - sg.t0)
+            h0, h1 = sg.t0 + r, sg.t1 - r
+            if h1 - h0 < HOLD_MIN_S:
+                continue
+        else:
+            continue
+        r0 = int(math.ceil(h0 / DT - 1e-9))
+        r1 = min(int(math.ceil(h1 / DT - 1e-9)), W.shape[0])
+        h = float(np.linalg.norm(sg.wrench6[:3]))
+        if r1 <= r0 or sg.t0 < WARMUP_S or h < 5.0:
+            continue
+        tail = W[r1 - max((r1 - r0) * 3 // 10, 1):r1, :3] @ (sg.wrench6[:3] / h)
+        out.append(float(tail.mean()) / h)
+    return out
+
+
 def free_mask(data: dict) -> np.ndarray:
     return _keep(data) & np.all(data["f_true"] == 0.0, axis=1)
 
@@ -423,6 +456,18 @@ def bootstrap_improvement(kf_runs: list[np.ndarray], gmo_runs: list[np.ndarray],
     return float(lo), float(hi)
 
 
+def bootstrap_mean(runs: list[np.ndarray], n: int = 2000, level: float = 0.90, seed: int = 0
+                   ) -> tuple[float, float]:
+    """The ``level`` interval of the pooled mean of ``runs`` (one array of per-sample values per
+    run, e.g. NEES), runs resampled with replacement as in :func:`bootstrap_improvement`."""
+    s = np.array([float(np.sum(r)) for r in runs])
+    c = np.array([r.size for r in runs], dtype=float)
+    idx = np.random.default_rng(seed).integers(0, s.size, size=(n, s.size))
+    means = s[idx].sum(axis=1) / c[idx].sum(axis=1)
+    lo, hi = np.quantile(means, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+    return float(lo), float(hi)
+
+
 def evaluate(data_runs: list[dict], results: list[dict]) -> dict[str, Any]:
     sums = [error_sums(d, r) for d, r in zip(data_runs, results)]
     m = rms_from_sums(sums)
@@ -440,6 +485,8 @@ def evaluate(data_runs: list[dict], results: list[dict]) -> dict[str, Any]:
         keep = _keep(d)
         nis.append(r["nis"][keep])
         nis_free.append(r["nis"][free_mask(d)])
+    nees_ci = bootstrap_mean(ne)
+    nees_runs = [float(v.mean()) for v in ne]
     ne = np.concatenate(ne)
     ne_free = np.concatenate(ne_free)
     nis = np.concatenate(nis)
@@ -448,6 +495,7 @@ def evaluate(data_runs: list[dict], results: list[dict]) -> dict[str, Any]:
         "rise_F": rt["force"], "rise_T": rt["torque"], "ss_F": rt["ss_force"], "ss_T": rt["ss_torque"],
         "contact": online, "contact_3sigma": plain, "free_s": online["free_s"],
         "nees": float(ne.mean()), "nees_median": float(np.median(ne)),
+        "nees_ci": nees_ci, "nees_runs": nees_runs,
         "nees_free": float(ne_free.mean()) if ne_free.size else math.nan,
         "nis": float(np.nanmean(nis)) if np.isfinite(nis).any() else math.nan,
         "nis_free": float(np.nanmean(nis_free)) if np.isfinite(nis_free).any() else math.nan,
@@ -514,13 +562,14 @@ def tuning_runs(plan: dict, tuning_set: str, sim: Callable[[int, float, Any], di
 
 
 def score(kind: str, params: dict, runs: list[dict], setup: SetupContext) -> dict[str, float]:
-    """RMS errors and J on ``runs``, and the median held-step ratio of the force steps (ss_F)."""
+    """RMS errors and J on ``runs``, and the median ratio of their held forces (ss_F: steps and
+    trapezoid plateaus, :func:`held_forces`)."""
     sums, held = [], []
     for d in runs:
         est = make_estimator("tune", kind, params, setup)
         res = run_estimator(est, d)
         sums.append(error_sums(d, res))
-        held += rise_times(d, res)["ss_force"]
+        held += held_forces(d, res)
     out = rms_from_sums(sums)
     out["ss_F"] = float(np.median(held)) if held else 1.0
     return out
@@ -571,8 +620,8 @@ def tune_kalman(base: dict, runs: list[dict], setup: SetupContext, quick: bool, 
     """Q_f = [a, a, a, b, b, b] and the wrench model. Random walk (eq. 6): a decade grid over a
     (b = 1), then a half-decade pattern search over (log a, log b). Gauss–Markov wrench: a
     pattern search over (log a, log b, log τ_f) from the random walk's (a, b)·√10 and τ_f = 0.32 s.
-    The one with the lower J is kept; J gets a penalty where the median held force step is below
-    HELD_MIN (the Gauss–Markov model's shrinkage)."""
+    The one with the lower J is kept; J gets a penalty where the median held force (steps and
+    plateaus, :func:`held_forces`) is below HELD_MIN (the Gauss–Markov model's shrinkage)."""
     cache: dict[tuple, dict] = {}
 
     def J(x: list[float]) -> float:
@@ -582,7 +631,7 @@ def tune_kalman(base: dict, runs: list[dict], setup: SetupContext, quick: bool, 
             tau = 10.0 ** key[2] if len(key) > 2 else None
             s = score("kalman", estimator_params("kalman", base, ([a] * 3 + [b] * 3, tau)), runs, setup)
             # the Gauss–Markov model shrinks sustained wrenches (K/(K + 1/τ_f)): a candidate that
-            # holds the tuning runs' force steps below HELD_MIN is penalised, so that a short
+            # holds the tuning runs' sustained forces below HELD_MIN is penalised, so that a short
             # tuning set cannot trade the steady state for RMS (SPEC: held steps ≥ 0.9)
             s["J_tuned"] = s["J"] + HELD_PENALTY * max(0.0, HELD_MIN - s["ss_F"])
             cache[key] = s
@@ -807,8 +856,9 @@ def main(argv: list[str] | None = None) -> int:
         results = [run_estimator(make_estimator(name, kind, tuned[name], setup), d) for d in tune_runs]
         kappa_raw[name] = covariance_scale(tune_runs, results)
         tuned[name]["covariance_scale"] = kappa = rounded(kappa_raw[name], 4)
+        per_run = [float(nees(d, r).mean()) for d, r in zip(tune_runs, results)]
         log(f"  {name}: covariance_scale κ = {kappa:g} (mean NEES of its own covariance on the κ runs "
-            f"{6 * kappa_raw[name]:.3g}, over 6)")
+            f"{6 * kappa_raw[name]:.3g}, over 6; per run {min(per_run):.3g}–{max(per_run):.3g})")
         for r in results:
             r["C"] *= kappa                                   # what the estimator with κ reports
         log(f"  {name}: contact min_force (3σ rule and μ_C ≥ min_force; release below half of it)")
@@ -898,6 +948,8 @@ def main(argv: list[str] | None = None) -> int:
         ("NEES mean (6-D; ideal 6)", *(f"{m['nees']:.3g}" for m in (kf, gmo, gw))),
         ("NEES mean of the own Σ (κ = 1)", *(f"{m['nees'] * tuned[n]['covariance_scale']:.3g}"
                                              for n, m in zip(ESTIMATORS, (kf, gmo, gw)))),
+        ("  90 % interval over the runs", *(f"{m['nees_ci'][0]:.3g}–{m['nees_ci'][1]:.3g}" for m in (kf, gmo, gw))),
+        ("  per run, min–max", *(f"{min(m['nees_runs']):.3g}–{max(m['nees_runs']):.3g}" for m in (kf, gmo, gw))),
         ("NEES median (χ²₆ median 5.35)", *(f"{m['nees_median']:.3g}" for m in (kf, gmo, gw))),
         ("NEES mean, zero-wrench stretches", *(f"{m['nees_free']:.3g}" for m in (kf, gmo, gw))),
         ("NIS mean (ideal 7) all / free", f"{kf['nis']:.3g} / {kf['nis_free']:.3g}", "—", "—"),
@@ -966,7 +1018,8 @@ def main(argv: list[str] | None = None) -> int:
         (f"mixed scenarios, RMS torque error kf vs gmo: {imp_T * 100:+.1f} % lower (kf vs gmo_weighted {imp_Tw * 100:+.1f} %)",
          f"≥ {TARGET_TORQUE_IMPROVEMENT * 100:.0f} %", imp_T >= TARGET_TORQUE_IMPROVEMENT),
         (f"mixed scenarios, kf NEES mean {kf['nees']:.3g} (κ = {tuned['kf']['covariance_scale']:.4g} from the κ "
-         f"runs; its own Σ: {kf['nees'] * tuned['kf']['covariance_scale']:.3g})",
+         f"runs; its own Σ: {kf['nees'] * tuned['kf']['covariance_scale']:.3g}; 90 % interval over the runs "
+         f"{kf['nees_ci'][0]:.3g}–{kf['nees_ci'][1]:.3g})",
          f"{nees_lo:.1f}–{nees_hi:.1f}", nees_lo <= kf["nees"] <= nees_hi),
         (f"kf step: mean {kt.mean():.1f} µs, median {np.median(kt):.1f} µs, 10th pct {np.percentile(kt, 10):.1f} µs "
          f"(over {kt.size} evaluation steps)",

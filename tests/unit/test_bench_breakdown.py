@@ -111,3 +111,46 @@ def test_tuning_set_adds_protocol_runs_of_their_own_seeds():
     assert not used & {s for s, _, _ in extra}                        # seeds of their own
     with pytest.raises(ValueError):
         B.tuning_runs(plan, "protocol", sim)
+
+
+def test_held_forces_read_steps_and_trapezoid_plateaus():
+    """The tuning's held penalty sees every sustained force ≥ 5 N: a step's last 30 %, a
+    trapezoid's plateau (the paper protocol's contacts), not a triangle, a sine or a small force."""
+    from gatewayd.sim.arm7 import WrenchSegment, paper_force_scenario
+
+    n = 8000
+    t = np.arange(n) * B.DT
+    segs = [WrenchSegment(1.0, 2.0, "step", [0.0, 10.0, 0.0, 0, 0, 0]),
+            WrenchSegment(2.5, 4.5, "ramp", [0.0, 0.0, -20.0, 0, 0, 0], ramp_s=0.1),
+            WrenchSegment(5.0, 6.0, "ramp", [8.0, 0.0, 0.0, 0, 0, 0]),             # triangle: no hold
+            WrenchSegment(6.0, 7.0, "sine", [9.0, 0.0, 0.0, 0, 0, 0]),
+            WrenchSegment(7.0, 7.9, "step", [3.0, 0.0, 0.0, 0, 0, 0])]             # below 5 N
+    W = np.zeros((n, 6))
+    W[1000:1700, 1] = 10.0
+    W[1700:2000, 1] = 9.0                     # the step's last 30 % held at 0.9
+    W[2600:4400, 2] = -20.0
+    W[3860:4400, 2] = -15.0                   # the plateau [2.6, 4.4) s: its last 30 % at 0.75
+    W[:, 3] = 5.0                             # torque and off-axis force do not count
+    W[:, 0] = 4.0
+    got = B.held_forces({"segments": segs, "t": t}, {"W": W})
+    assert got == pytest.approx([0.9, 0.75])
+    # the paper protocol's contact is a held force: one per episode
+    proto = paper_force_scenario(8.0, seed=3)
+    on = [sg for sg in proto if sg.kind == "ramp"][0]
+    W = np.zeros((n, 6))
+    W[:, :3] = on.wrench6[:3]
+    assert B.held_forces({"segments": proto, "t": t}, {"W": W}) == pytest.approx([1.0])
+
+
+def test_bootstrap_mean_resamples_runs():
+    """Identical runs give a point at their mean; runs of different means an interval around the
+    pooled mean, with runs weighted by their sample counts."""
+    lo, hi = B.bootstrap_mean([np.full(100, 6.0)] * 6)
+    assert lo == pytest.approx(6.0) and hi == pytest.approx(6.0)
+    runs = [np.full(100, v) for v in (3.0, 5.0, 6.0, 7.0, 9.0, 20.0)]
+    lo, hi = B.bootstrap_mean(runs)
+    pooled = np.concatenate(runs).mean()
+    assert lo < pooled < hi and hi - lo > 2.0
+    # two runs: half the resamples hold both, and their mean weighs each run by its samples
+    lo, hi = B.bootstrap_mean([np.full(10, 100.0), np.full(1000, 1.0)], level=0.2)
+    assert lo == pytest.approx(hi) == pytest.approx((10 * 100.0 + 1000 * 1.0) / 1010)
