@@ -286,6 +286,14 @@ def rms_from_sums(sums: list[dict]) -> dict[str, float]:
             "J": out["sF"] / out["tF"] + out["sT"] / out["tT"]}
 
 
+def held_ratio(W: np.ndarray, sl: slice, w: np.ndarray, r0: int, r1: int) -> float:
+    """The estimate W[:, sl] over the last 30 % of rows [r0, r1), projected on the held wrench
+    part w, over its size (1: held without steady-state bias)."""
+    h = float(np.linalg.norm(w))
+    tail = W[r1 - max((r1 - r0) * 3 // 10, 1):r1, sl] @ (w / h)
+    return float(tail.mean()) / h
+
+
 def rise_times(data: dict, res: dict) -> dict[str, list[float]]:
     """90 % rise times (s) of the force and torque parts of every step segment (nan: not reached)."""
     W = res["W"]
@@ -308,8 +316,7 @@ def rise_times(data: dict, res: dict) -> dict[str, list[float]]:
             base = float(y[r0 - n_pre:r0].mean())
             hit = np.flatnonzero(y[r0:r1] - base >= 0.9 * h)
             out[part].append(float((hit[0] + 1) * DT) if hit.size else math.nan)
-            tail = y[r1 - max((r1 - r0) * 3 // 10, 1):r1]          # last 30 % of the held step
-            out["ss_" + part].append(float(tail.mean()) / h)
+            out["ss_" + part].append(held_ratio(W, sl, w, r0, r1))
     return out
 
 
@@ -339,8 +346,7 @@ def held_forces(data: dict, res: dict) -> list[float]:
         h = float(np.linalg.norm(sg.wrench6[:3]))
         if r1 <= r0 or sg.t0 < WARMUP_S or h < 5.0:
             continue
-        tail = W[r1 - max((r1 - r0) * 3 // 10, 1):r1, :3] @ (sg.wrench6[:3] / h)
-        out.append(float(tail.mean()) / h)
+        out.append(held_ratio(W, slice(0, 3), sg.wrench6[:3], r0, r1))
     return out
 
 
