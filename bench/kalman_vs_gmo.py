@@ -553,6 +553,15 @@ def breakdown_sums(data: dict, res: dict, beta: np.ndarray) -> dict[str, np.ndar
             for k, m in breakdown_masks(data, beta).items()}
 
 
+def make_plan(base: dict, seed_offset: int = 0, kappa_runs: int | None = None) -> dict:
+    """The phases' (seeds, seconds per run), every seed moved by ``seed_offset``; ``kappa_runs``
+    replaces the κ runs by that many (seeds 6001 … 6000 + N: disjoint from every other phase)."""
+    plan = dict(base)
+    if kappa_runs is not None:
+        plan["kappa"] = (list(range(6001, 6001 + kappa_runs)), base["kappa"][1])
+    return {k: ([s + seed_offset for s in seeds], dur) for k, (seeds, dur) in plan.items()}
+
+
 def tuning_runs(plan: dict, tuning_set: str, sim: Callable[[int, float, Any], dict]) -> list[dict]:
     """The runs Q_f / τ_f and K_O are tuned on (``sim(seed, seconds, scenario)``): the mixed
     scenarios' ``tuning`` seeds; ``mixed+protocol`` adds a force and a torque run of the paper's
@@ -785,12 +794,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--continuous-protocol", action="store_true",
                     help="paper-protocol runs on a trajectory without standstill stretches (pure multi-sine) "
                          "instead of the bench's trajectory; calibration, tuning and the config are unchanged")
+    ap.add_argument("--kappa-runs", type=int, default=None, metavar="N",
+                    help="κ and the contact gates on N runs (seeds 6001 … 6000 + N, 1–999) instead of "
+                         f"{len(FULL['kappa'][0])}; a diagnostic of how well one scalar κ transfers")
     args = ap.parse_args(argv)
-    plan = {k: ([s + args.seed_offset for s in seeds], dur)
-            for k, (seeds, dur) in (QUICK if args.quick else FULL).items()}
+    if args.kappa_runs is not None and not 1 <= args.kappa_runs <= 999:
+        ap.error("--kappa-runs: 1 … 999 (the κ seeds stay in 6001 … 6999)")
+    plan = make_plan(QUICK if args.quick else FULL, args.seed_offset, args.kappa_runs)
     SIM_KW["robot_seed"] = args.robot_seed
     diagnostic = (args.robot_seed != ROBOT_SEED or args.inertia_mismatch is not None or args.friction_error
-                  or args.tuning_set != "mixed"
+                  or args.tuning_set != "mixed" or args.kappa_runs is not None
                   or args.synchronous_standstill or args.seed_offset or args.no_identify)
     TRAJ_KW["stagger"] = not args.synchronous_standstill
     if args.inertia_mismatch is not None:

@@ -154,3 +154,18 @@ def test_bootstrap_mean_resamples_runs():
     # two runs: half the resamples hold both, and their mean weighs each run by its samples
     lo, hi = B.bootstrap_mean([np.full(10, 100.0), np.full(1000, 1.0)], level=0.2)
     assert lo == pytest.approx(hi) == pytest.approx((10 * 100.0 + 1000 * 1.0) / 1010)
+
+
+def test_kappa_runs_stay_disjoint_from_every_other_phase():
+    plan = B.make_plan(B.FULL, 30000)
+    assert plan == {k: ([s + 30000 for s in seeds], dur) for k, (seeds, dur) in B.FULL.items()}
+    for n in (12, 999):
+        more = B.make_plan(B.FULL, 30000, kappa_runs=n)
+        kappa = more["kappa"][0]
+        assert len(kappa) == len(set(kappa)) == n and kappa[:6] == plan["kappa"][0]
+        assert more["kappa"][1] == B.FULL["kappa"][1]
+        others = {s for k, (seeds, _) in more.items() if k != "kappa" for s in seeds}
+        assert not others & set(kappa)
+        assert {k: v for k, v in more.items() if k != "kappa"} == {k: v for k, v in plan.items() if k != "kappa"}
+    with pytest.raises(SystemExit):
+        B.main(["--kappa-runs", "0"])
