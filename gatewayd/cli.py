@@ -455,8 +455,7 @@ def cmd_echo(args) -> int:
     except BrokenPipeError:
         pass
     finally:
-        sub.undeclare()
-        close_session(session)
+        close_session(session)          # bounded; undeclares the subscriber too
     return 0
 
 
@@ -657,5 +656,23 @@ def cmd_fbg_calibrate(args) -> int:
     return run(_load_or_exit(args.config, args.bus), args.what, args.data, args.out)
 
 
+def entry() -> None:
+    """The ``gatewayd`` script: :func:`main`, then exit with its status. When a Zenoh session's
+    close has not finished within its bound (``zenohio.close_session``), the interpreter's exit
+    could wait on it: then the output is flushed and the process leaves at once, with the same
+    status (the command's work is done by then: files closed, samples printed)."""
+    rc = main()
+    from .zenohio import sessions_left_closing
+    if sessions_left_closing():
+        for f in (sys.stdout, sys.stderr):
+            try:
+                f.flush()
+            except (OSError, ValueError):
+                pass
+        logging.shutdown()
+        os._exit(rc if isinstance(rc, int) else 1)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

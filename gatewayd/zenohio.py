@@ -297,8 +297,23 @@ class MetaServer:
             pass
 
 
-def close_session(session: zenoh.Session, timeout_s: float = 1.0) -> None:
-    """Close with a bound on the time it may take (close can hang in rare cases)."""
+#: close threads that outlived their bound (see :func:`sessions_left_closing`)
+_LEFT_CLOSING: list[threading.Thread] = []
+
+
+def close_session(session: zenoh.Session, timeout_s: float = 1.0) -> bool:
+    """Close with a bound on the time it may take (close can hang in rare cases: it waits for
+    in-flight callbacks). True when the close finished within the bound."""
     t = threading.Thread(target=session.close, daemon=True)
     t.start()
     t.join(timeout_s)
+    if t.is_alive():
+        _LEFT_CLOSING.append(t)
+        return False
+    return True
+
+
+def sessions_left_closing() -> int:
+    """How many :func:`close_session` calls are still closing after their bound. Such a session
+    can block the interpreter's exit (a CLI tool would then hang after its work is done)."""
+    return sum(t.is_alive() for t in _LEFT_CLOSING)
