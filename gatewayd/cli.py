@@ -552,9 +552,7 @@ def cmd_top(args) -> int:
             return 1
         return 0
     finally:
-        for sub in subs.values():
-            sub.undeclare()
-        close_session(session)
+        close_session(session)          # bounded; undeclares the subscribers too
 
 
 class _SourceCheck:
