@@ -668,7 +668,7 @@ def entry() -> None:
             except (OSError, ValueError):
                 pass
         logging.shutdown()
-        os._exit(rc if isinstance(rc, int) else 1)
+        os._exit(rc)
     sys.exit(rc)
 
 
